@@ -1,0 +1,51 @@
+# Two commands on a fresh machine: `make demo` and `make test` (see README).
+PYTHON ?= python3.11
+VENV := .venv
+VENV5 := .venv-blender5
+PY := $(VENV)/bin/python
+PY5 := $(VENV5)/bin/python
+# CPU wheel that lies on this machine's disk; elsewhere any torch>=2.2 works.
+TORCH_PIN ?= torch==2.13.0
+
+.PHONY: demo test test-fast lint system-deps venv venv5 bench clean
+
+system-deps:
+	@command -v espeak-ng >/dev/null && command -v sox >/dev/null || \
+	  (apt-get update -qq && apt-get install -y -qq espeak-ng sox libsndfile1 >/dev/null)
+
+$(VENV)/.stamp: pyproject.toml
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q "$(TORCH_PIN)" "numpy==1.26.4"
+	$(PY) -m pip install -q -e ".[dev,blender]"
+	touch $@
+
+$(VENV5)/.stamp: pyproject.toml
+	test -x $(PY5) || $(PYTHON) -m venv $(VENV5)
+	$(PY5) -m pip install -q "$(TORCH_PIN)" "numpy==1.26.4" "bpy==5.0.1"
+	$(PY5) -m pip install -q -e ".[dev]"
+	touch $@
+
+venv: $(VENV)/.stamp
+venv5: $(VENV5)/.stamp
+
+demo: system-deps venv
+	$(PY) -m gesture_core.cli generate --audio examples/speech.wav --style examples/style_oration.bvh --out out/demo.bvh --seed 0
+	$(PY) -m blender_addon.batch --audio examples/speech.wav --style examples/style_oration.bvh --seed 0 --out out/demo.blend --preview out/demo.png
+
+test: system-deps venv venv5
+	$(VENV)/bin/ruff check .
+	$(PY) -m pytest -q
+	$(PY5) -m pytest -q -m blender
+
+test-fast: system-deps venv
+	$(PY) -m pytest -q -m "not slow"
+
+lint: venv
+	$(VENV)/bin/ruff check .
+
+bench: venv
+	for f in bench/*.py; do $(PY) $$f || exit 1; done
+
+clean:
+	rm -rf $(VENV) $(VENV5) dist out .pytest_cache
