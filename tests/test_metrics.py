@@ -1,0 +1,82 @@
+"""The evaluation metrics measure what they claim on motions whose answer is known."""
+
+import numpy as np
+
+from training import metrics
+
+
+def _clip(rng, frames=600, joints=6, amp=5.0, freq=1.5):
+    t = np.arange(frames)[:, None, None] / 60.0
+    phase = rng.uniform(0, 2 * np.pi, (1, joints, 3))
+    base = rng.normal(0, 20, (1, joints, 3))
+    return base + amp * np.sin(2 * np.pi * freq * t + phase)
+
+
+def test_beat_alignment_rewards_matching_beats():
+    onsets = np.array([0.5, 1.0, 1.5, 2.0])
+    assert metrics.beat_alignment(onsets, onsets) == 1.0
+    near = metrics.beat_alignment(onsets, onsets + 0.05)
+    far = metrics.beat_alignment(onsets, onsets + 0.25)
+    assert 1.0 > near > far > 0.0
+    assert metrics.beat_alignment(onsets, np.array([])) == 0.0
+
+
+def test_kinematic_beats_are_speed_minima():
+    # a hand oscillating at 2 Hz stops (speed minimum) every 0.25 s
+    t = np.arange(240) / 60.0
+    pos = np.zeros((240, 4, 3))
+    pos[:, :, 0] = 10 * np.sin(2 * np.pi * 2 * t)[:, None]
+    beats = metrics.kinematic_beats(pos, [0, 1, 2, 3], smooth=1)
+    expected = np.arange(16) * 0.25 + 0.125
+    expected = expected[(expected > 0.02) & (expected < 3.98)]
+    d = np.abs(beats[:, None] - expected[None]).min(axis=1)
+    assert len(beats) >= len(expected) - 1 and d.max() < 0.03
+
+
+def test_jitter_separates_smooth_from_noisy(rng):
+    smooth = _clip(rng)
+    noisy = smooth + rng.normal(0, 0.3, smooth.shape)
+    assert metrics.jitter(noisy) > 10 * metrics.jitter(smooth)
+
+
+def test_foot_sliding_zero_when_planted_and_positive_when_skating():
+    planted = np.zeros((120, 2, 3))
+    skating = planted.copy()
+    skating[:, :, 0] = np.arange(120)[:, None] * 0.5  # 30 cm/s along x on the floor
+    assert metrics.foot_sliding(planted, [0, 1]) == 0.0
+    assert abs(metrics.foot_sliding(skating, [0, 1]) - 30.0) < 1e-6
+
+
+def test_frechet_distance_zero_for_same_and_grows_with_shift(rng):
+    a = rng.normal(size=(500, 4))
+    b = rng.normal(size=(500, 4))
+    assert metrics.frechet_distance(a, a) < 1e-6
+    same = metrics.frechet_distance(a, b)
+    shifted = metrics.frechet_distance(a, b + 2.0)
+    assert same < 0.2 and abs(shifted - same - 16.0) < 1.0
+
+
+def test_fgd_autoencoder_tells_distributions_apart(rng):
+    train = [_clip(rng) for _ in range(6)]
+    same = [_clip(rng) for _ in range(3)]
+    other = [_clip(rng, amp=15.0, freq=4.0) for _ in range(3)]
+    fgd = metrics.train_fgd_autoencoder(train, steps=300)
+    ref = fgd.latents(train)
+    assert metrics.frechet_distance(ref, fgd.latents(same)) < metrics.frechet_distance(ref, fgd.latents(other))
+
+
+def test_style_classifier_learns_separable_styles(rng):
+    calm = [_clip(rng, amp=2.0, freq=0.5) for _ in range(12)]
+    lively = [_clip(rng, amp=12.0, freq=3.0) for _ in range(12)]
+    desc = np.stack([metrics.style_descriptor(c) for c in calm + lively])
+    labels = np.array([0] * 12 + [1] * 12)
+    clf = metrics.train_style_classifier(desc, labels, 2, steps=200)
+    test = np.stack([metrics.style_descriptor(_clip(rng, amp=2.0, freq=0.5)),
+                     metrics.style_descriptor(_clip(rng, amp=12.0, freq=3.0))])
+    assert list(clf.predict(test)) == [0, 1]
+
+
+def test_diversity_zero_for_identical_samples(rng):
+    c = _clip(rng)
+    assert metrics.diversity([c, c.copy()]) == 0.0
+    assert metrics.diversity([c, c + 1.0]) > 0.9

@@ -1,0 +1,230 @@
+"""Numerical gesture metrics: FGD, beat alignment, diversity, style accuracy, jitter, foot sliding.
+
+Every metric takes world joint positions (F, J, 3) in cm at 60 fps (from ``Motion.world()``), so
+ground truth, generated motion and ablations are measured by exactly the same code.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import nn
+
+FPS = 60
+BEAT_SIGMA_S = 0.1  # tolerance of the beat-alignment kernel, seconds (as in AIST++ / BEAT)
+FGD_WINDOW = 60  # frames per autoencoder window (GENEA numerical evaluation)
+FGD_LATENT = 32
+HAND_JOINTS = ("RightHand", "LeftHand", "RightForeArm", "LeftForeArm")
+FOOT_JOINTS = ("RightToeBase", "LeftToeBase", "RightFoot", "LeftFoot")
+
+
+def root_relative(positions: np.ndarray, root_index: int = 0) -> np.ndarray:
+    """Positions relative to the root joint's ground projection and its start: (F, J, 3)."""
+    ground = positions[:, root_index : root_index + 1].copy()
+    ground[..., 1] = 0.0
+    return positions - ground
+
+
+def joint_speed(positions: np.ndarray, fps: float = FPS) -> np.ndarray:
+    """(F, J) speed in cm/s by central differences (edges one-sided)."""
+    vel = np.gradient(positions, 1.0 / fps, axis=0)
+    return np.linalg.norm(vel, axis=-1)
+
+
+# ---------------------------------------------------------------- beats
+
+
+def kinematic_beats(positions: np.ndarray, joint_ids: list[int], fps: float = FPS, smooth: int = 5) -> np.ndarray:
+    """Times (s) of local minima of mean hand/arm speed: the stroke ends that read as beats."""
+    speed = joint_speed(positions, fps)[:, joint_ids].mean(axis=1)
+    if smooth > 1 and len(speed) > smooth:
+        speed = np.convolve(speed, np.ones(smooth) / smooth, mode="same")
+    inner = (speed[1:-1] < speed[:-2]) & (speed[1:-1] <= speed[2:])
+    # ignore minima in near-still stretches: a beat needs motion around it
+    active = speed[1:-1] < 0.9 * np.maximum(speed[:-2], speed[2:])
+    mins = np.flatnonzero(inner & active) + 1
+    return mins / fps
+
+
+def onset_times_from_mel(log_mel: np.ndarray, fps: float = FPS) -> np.ndarray:
+    """Audio onsets (s) from a per-frame log-mel spectrogram (F, n_mels) by spectral flux peak picking."""
+    import librosa
+
+    env = librosa.onset.onset_strength(S=np.asarray(log_mel, dtype=np.float32).T, sr=int(fps), hop_length=1)
+    frames = librosa.onset.onset_detect(onset_envelope=env, sr=int(fps), hop_length=1, units="frames")
+    return np.asarray(frames, dtype=np.float64) / fps
+
+
+def beat_alignment(audio_onsets: np.ndarray, motion_beats: np.ndarray, sigma: float = BEAT_SIGMA_S) -> float:
+    """Mean over audio onsets of exp(-d^2 / 2 sigma^2), d = distance to the nearest kinematic beat."""
+    if len(audio_onsets) == 0 or len(motion_beats) == 0:
+        return 0.0
+    d = np.abs(audio_onsets[:, None] - motion_beats[None, :]).min(axis=1)
+    return float(np.mean(np.exp(-(d**2) / (2 * sigma**2))))
+
+
+# ---------------------------------------------------------------- smoothness and contact
+
+
+def jitter(positions: np.ndarray, fps: float = FPS) -> float:
+    """Mean jerk magnitude (cm/s^3) over all joints and frames."""
+    if len(positions) < 4:
+        return 0.0
+    jerk = np.diff(positions, n=3, axis=0) * fps**3
+    return float(np.linalg.norm(jerk, axis=-1).mean())
+
+
+def foot_sliding(positions: np.ndarray, foot_ids: list[int], fps: float = FPS, contact_cm: float = 2.5) -> float:
+    """Mean horizontal foot speed (cm/s) on frames where the foot is within contact_cm of its lowest height."""
+    total, count = 0.0, 0
+    for j in foot_ids:
+        p = positions[:, j]
+        vel = np.diff(p[:, [0, 2]], axis=0) * fps
+        contact = p[1:, 1] < p[:, 1].min() + contact_cm
+        if contact.any():
+            total += float(np.linalg.norm(vel[contact], axis=-1).sum())
+            count += int(contact.sum())
+    return total / max(count, 1)
+
+
+def diversity(samples: list[np.ndarray]) -> float:
+    """Mean pairwise distance (cm per joint per frame) between generations of the same input."""
+    if len(samples) < 2:
+        return 0.0
+    n = min(len(s) for s in samples)
+    rel = [root_relative(s[:n]) for s in samples]
+    dists = [np.linalg.norm(a - b, axis=-1).mean() for i, a in enumerate(rel) for b in rel[i + 1 :]]
+    return float(np.mean(dists))
+
+
+# ---------------------------------------------------------------- FGD
+
+
+class MotionAutoencoder(nn.Module):
+    """Conv1d autoencoder over 60-frame windows of root-relative joint positions (GENEA-style FGD)."""
+
+    def __init__(self, dim: int, latent: int = FGD_LATENT, hidden: int = 128):
+        super().__init__()
+        self.encoder = nn.Sequential(
+            nn.Conv1d(dim, hidden, 5, stride=2, padding=2), nn.LeakyReLU(0.2),
+            nn.Conv1d(hidden, hidden, 5, stride=2, padding=2), nn.LeakyReLU(0.2),
+            nn.Conv1d(hidden, latent, 5, stride=1, padding=2),
+        )  # (B, dim, 60) -> (B, latent, 15)
+        self.decoder = nn.Sequential(
+            nn.ConvTranspose1d(latent, hidden, 4, stride=2, padding=1), nn.LeakyReLU(0.2),
+            nn.ConvTranspose1d(hidden, hidden, 4, stride=2, padding=1), nn.LeakyReLU(0.2),
+            nn.Conv1d(hidden, dim, 5, padding=2),
+        )
+
+    def encode(self, x: torch.Tensor) -> torch.Tensor:
+        """(B, 60, dim) -> (B, latent): mean over time of the latent sequence."""
+        return self.encoder(x.transpose(1, 2)).mean(dim=2)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.decoder(self.encoder(x.transpose(1, 2))).transpose(1, 2)
+
+
+def motion_windows(clips: list[np.ndarray], window: int = FGD_WINDOW, stride: int = 30) -> np.ndarray:
+    """Cut root-relative position clips (F, J, 3) into (N, window, J*3) windows."""
+    out = []
+    for c in clips:
+        rel = root_relative(c).reshape(len(c), -1)
+        for s in range(0, len(rel) - window + 1, stride):
+            out.append(rel[s : s + window])
+    if not out:
+        raise ValueError(f"no clip is at least {window} frames long")
+    return np.stack(out).astype(np.float32)
+
+
+@dataclass
+class FGDModel:
+    """A trained FGD autoencoder plus the input normalisation it was trained with."""
+
+    net: MotionAutoencoder
+    mean: np.ndarray
+    std: np.ndarray
+
+    def latents(self, clips: list[np.ndarray]) -> np.ndarray:
+        w = (motion_windows(clips) - self.mean) / self.std
+        with torch.no_grad():
+            return self.net.encode(torch.from_numpy(w)).numpy().astype(np.float64)
+
+
+def train_fgd_autoencoder(train_clips: list[np.ndarray], steps: int = 1500, seed: int = 0) -> FGDModel:
+    """Fit the autoencoder on training-split ground truth (reconstruction MSE, Adam)."""
+    gen = torch.Generator().manual_seed(seed)
+    torch.manual_seed(seed)
+    w = motion_windows(train_clips)
+    mean = w.reshape(-1, w.shape[-1]).mean(0)
+    std = w.reshape(-1, w.shape[-1]).std(0) + 1e-2
+    data = torch.from_numpy((w - mean) / std)
+    net = MotionAutoencoder(w.shape[-1])
+    opt = torch.optim.Adam(net.parameters(), lr=1e-3)
+    for _ in range(steps):
+        idx = torch.randint(0, len(data), (min(64, len(data)),), generator=gen)
+        loss = torch.mean((net(data[idx]) - data[idx]) ** 2)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    net.eval()
+    return FGDModel(net, mean, std)
+
+
+def frechet_distance(a: np.ndarray, b: np.ndarray) -> float:
+    """Fréchet distance between Gaussians fitted to two latent sets (N, D)."""
+    from scipy import linalg
+
+    mu1, mu2 = a.mean(0), b.mean(0)
+    s1, s2 = np.cov(a, rowvar=False), np.cov(b, rowvar=False)
+    eps = np.eye(len(s1)) * 1e-8
+    covmean = np.real(linalg.sqrtm((s1 + eps) @ (s2 + eps)))
+    return float(np.sum((mu1 - mu2) ** 2) + np.trace(s1 + s2 - 2 * covmean))
+
+
+# ---------------------------------------------------------------- style classifier
+
+
+def style_descriptor(positions: np.ndarray, fps: float = FPS) -> np.ndarray:
+    """Per-clip summary a classifier can read: mean/std of root-relative positions and of joint speeds."""
+    rel = root_relative(positions)
+    speed = joint_speed(positions, fps)
+    return np.concatenate([rel.mean(0).ravel(), rel.std(0).ravel(), speed.mean(0), speed.std(0)]).astype(np.float64)
+
+
+@dataclass
+class StyleClassifier:
+    """Multinomial logistic regression on standardised style descriptors."""
+
+    weights: np.ndarray
+    bias: np.ndarray
+    mean: np.ndarray
+    std: np.ndarray
+
+    def predict(self, descriptors: np.ndarray) -> np.ndarray:
+        z = (descriptors - self.mean) / self.std
+        return np.argmax(z @ self.weights + self.bias, axis=1)
+
+
+def train_style_classifier(descriptors: np.ndarray, labels: np.ndarray, n_classes: int, steps: int = 800,
+                           l2: float = 1e-3, seed: int = 0) -> StyleClassifier:
+    """Full-batch gradient descent on softmax cross-entropy; small and deterministic."""
+    torch.manual_seed(seed)
+    mean, std = descriptors.mean(0), descriptors.std(0) + 1e-6
+    x = torch.from_numpy((descriptors - mean) / std).float()
+    y = torch.from_numpy(np.asarray(labels)).long()
+    w = torch.zeros(x.shape[1], n_classes, requires_grad=True)
+    b = torch.zeros(n_classes, requires_grad=True)
+    opt = torch.optim.Adam([w, b], lr=0.05)
+    for _ in range(steps):
+        loss = nn.functional.cross_entropy(x @ w + b, y) + l2 * (w**2).sum()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    return StyleClassifier(w.detach().numpy().astype(np.float64), b.detach().numpy().astype(np.float64), mean, std)
+
+
+def clip_windows(positions: np.ndarray, window: int, stride: int) -> list[np.ndarray]:
+    """Fixed-length windows of a clip, for classifying styles on equal footing."""
+    return [positions[s : s + window] for s in range(0, len(positions) - window + 1, stride)]
