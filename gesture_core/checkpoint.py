@@ -1,0 +1,237 @@
+"""Checkpoints: NAME.safetensors (weights and arrays) + NAME.json (config, skeleton, labels, provenance).
+
+Loading never unpickles: tensors come from safetensors, everything else is plain JSON, so a checkpoint from
+an untrusted source cannot run code. Every inconsistency is a CheckpointError naming the file.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .errors import CheckpointError, ConfigError, SkeletonError
+from .skeleton import Skeleton, zeggs
+
+FORMAT_VERSION = 1
+DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "default_model" / "gesture_fast.safetensors"
+
+# Tensor-name prefixes inside the .safetensors file.
+_MODEL = "model."
+_STATS_MEAN = "stats.mean"
+_STATS_STD = "stats.std"
+_LABEL_EMB = "labels.embeddings"
+_AUDIO = "audio_stats."  # audio_stats.<kind>.mean / .std
+
+
+def json_path_for(path) -> Path:
+    """The JSON sidecar that belongs to a .safetensors file (same stem, .json)."""
+    return Path(path).with_suffix(".json")
+
+
+@dataclass
+class LoadedModel:
+    """A model ready for generation together with everything needed to interpret its inputs and outputs."""
+
+    model: torch.nn.Module
+    config: object  # ModelConfig
+    stats: object  # features.FeatureStats (pose normalisation)
+    skeleton: Skeleton
+    labels: list[str] = field(default_factory=list)
+    label_embeddings: torch.Tensor | None = None  # (L, D_s) mean style embedding per label
+    audio_stats: dict = field(default_factory=dict)  # kind -> FeatureStats, empty when audio is not normalised
+    training_info: dict = field(default_factory=dict)
+    path: Path | None = None
+    format_version: int = FORMAT_VERSION
+
+    @property
+    def device(self) -> torch.device:
+        p = next(self.model.parameters(), None)
+        return p.device if p is not None else torch.device("cpu")
+
+    @property
+    def n_parameters(self) -> int:
+        return sum(p.numel() for p in self.model.parameters())
+
+    @property
+    def preset(self) -> str | None:
+        return self.training_info.get("preset") or getattr(self.config, "preset", None)
+
+    def to(self, device) -> LoadedModel:
+        self.model.to(device)
+        if self.label_embeddings is not None:
+            self.label_embeddings = self.label_embeddings.to(device)
+        return self
+
+    def label_embedding(self, name: str) -> torch.Tensor:
+        """(D_s,) mean embedding of a style label; ConfigError listing the known labels otherwise."""
+        if self.label_embeddings is None or name not in self.labels:
+            known = ", ".join(self.labels) if self.labels else "none (this checkpoint stores no label embeddings)"
+            raise ConfigError(f"unknown style label {name!r}; known labels: {known}")
+        return self.label_embeddings[self.labels.index(name)]
+
+
+def _config_to_dict(config) -> dict:
+    return config.to_dict() if hasattr(config, "to_dict") else dict(config)
+
+
+def save_checkpoint(
+    path,
+    model: torch.nn.Module,
+    config,
+    stats,
+    skeleton: Skeleton | None = None,
+    labels: list[str] | None = None,
+    label_embeddings=None,
+    audio_stats: dict | None = None,
+    training_info: dict | None = None,
+) -> Path:
+    """Write PATH (.safetensors) and its .json sidecar; returns the .safetensors path.
+
+    stats: FeatureStats of the pose features; label_embeddings: (L, D_s) aligned with labels;
+    audio_stats: optional {kind: FeatureStats} when the model's audio inputs were normalised.
+    """
+    from safetensors.torch import save_file
+
+    path = Path(path)
+    if path.suffix != ".safetensors":
+        path = path.with_suffix(".safetensors")
+    labels = list(labels or [])
+    tensors: dict[str, torch.Tensor] = {}
+    for k, v in model.state_dict().items():
+        tensors[_MODEL + k] = v.detach().to("cpu").contiguous().clone()
+    tensors[_STATS_MEAN] = torch.as_tensor(np.asarray(stats.mean, dtype=np.float32))
+    tensors[_STATS_STD] = torch.as_tensor(np.asarray(stats.std, dtype=np.float32))
+    if label_embeddings is not None:
+        emb = torch.as_tensor(label_embeddings).detach().to("cpu", torch.float32).contiguous()
+        if emb.ndim != 2 or emb.shape[0] != len(labels):
+            raise ValueError(f"label_embeddings must be ({len(labels)}, D_s), got {tuple(emb.shape)}")
+        tensors[_LABEL_EMB] = emb
+    elif labels:
+        raise ValueError("labels given without label_embeddings")
+    for kind, st in (audio_stats or {}).items():
+        tensors[f"{_AUDIO}{kind}.mean"] = torch.as_tensor(np.asarray(st.mean, dtype=np.float32))
+        tensors[f"{_AUDIO}{kind}.std"] = torch.as_tensor(np.asarray(st.std, dtype=np.float32))
+    meta = {
+        "format_version": FORMAT_VERSION,
+        "config": _config_to_dict(config),
+        "skeleton": (skeleton or zeggs()).to_dict(),
+        "labels": labels,
+        "audio_stats": sorted((audio_stats or {}).keys()),
+        "training": dict(training_info or {}),
+        "tensors": {k: list(v.shape) for k, v in tensors.items()},
+    }
+    path.parent.mkdir(parents=True, exist_ok=True)
+    # Write both files beside their final names, then rename, so a crash never leaves a half checkpoint.
+    tmp_w = path.with_name(path.name + ".tmp")
+    tmp_j = json_path_for(path).with_name(json_path_for(path).name + ".tmp")
+    save_file(tensors, str(tmp_w), metadata={"format_version": str(FORMAT_VERSION)})
+    tmp_j.write_text(json.dumps(meta, indent=1))
+    os.replace(tmp_w, path)
+    os.replace(tmp_j, json_path_for(path))
+    return path
+
+
+def read_checkpoint_json(path) -> dict:
+    """The JSON sidecar of a checkpoint, checked for presence, syntax and format version."""
+    path = Path(path)
+    jp = json_path_for(path)
+    if not jp.is_file():
+        raise CheckpointError(jp, f"checkpoint JSON missing (expected beside {path.name})")
+    try:
+        meta = json.loads(jp.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise CheckpointError(jp, f"checkpoint JSON unreadable: {e}") from None
+    if not isinstance(meta, dict):
+        raise CheckpointError(jp, "checkpoint JSON is not an object")
+    ver = meta.get("format_version")
+    if ver != FORMAT_VERSION:
+        raise CheckpointError(jp, f"unsupported checkpoint format version {ver!r} (this program reads {FORMAT_VERSION})")
+    for key in ("config", "skeleton"):
+        if key not in meta:
+            raise CheckpointError(jp, f"checkpoint JSON lacks {key!r}")
+    return meta
+
+
+def load_checkpoint(path=None, device="cpu") -> LoadedModel:
+    """Load a checkpoint (default: the bundled model) onto device, in eval mode."""
+    from safetensors import SafetensorError
+    from safetensors.torch import load_file
+
+    from .features import FeatureStats
+    from .models.gesture_model import GestureModel, ModelConfig
+
+    path = Path(path) if path is not None else DEFAULT_CHECKPOINT
+    if not path.is_file():
+        if path.resolve() == DEFAULT_CHECKPOINT:
+            raise CheckpointError(path, "the bundled model has not been trained yet (file absent); pass --checkpoint")
+        raise CheckpointError(path, "checkpoint file not found")
+    meta = read_checkpoint_json(path)
+    jp = json_path_for(path)
+    try:
+        tensors = load_file(str(path), device="cpu")
+    except (SafetensorError, OSError, ValueError) as e:
+        raise CheckpointError(path, f"not a readable safetensors file: {e}") from None
+    try:
+        config = ModelConfig.from_dict(meta["config"])
+    except (ConfigError, TypeError, ValueError, KeyError) as e:
+        raise CheckpointError(jp, f"bad model config: {e}") from None
+    try:
+        skeleton = Skeleton.from_dict(meta["skeleton"])
+    except (SkeletonError, KeyError, TypeError, ValueError) as e:
+        raise CheckpointError(jp, f"bad skeleton: {e}") from None
+
+    model = GestureModel(config)
+    expected = model.state_dict()
+    got = {k[len(_MODEL) :]: v for k, v in tensors.items() if k.startswith(_MODEL)}
+    missing = sorted(set(expected) - set(got))
+    extra = sorted(set(got) - set(expected))
+    if missing:
+        raise CheckpointError(path, f"missing tensors ({len(missing)}): {_short(missing)}")
+    if extra:
+        raise CheckpointError(path, f"unexpected tensors ({len(extra)}): {_short(extra)}")
+    for k, ref in expected.items():
+        if tuple(got[k].shape) != tuple(ref.shape):
+            raise CheckpointError(path, f"tensor {k!r} has shape {tuple(got[k].shape)}, the config needs {tuple(ref.shape)}")
+    model.load_state_dict(got, strict=True)
+    model.eval()
+
+    for key in (_STATS_MEAN, _STATS_STD):
+        if key not in tensors:
+            raise CheckpointError(path, f"missing tensor {key!r} (pose normalisation)")
+    stats = FeatureStats(tensors[_STATS_MEAN].numpy(), tensors[_STATS_STD].numpy())
+    labels = list(meta.get("labels", []))
+    label_emb = tensors.get(_LABEL_EMB)
+    if labels and (label_emb is None or label_emb.ndim != 2 or label_emb.shape[0] != len(labels)):
+        raise CheckpointError(path, f"label embeddings do not match the {len(labels)} labels in the JSON")
+    audio_stats = {}
+    for kind in meta.get("audio_stats", []):
+        m, s = tensors.get(f"{_AUDIO}{kind}.mean"), tensors.get(f"{_AUDIO}{kind}.std")
+        if m is None or s is None:
+            raise CheckpointError(path, f"missing audio normalisation tensors for {kind!r}")
+        audio_stats[kind] = FeatureStats(m.numpy(), s.numpy())
+    known = {_STATS_MEAN, _STATS_STD, _LABEL_EMB} | {f"{_AUDIO}{k}.{w}" for k in audio_stats for w in ("mean", "std")}
+    stray = sorted(k for k in tensors if not k.startswith(_MODEL) and k not in known)
+    if stray:
+        raise CheckpointError(path, f"unexpected tensors ({len(stray)}): {_short(stray)}")
+    loaded = LoadedModel(
+        model=model,
+        config=config,
+        stats=stats,
+        skeleton=skeleton,
+        labels=labels,
+        label_embeddings=label_emb if labels else None,
+        audio_stats=audio_stats,
+        training_info=dict(meta.get("training", {})),
+        path=path,
+        format_version=meta["format_version"],
+    )
+    return loaded.to(device)
+
+
+def _short(names: list[str], n: int = 5) -> str:
+    return ", ".join(names[:n]) + (f", ... ({len(names) - n} more)" if len(names) > n else "")

@@ -1,0 +1,558 @@
+"""Speech (+ style) -> motion for audio of any length, window by window.
+
+How a clip is generated:
+- Windows of W frames start every W - S frames; S = the model's seed frames. Window k > 0 is sampled with
+  its first S frames conditioned (seed + seed_mask) on the last S frames of window k - 1, and the S
+  overlapping frames are then crossfaded (smoothstep from the old window to the new one), so joins carry
+  neither a pop nor a visible seam. A first pose, when given, seeds window 0 the same way.
+- Audio features and embeddings are computed per window (with a margin of context on both sides), so
+  memory stays bounded by the window plus the output itself; the root is integrated once over the whole
+  stitched feature sequence, so it continues across windows.
+- Style: an example clip (encoded by the model's style VAE; temperature scales the posterior spread, 0 =
+  its mean), a stored label embedding, a blend of two styles (linear interpolation of embeddings), or a
+  StyleSchedule whose per-frame embedding moves between keys with a smoothstep transition. Classifier-free
+  guidance mixes the noise predictions with the style and with the model's null style.
+- Determinism: one torch.Generator seeded from `seed` drives the diffusion noise, a second one the style
+  sampling; on CPU the same seed gives the same motion bit for bit.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from . import audio as audio_mod
+from .errors import Cancelled, ConfigError, SkeletonError
+from .motion import Motion
+from .skeleton import Skeleton
+
+FPS = 60
+MIN_STYLE_FRAMES = 60  # one second: shorter examples carry too little of a style to encode
+MAX_STYLE_FRAMES = 1024  # longer examples are encoded in chunks of at most this many frames and averaged
+AUDIO_CONTEXT = 30  # frames of audio context either side of a window (0.5 s)
+SAMPLERS = ("ddpm", "ddim", "dpmpp")
+DEFAULT_STEPS = {"ddpm": None, "ddim": 50, "dpmpp": 12}  # None = every diffusion step (the paper)
+
+
+# --------------------------------------------------------------------------------------------- styles
+
+
+@dataclass
+class StyleSpec:
+    """One style: an example clip (BVH path or Motion, optional [start, end) frame range) or a label;
+    optionally blended with a second StyleSpec: embedding = (1 - blend_weight) * self + blend_weight * blend."""
+
+    clip: str | os.PathLike | Motion | None = None
+    frame_range: tuple[int, int] | None = None
+    label: str | None = None
+    blend: StyleSpec | None = None
+    blend_weight: float = 0.0
+
+    def __post_init__(self):
+        if (self.clip is None) == (self.label is None):
+            raise ConfigError("a style needs exactly one of an example clip or a label")
+        if not (0.0 <= float(self.blend_weight) <= 1.0):
+            raise ConfigError(f"blend weight must lie in [0, 1], got {self.blend_weight}")
+        if self.frame_range is not None:
+            a, b = (int(v) for v in self.frame_range)
+            self.frame_range = (a, b)
+
+    @classmethod
+    def example(cls, clip, start: int | None = None, end: int | None = None) -> StyleSpec:
+        rng = None if start is None and end is None else (int(start or 0), int(end) if end is not None else -1)
+        return cls(clip=clip, frame_range=rng)
+
+    @classmethod
+    def from_label(cls, name: str) -> StyleSpec:
+        return cls(label=name)
+
+    def blended(self, other: StyleSpec, weight: float) -> StyleSpec:
+        return StyleSpec(self.clip, self.frame_range, self.label, other, weight)
+
+
+@dataclass
+class StyleSchedule:
+    """Styles that change over time: keys[i] = (time_s, style) holds from time_s on (the first from 0 s).
+
+    Each change is a smoothstep transition of `transition` seconds centred on its time.
+    """
+
+    keys: Sequence[tuple[float, StyleSpec]]
+    transition: float = 1.0
+
+    def __post_init__(self):
+        if not self.keys:
+            raise ConfigError("a style schedule needs at least one key")
+        self.keys = sorted(((float(t), s) for t, s in self.keys), key=lambda k: k[0])
+        if self.transition < 0:
+            raise ConfigError(f"transition must be >= 0 s, got {self.transition}")
+
+    def weights(self, frames: np.ndarray, fps: float = FPS) -> np.ndarray:
+        """(len(frames), K) convex weights of the keys at each frame."""
+        t = np.asarray(frames, dtype=np.float64) / fps
+        w = np.zeros((len(t), len(self.keys)))
+        w[:, 0] = 1.0
+        for k in range(1, len(self.keys)):
+            tk = self.keys[k][0]
+            if self.transition > 0:
+                s = _smoothstep((t - (tk - self.transition / 2)) / self.transition)
+            else:
+                s = (t >= tk).astype(np.float64)
+            w *= (1.0 - s)[:, None]
+            w[:, k] += s
+        return w
+
+
+def _smoothstep(x):
+    x = np.clip(x, 0.0, 1.0)
+    return x * x * (3.0 - 2.0 * x)
+
+
+# ----------------------------------------------------------------------------------- style features
+
+
+def _to_zeggs(motion: Motion, where: str, skeleton: Skeleton) -> Motion:
+    """The motion on the model's skeleton (joints reordered by name), or SkeletonError naming missing joints."""
+    names = motion.skeleton.names
+    if names == skeleton.names:
+        return motion
+    missing = motion.skeleton.missing_joints(skeleton.names)
+    if missing:
+        shown = ", ".join(missing[:8]) + (f", ... ({len(missing) - 8} more)" if len(missing) > 8 else "")
+        raise SkeletonError(
+            f"{where}: not the {skeleton.n_joints}-joint ZeroEGGS skeleton; {len(missing)} joint(s) missing: {shown}"
+        )
+    idx = [names.index(n) for n in skeleton.names]
+    for j, p in enumerate(skeleton.parents):
+        fp = motion.skeleton.parents[idx[j]]
+        if (p < 0) != (fp < 0) or (p >= 0 and names[fp] != skeleton.names[p]):
+            raise SkeletonError(f"{where}: joint {skeleton.names[j]!r} has a different parent than in the ZeroEGGS skeleton")
+    return Motion(skeleton, motion.fps, motion.positions[:, idx], motion.rotations[:, idx])
+
+
+def _resample_motion(motion: Motion, fps: float) -> Motion:
+    """Linear positions and slerped rotations at a new frame rate (same duration)."""
+    if abs(motion.fps - fps) < 1e-6:
+        return motion
+    from .rotations import quat_slerp
+
+    n = max(1, int(round((motion.n_frames - 1) * fps / motion.fps)) + 1)
+    src = np.arange(n) * motion.fps / fps
+    i0 = np.clip(np.floor(src).astype(int), 0, motion.n_frames - 1)
+    i1 = np.clip(i0 + 1, 0, motion.n_frames - 1)
+    a = (src - i0)[:, None]
+    pos = motion.positions[i0] * (1 - a[..., None]) + motion.positions[i1] * a[..., None]
+    rot = quat_slerp(motion.rotations[i0], motion.rotations[i1], np.broadcast_to(a, motion.rotations.shape[:2]))
+    return Motion(motion.skeleton, fps, pos, rot)
+
+
+def load_style_motion(clip, frame_range=None, skeleton: Skeleton | None = None, min_frames: int = MIN_STYLE_FRAMES):
+    """A style example as a 60 fps, facing-normalised Motion on the ZeroEGGS skeleton.
+
+    frame_range = (start, end) in the clip's own frames, end exclusive (-1 = to the end). Raises BVHError,
+    SkeletonError or ConfigError (range outside the clip or shorter than min_frames) naming the file.
+    """
+    from .bvh import read_bvh
+    from .features import normalize_facing
+    from .skeleton import zeggs
+
+    skeleton = skeleton or zeggs()
+    where = os.fspath(clip) if not isinstance(clip, Motion) else "<style motion>"
+    motion = read_bvh(clip) if not isinstance(clip, Motion) else clip
+    motion = _to_zeggs(motion, where, skeleton)
+    if frame_range is not None:
+        a, b = frame_range
+        b = motion.n_frames if b == -1 else b
+        if not (0 <= a < b <= motion.n_frames):
+            raise ConfigError(f"{where}: style range {a}..{frame_range[1]} lies outside the clip's {motion.n_frames} frames")
+        motion = motion.slice(a, b)
+    motion = _resample_motion(motion, FPS)
+    if motion.n_frames < min_frames:
+        raise ConfigError(
+            f"{where}: style example too short: {motion.n_frames} frames at {FPS} fps, need at least {min_frames}"
+        )
+    return normalize_facing(motion)
+
+
+def style_features(clip, frame_range=None, skeleton: Skeleton | None = None) -> np.ndarray:
+    """(Ts, D) unnormalised pose features of a style example (see load_style_motion)."""
+    from .features import motion_to_features
+
+    return motion_to_features(load_style_motion(clip, frame_range, skeleton))
+
+
+# ---------------------------------------------------------------------------------------- embeddings
+
+
+def _model_device(model) -> torch.device:
+    p = next(model.parameters(), None)
+    return p.device if p is not None else torch.device("cpu")
+
+
+@torch.no_grad()
+def encode_style_posterior(loaded, feats: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
+    """(mu, logvar), each (D_s,), of a style example's unnormalised features; long examples in chunks."""
+    dev = _model_device(loaded.model)
+    x = torch.as_tensor(np.asarray(loaded.stats.normalize(feats), dtype=np.float32), device=dev)
+    n_chunks = max(1, math.ceil(x.shape[0] / MAX_STYLE_FRAMES))
+    mus, logvars = [], []
+    for chunk in torch.tensor_split(x, n_chunks, dim=0):
+        _, mu, logvar = loaded.model.encode_style(chunk[None], sample=False, temperature=0.0)
+        mus.append(mu[0])
+        logvars.append(logvar[0])
+    mu = torch.stack(mus).mean(0)
+    logvar = torch.log(torch.stack(logvars).exp().mean(0))
+    return mu, logvar
+
+
+def style_embedding(loaded, style: StyleSpec, temperature: float = 1.0, generator: torch.Generator | None = None):
+    """(D_s,) embedding of a StyleSpec: sampled from the example's posterior (mu + temperature * sigma * n)
+    or the stored label mean; blends interpolate linearly."""
+    if style.label is not None:
+        e = loaded.label_embedding(style.label).to(_model_device(loaded.model))
+    else:
+        mu, logvar = encode_style_posterior(loaded, style_features(style.clip, style.frame_range, loaded.skeleton))
+        e = mu
+        if temperature > 0:
+            noise = torch.randn(mu.shape, generator=generator, device=mu.device, dtype=mu.dtype)
+            e = mu + float(temperature) * torch.exp(0.5 * logvar) * noise
+    if style.blend is not None:
+        e2 = style_embedding(loaded, style.blend, temperature, generator)
+        w = float(style.blend_weight)
+        e = (1.0 - w) * e + w * e2
+    return e
+
+
+# --------------------------------------------------------------------------------------------- audio
+
+
+class _AudioSource:
+    """Per-window audio features, computed on demand so a long clip is never encoded at once."""
+
+    def __init__(self, audio, kinds):
+        self.kinds = tuple(kinds)
+        self.features = None
+        self.wave = None
+        if isinstance(audio, audio_mod.AudioFeatures):
+            self.features = audio
+            self.n_frames = audio.n_frames
+        elif isinstance(audio, (str, os.PathLike)):
+            self.wave = audio_mod.load_audio(audio)
+            self.n_frames = audio_mod.n_frames_for(len(self.wave), audio_mod.SAMPLE_RATE, FPS)
+        else:  # an in-memory 16 kHz waveform
+            self.wave = audio_mod.load_audio_array(np.asarray(audio), audio_mod.SAMPLE_RATE)
+            self.n_frames = audio_mod.n_frames_for(len(self.wave), audio_mod.SAMPLE_RATE, FPS)
+
+    def window(self, a: int, b: int) -> dict[str, np.ndarray]:
+        """{kind: (b - a, dim)} for frames a..b-1; frames outside the clip are silence."""
+        if self.features is not None:
+            out = {}
+            for k in self.kinds:
+                arr = self.features.as_array(k)
+                lo, hi = max(a, 0), min(b, arr.shape[0])
+                silent = self._silence(k, arr.shape[1])
+                win = np.broadcast_to(silent, (b - a, arr.shape[1])).copy()
+                if hi > lo:
+                    win[lo - a : hi - a] = arr[lo:hi]
+                out[k] = win
+            return out
+        centres = np.floor(np.arange(a, b, dtype=np.float64) * (audio_mod.SAMPLE_RATE / FPS) + 0.5).astype(np.int64)
+        mel = audio_mod.log_mel_frames(self.wave, centres)
+        feats = audio_mod.AudioFeatures(
+            mel=mel,
+            energy=audio_mod.log_rms_frames(self.wave, centres),
+            mfcc=audio_mod.mfcc_from_log_mel(mel),
+            raw=audio_mod.raw_frames(self.wave, centres),
+        )
+        return {k: feats.as_array(k) for k in self.kinds}
+
+    @staticmethod
+    def _silence(kind: str, dim: int) -> np.ndarray:
+        if kind == "mel":
+            return np.full(dim, math.log(audio_mod.MEL_FLOOR), np.float32)
+        if kind == "energy":
+            return np.full(dim, math.log(audio_mod.ENERGY_FLOOR), np.float32)
+        if kind == "mel_energy":
+            return np.array([math.log(audio_mod.ENERGY_FLOOR)] + [math.log(audio_mod.MEL_FLOOR)] * (dim - 1), np.float32)
+        if kind == "mfcc":
+            return audio_mod.mfcc_from_log_mel(np.full((1, audio_mod.N_MELS), math.log(audio_mod.MEL_FLOOR), np.float32))[0]
+        return np.zeros(dim, np.float32)
+
+
+# ----------------------------------------------------------------------------------------- generation
+
+
+@dataclass
+class GenerationResult:
+    motion: Motion
+    features: np.ndarray  # (F, D) unnormalised pose features, the ones the motion was integrated from
+    windows: list[tuple[int, int]] = field(default_factory=list)  # [start, stop) of each window, in frames
+    seed_frames: int = 0
+
+
+def window_starts(n_frames: int, window: int, seed_frames: int) -> list[int]:
+    """Start frame of every window: a hop of window - seed_frames, enough windows to cover n_frames."""
+    hop = window - seed_frames
+    if hop <= 0:
+        raise ConfigError(f"window ({window}) must be longer than the seed frames ({seed_frames})")
+    if n_frames <= window:
+        return [0]
+    return [k * hop for k in range(1 + math.ceil((n_frames - window) / hop))]
+
+
+def crossfade(prev_tail: np.ndarray, new_head: np.ndarray) -> np.ndarray:
+    """Blend S overlapping frames from the previous window (weight 1 -> 0) into the new one (0 -> 1)."""
+    s = prev_tail.shape[0]
+    w = _smoothstep((np.arange(s) + 1.0) / (s + 1.0))[:, None]
+    return (1.0 - w) * prev_tail + w * new_head
+
+
+_CACHE: dict = {}
+
+
+def resolve_checkpoint(checkpoint, device=None):
+    """A LoadedModel from a LoadedModel, a path or None (the bundled model); paths are cached by mtime."""
+    from .checkpoint import DEFAULT_CHECKPOINT, LoadedModel, load_checkpoint
+
+    dev = resolve_device(device)
+    if isinstance(checkpoint, LoadedModel):
+        return checkpoint.to(dev) if device is not None else checkpoint
+    path = Path(checkpoint) if checkpoint is not None else DEFAULT_CHECKPOINT
+    key = (str(path.resolve()), str(dev))
+    mtime = path.stat().st_mtime_ns if path.is_file() else None
+    hit = _CACHE.get(key)
+    if hit is not None and hit[0] == mtime:
+        return hit[1]
+    loaded = load_checkpoint(path, device=dev)
+    _CACHE.clear()
+    _CACHE[key] = (mtime, loaded)
+    return loaded
+
+
+def resolve_device(device) -> torch.device:
+    if device is None or str(device) == "cpu":
+        return torch.device("cpu")
+    dev = torch.device(device)
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise ConfigError("CUDA was requested but is not available on this machine (use --device cpu)")
+    return dev
+
+
+def _model_geometry(cfg) -> tuple[int, int, tuple[str, ...]]:
+    """(window W, seed frames S, audio feature kinds) of a model config."""
+    window = int(cfg.window)
+    seed = int(cfg.seed_frames)
+    kinds = tuple(getattr(cfg, "audio_kinds", ("mel", "energy", "raw")))
+    return window, seed, kinds
+
+
+def _diffusion_for(loaded):
+    from .diffusion import GaussianDiffusion
+
+    cfg = loaded.config
+    d = getattr(loaded.model, "diffusion", None)
+    if d is not None:
+        return d
+    return GaussianDiffusion(
+        steps=int(getattr(cfg, "diffusion_steps", 1000)),
+        beta_start=float(getattr(cfg, "beta_start", 1e-4)),
+        beta_end=float(getattr(cfg, "beta_end", 0.1)),
+        schedule=getattr(cfg, "beta_schedule", "linear"),
+    )
+
+
+def check_steps(sampler: str, steps, total_steps: int) -> int:
+    """The number of sampling steps to use, or ConfigError for an unknown sampler or a bad count."""
+    if sampler not in SAMPLERS:
+        raise ConfigError(f"unknown sampler {sampler!r}; choose one of {', '.join(SAMPLERS)}")
+    if steps is None:
+        steps = DEFAULT_STEPS[sampler] or total_steps
+    if isinstance(steps, bool) or not isinstance(steps, (int, np.integer)) or not 1 <= steps <= total_steps:
+        raise ConfigError(f"steps must be an integer from 1 to {total_steps}, got {steps!r}")
+    return int(min(steps, total_steps))
+
+
+@torch.no_grad()
+def generate_result(
+    audio,
+    style: StyleSpec | StyleSchedule | torch.Tensor | None = None,
+    checkpoint=None,
+    seed: int = 0,
+    sampler: str = "dpmpp",
+    steps: int | None = None,
+    guidance: float = 1.0,
+    temperature: float = 1.0,
+    first_pose=None,
+    progress: Callable[[int, int], None] | None = None,
+    cancel: Callable[[], bool] | None = None,
+    device=None,
+    eta: float = 0.0,
+) -> GenerationResult:
+    """generate() plus the per-frame features and window layout (see the module docstring)."""
+    from .features import features_to_motion
+
+    loaded = resolve_checkpoint(checkpoint, device)
+    model = loaded.model
+    dev = _model_device(model)
+    diffusion = _diffusion_for(loaded)
+    n_steps = check_steps(sampler, steps, int(diffusion.steps))
+    if temperature < 0:
+        raise ConfigError(f"temperature must be >= 0, got {temperature}")
+    W, S, kinds = _model_geometry(loaded.config)
+    if style is None:
+        raise ConfigError("a style is required (an example clip, a label, or a schedule)")
+
+    gen_noise = torch.Generator(device=dev).manual_seed(int(seed))
+    gen_style = torch.Generator(device=dev).manual_seed(int(seed) + 0x5EED)
+    if isinstance(style, StyleSchedule):
+        schedule = style
+        keys = torch.stack([style_embedding(loaded, s, temperature, gen_style) for _, s in schedule.keys])
+    elif isinstance(style, StyleSpec):
+        schedule, keys = None, style_embedding(loaded, style, temperature, gen_style)[None]
+    else:
+        schedule, keys = None, torch.as_tensor(style, dtype=torch.float32, device=dev).reshape(1, -1)
+
+    seed_first = None
+    if first_pose is not None:
+        seed_first = _first_pose_seed(first_pose, loaded, S)
+
+    src = _AudioSource(audio, kinds)
+    F = src.n_frames
+    starts = window_starts(F, W, S)
+    D = int(np.asarray(loaded.stats.mean).shape[-1])
+    out = np.zeros((starts[-1] + W, D), np.float32)  # normalised features, cut to F at the end
+    total = len(starts) * n_steps
+    done = 0
+
+    def report(v):
+        nonlocal done
+        if v > done:
+            done = v
+            if progress is not None:
+                progress(done, total)
+
+    null = _null_style(model, keys.shape[-1], dev) if guidance != 1.0 else None
+    prev_tail = None
+    for k, a in enumerate(starts):
+        if cancel is not None and cancel():
+            raise Cancelled("generation cancelled")
+        c = _window_condition(loaded, src, a, W, keys, schedule, dev)
+        c_null = _window_condition(loaded, src, a, W, null[None], None, dev) if null is not None else None
+        seed_x = seed_first if k == 0 else (torch.as_tensor(prev_tail, device=dev) if prev_tail is not None else None)
+        seed_t = seed_m = None
+        if seed_x is not None:
+            seed_t = torch.zeros(1, W, D, device=dev)
+            seed_t[0, :S] = seed_x
+            seed_m = torch.zeros(1, W, 1, device=dev)
+            seed_m[0, :S] = 1.0
+        calls = 0
+
+        def model_fn(x_t, t, _c=c, _cn=c_null, _s=seed_t, _m=seed_m, _k=k):
+            nonlocal calls
+            if cancel is not None and cancel():
+                raise Cancelled("generation cancelled")
+            B = x_t.shape[0]
+            t = t.reshape(-1).expand(B) if t.numel() == 1 else t
+            sd = _s.expand(B, -1, -1) if _s is not None else None
+            sm = _m.expand(B, -1, -1) if _m is not None else None
+            if _cn is None:
+                eps = model.denoise(x_t, t, _c.expand(B, -1, -1), seed=sd, seed_mask=sm)
+            else:
+                both = model.denoise(
+                    torch.cat([x_t, x_t]),
+                    torch.cat([t, t]),
+                    torch.cat([_c.expand(B, -1, -1), _cn.expand(B, -1, -1)]),
+                    seed=torch.cat([sd, sd]) if sd is not None else None,
+                    seed_mask=torch.cat([sm, sm]) if sm is not None else None,
+                )
+                eps_c, eps_u = both.chunk(2)
+                eps = eps_u + float(guidance) * (eps_c - eps_u)
+            calls += 1
+            report(_k * n_steps + min(calls, n_steps - 1))
+            return eps
+
+        x0 = diffusion.sample(model_fn, (1, W, D), sampler=sampler, steps=n_steps, eta=eta, generator=gen_noise)
+        win = x0[0].float().cpu().numpy()
+        if k == 0:
+            out[a : a + W] = win
+        else:
+            out[a : a + S] = crossfade(out[a : a + S], win[:S])
+            out[a + S : a + W] = win[S:]
+        prev_tail = out[a + W - S : a + W].copy()
+        report((k + 1) * n_steps)
+
+    feats = np.asarray(loaded.stats.denormalize(out[:F]), dtype=np.float32)
+    motion = features_to_motion(feats, loaded.skeleton, fps=FPS)
+    windows = [(a, min(a + W, F)) for a in starts]
+    return GenerationResult(motion=motion, features=feats, windows=windows, seed_frames=S)
+
+
+def generate(audio, style=None, checkpoint=None, seed=0, sampler="dpmpp", steps=None, guidance=1.0, temperature=1.0,
+             first_pose=None, progress=None, cancel=None, device=None, eta=0.0) -> Motion:
+    """Motion (75 joints, 60 fps, round(duration * 60) frames) for speech audio in a given style.
+
+    audio: a file path, a 16 kHz waveform array or AudioFeatures. style: StyleSpec, StyleSchedule or a raw
+    (D_s,) embedding. checkpoint: path, LoadedModel or None (bundled). sampler: ddpm | ddim | dpmpp;
+    steps: None = the sampler's default. guidance: classifier-free guidance scale on style (1 = none).
+    temperature: scales the style posterior's spread (0 = its mean). first_pose: BVH path or Motion whose
+    first frame seeds window 0. progress(done, total) is called with increasing done; cancel() -> True
+    raises Cancelled.
+    """
+    return generate_result(audio, style, checkpoint, seed, sampler, steps, guidance, temperature, first_pose,
+                           progress, cancel, device, eta).motion
+
+
+# ------------------------------------------------------------------------------------------- helpers
+
+
+def _null_style(model, dim: int, dev) -> torch.Tensor:
+    ns = getattr(model, "null_style", None)
+    if ns is None:
+        return torch.zeros(dim, device=dev)
+    ns = ns() if callable(ns) and not isinstance(ns, torch.Tensor) else ns
+    return torch.as_tensor(ns, device=dev).reshape(-1)
+
+
+def _window_condition(loaded, src: _AudioSource, a: int, W: int, keys: torch.Tensor, schedule, dev) -> torch.Tensor:
+    """c (1, W, D_c) for frames a..a+W: audio encoded with context, style per key, mixed per frame."""
+    m = AUDIO_CONTEXT
+    raw = src.window(a - m, a + W + m)
+    feats = {}
+    for kind, arr in raw.items():
+        st = loaded.audio_stats.get(kind)
+        arr = st.normalize(arr) if st is not None else arr
+        feats[kind] = torch.as_tensor(np.asarray(arr, dtype=np.float32), device=dev)[None]
+    a_emb = loaded.model.encode_audio(feats)[:, m : m + W]
+    if schedule is None:
+        return loaded.model.condition(a_emb, keys[:1])
+    w = schedule.weights(np.arange(a, a + W))  # (W, K)
+    active = np.flatnonzero(w.max(axis=0) > 0)
+    if len(active) == 1:
+        return loaded.model.condition(a_emb, keys[int(active[0]) : int(active[0]) + 1])
+    cs = loaded.model.condition(a_emb.expand(len(active), -1, -1), keys[torch.as_tensor(active, device=dev)])
+    wt = torch.as_tensor(w[:, active].T, dtype=cs.dtype, device=dev)[..., None]  # (K', W, 1)
+    return (cs * wt).sum(0, keepdim=True)
+
+
+def _first_pose_seed(first_pose, loaded, S: int) -> torch.Tensor:
+    """(S, D) normalised features of the first frame of a BVH/Motion held still for S frames."""
+    from .bvh import read_bvh
+    from .features import motion_to_features, normalize_facing
+
+    where = os.fspath(first_pose) if not isinstance(first_pose, Motion) else "<first pose>"
+    motion = read_bvh(first_pose) if not isinstance(first_pose, Motion) else first_pose
+    motion = _to_zeggs(motion, where, loaded.skeleton)
+    still = Motion(
+        motion.skeleton,
+        FPS,
+        np.repeat(motion.positions[:1], S, axis=0),
+        np.repeat(motion.rotations[:1], S, axis=0),
+    )
+    feats = motion_to_features(normalize_facing(still))
+    return torch.as_tensor(np.asarray(loaded.stats.normalize(feats), dtype=np.float32), device=_model_device(loaded.model))
