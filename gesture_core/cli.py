@@ -1,0 +1,432 @@
+"""`gesture` command line: generate motion from speech (one job or a CSV batch) and inspect checkpoints.
+
+Every input problem ends the program with exit code 2 and ONE line on stderr naming the file and the
+problem; no output file is written (results go to a temporary file that is renamed only on success).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import os
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+EXIT_USAGE = 2
+EXIT_FAILURE = 1
+EXIT_CANCELLED = 130
+OUT_EXTS = (".bvh", ".npz")
+
+CSV_COLUMNS = {
+    "audio": "speech audio file (required)",
+    "style": "style example BVH (75-joint ZeroEGGS skeleton); exactly one of style / label",
+    "style_range_start": "first frame of the style example to use (optional)",
+    "style_range_end": "frame after the last one to use (optional, exclusive)",
+    "style_range": 'both in one cell, "START END" or "START:END" (instead of the two columns above)',
+    "label": "style label stored in the checkpoint; exactly one of style / label",
+    "blend": "second style to blend in: a BVH path, or a label name",
+    "blend_weight": "weight of the blend style in [0, 1] (default 0.5 when blend is set)",
+    "out": "output file, .bvh or .npz, relative to --out-dir (required)",
+    "seed": "random seed (integer, default 0)",
+    "sampler": "ddpm | ddim | dpmpp (default dpmpp)",
+    "steps": "sampling steps (default: 12 for dpmpp, 50 for ddim, all for ddpm)",
+    "guidance": "classifier-free guidance scale on style (default 1 = off)",
+    "temperature": "style posterior temperature, 0 = the example's mean embedding (default 1)",
+    "first_pose": "BVH whose first frame is the starting pose (optional)",
+}
+
+EPILOG = (
+    "batch mode: gesture generate --csv JOBS.csv --out-dir DIR\n"
+    "  One job per row; a header row names the columns (any order, empty cells = default).\n"
+    "  Input paths are relative to the CSV file's folder; --checkpoint and --device apply to every row.\n"
+    "  Columns:\n" + "\n".join(f"    {k:<18} {v}" for k, v in CSV_COLUMNS.items())
+)
+
+
+class UsageError(Exception):
+    """Bad command-line input; reported as one line with exit code 2."""
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # one line, no usage dump
+        raise UsageError(message)
+
+
+@dataclass
+class Job:
+    audio: str | None = None
+    style: str | None = None
+    style_range: tuple[int, int] | None = None
+    label: str | None = None
+    blend: str | None = None
+    blend_weight: float | None = None
+    out: str | None = None
+    seed: int = 0
+    sampler: str = "dpmpp"
+    steps: int | None = None
+    guidance: float = 1.0
+    temperature: float = 1.0
+    first_pose: str | None = None
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="gesture", description="Speech + style example -> co-speech gesture animation (75-joint ZeroEGGS rig).")
+    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    g = sub.add_parser(
+        "generate",
+        help="generate motion from speech",
+        epilog=EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        description="Generate a BVH (75 joints, 60 fps) or NPZ (positions, rotations, skeleton, features) from speech.",
+    )
+    g.add_argument("--audio", help="speech audio file (WAV, FLAC, OGG, ...)")
+    g.add_argument("--style", help="style example BVH on the 75-joint ZeroEGGS skeleton")
+    g.add_argument("--style-range", nargs=2, type=int, metavar=("START", "END"), help="frames START..END-1 of the style BVH")
+    g.add_argument("--label", help="style label stored in the checkpoint (instead of --style)")
+    g.add_argument("--blend", help="second style to blend in: BVH path or label name")
+    g.add_argument("--blend-weight", type=float, help="weight of --blend in [0, 1] (default 0.5)")
+    g.add_argument("--out", help="output .bvh or .npz")
+    g.add_argument("--csv", help="batch mode: CSV of jobs (see below)")
+    g.add_argument("--out-dir", help="batch mode: folder for the outputs")
+    g.add_argument("--checkpoint", help="model checkpoint (.safetensors with .json beside it); default: bundled model")
+    g.add_argument("--seed", type=int, default=0)
+    g.add_argument("--sampler", default="dpmpp", help="ddpm (every step, as the paper) | ddim | dpmpp (fast, default)")
+    g.add_argument("--steps", help="sampling steps (default: 12 dpmpp, 50 ddim, all for ddpm)")
+    g.add_argument("--guidance", type=float, default=1.0, help="classifier-free guidance scale on style (1 = off)")
+    g.add_argument("--temperature", type=float, default=1.0, help="style posterior temperature (0 = mean)")
+    g.add_argument("--first-pose", help="BVH whose first frame is the starting pose")
+    g.add_argument("--device", default="cpu", help="cpu | cuda")
+    g.add_argument("--quiet", action="store_true", help="no progress bar")
+    i = sub.add_parser("info", help="describe a checkpoint")
+    i.add_argument("--checkpoint", help="checkpoint to describe (default: bundled model)")
+    return p
+
+
+# ------------------------------------------------------------------------------------------ checking
+
+
+def _int(value, what: str) -> int:
+    try:
+        f = float(value)
+    except (TypeError, ValueError):
+        raise UsageError(f"{what} must be an integer, got {value!r}") from None
+    if not f.is_integer():
+        raise UsageError(f"{what} must be an integer, got {value!r}")
+    return int(f)
+
+
+def _float(value, what: str) -> float:
+    try:
+        return float(value)
+    except (TypeError, ValueError):
+        raise UsageError(f"{what} must be a number, got {value!r}") from None
+
+
+def _check_out(out: str | None) -> Path:
+    if not out:
+        raise UsageError("--out is required (an output .bvh or .npz)")
+    path = Path(out)
+    if path.suffix.lower() not in OUT_EXTS:
+        raise UsageError(f"{out}: output must end in .bvh or .npz, not {path.suffix or '(no extension)'!r}")
+    parent = path.parent if str(path.parent) else Path(".")
+    if not parent.is_dir():
+        raise UsageError(f"{out}: output directory {str(parent)!r} does not exist")
+    return path
+
+
+def _is_bvh_ref(value: str) -> bool:
+    return value.lower().endswith(".bvh") or os.sep in value or "/" in value
+
+
+class Prepared:
+    """A job whose every input has been read and checked; generation can no longer fail on bad input."""
+
+    def __init__(self, job: Job, out: Path, wave, style, steps: int, first_pose):
+        self.job, self.out, self.wave, self.style, self.steps, self.first_pose = job, out, wave, style, steps, first_pose
+
+
+def prepare(job: Job, loaded) -> Prepared:
+    """Check and load a job's inputs; raises UsageError or a gesture_core error (all mapped to exit 2)."""
+    from . import audio as audio_mod
+    from .bvh import read_bvh
+    from .generate import StyleSpec, _diffusion_for, _to_zeggs, check_steps, load_style_motion
+
+    out = _check_out(job.out)
+    if not job.audio:
+        raise UsageError("--audio is required")
+    if not Path(job.audio).exists():
+        raise UsageError(f"{job.audio}: audio file does not exist")
+    wave = audio_mod.load_audio(job.audio)
+    if (job.style is None) == (job.label is None):
+        raise UsageError("give exactly one of --style (a BVH) or --label (a stored style)")
+    if job.style_range is not None and job.style is None:
+        raise UsageError("--style-range needs --style")
+
+    def one(style_ref: str | None, label: str | None, rng=None) -> StyleSpec:
+        if label is not None:
+            loaded.label_embedding(label)  # ConfigError listing the known labels
+            return StyleSpec(label=label)
+        if not Path(style_ref).exists():
+            raise UsageError(f"{style_ref}: style BVH does not exist")
+        return StyleSpec(clip=load_style_motion(style_ref, rng, loaded.skeleton))
+
+    spec = one(job.style, job.label, job.style_range)
+    if job.blend is not None:
+        w = 0.5 if job.blend_weight is None else float(job.blend_weight)
+        if not 0.0 <= w <= 1.0:
+            raise UsageError(f"--blend-weight must lie in [0, 1], got {w:g}")
+        second = one(job.blend, None) if _is_bvh_ref(job.blend) else one(None, job.blend)
+        spec = spec.blended(second, w)
+    elif job.blend_weight is not None:
+        raise UsageError("--blend-weight needs --blend")
+    steps = check_steps(job.sampler, job.steps, int(_diffusion_for(loaded).steps))
+    if job.temperature < 0:
+        raise UsageError(f"--temperature must be >= 0, got {job.temperature:g}")
+    first = None
+    if job.first_pose is not None:
+        if not Path(job.first_pose).exists():
+            raise UsageError(f"{job.first_pose}: first-pose BVH does not exist")
+        first = _to_zeggs(read_bvh(job.first_pose), job.first_pose, loaded.skeleton)
+    return Prepared(job, out, wave, spec, steps, first)
+
+
+# ------------------------------------------------------------------------------------------- running
+
+
+def write_output(result, out: Path) -> None:
+    """Write the result to a temporary file beside OUT and rename it into place."""
+    import numpy as np
+
+    from .bvh import write_bvh
+
+    tmp = out.with_name(f".{out.stem}.tmp{os.getpid()}{out.suffix}")
+    try:
+        if out.suffix.lower() == ".bvh":
+            write_bvh(result.motion, tmp)
+        else:
+            m = result.motion
+            wr, wp = m.world()
+            with open(tmp, "wb") as fh:
+                np.savez(
+                    fh,
+                    positions=m.positions.astype(np.float32),
+                    rotations=m.rotations.astype(np.float32),
+                    world_positions=wp.astype(np.float32),
+                    fps=np.float32(m.fps),
+                    joint_names=np.array(m.skeleton.names),
+                    parents=m.skeleton.parents,
+                    offsets=m.skeleton.offsets.astype(np.float32),
+                    features=result.features.astype(np.float32),
+                )
+        os.replace(tmp, out)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+def run_job(p: Prepared, loaded, device, quiet: bool) -> None:
+    from tqdm import tqdm
+
+    from .generate import generate_result
+
+    bar = tqdm(total=1, file=sys.stderr, disable=quiet, delay=1.0, leave=False, desc=p.out.name, unit="step")
+
+    def progress(done, total):
+        bar.total = total
+        bar.n = done
+        bar.refresh()
+
+    try:
+        j = p.job
+        result = generate_result(
+            p.wave,
+            p.style,
+            checkpoint=loaded,
+            seed=j.seed,
+            sampler=j.sampler,
+            steps=p.steps,
+            guidance=j.guidance,
+            temperature=j.temperature,
+            first_pose=p.first_pose,
+            progress=progress,
+            device=device,
+        )
+    finally:
+        bar.close()
+    write_output(result, p.out)
+
+
+def _split_range(text: str) -> tuple[int, int]:
+    parts = text.replace(":", " ").replace(",", " ").split()
+    if len(parts) != 2:
+        raise UsageError(f"style_range must be 'START END', got {text!r}")
+    return _int(parts[0], "style_range start"), _int(parts[1], "style_range end")
+
+
+def read_jobs(csv_path: str, out_dir: str) -> list[Job]:
+    """Jobs from a batch CSV (columns: CSV_COLUMNS); input paths relative to the CSV's folder."""
+    path = Path(csv_path)
+    if not path.is_file():
+        raise UsageError(f"{csv_path}: CSV file does not exist")
+    if not out_dir:
+        raise UsageError("--csv needs --out-dir")
+    if not Path(out_dir).is_dir():
+        raise UsageError(f"{out_dir}: output directory does not exist")
+    try:
+        with open(path, newline="", encoding="utf-8-sig") as fh:
+            rows = list(csv.DictReader(fh))
+            header = rows[0].keys() if rows else []
+    except (OSError, UnicodeDecodeError, csv.Error) as e:
+        raise UsageError(f"{csv_path}: cannot read the CSV: {e}") from None
+    if not rows:
+        raise UsageError(f"{csv_path}: no jobs (a header row and at least one job row are needed)")
+    unknown = [c for c in header if c is not None and c.strip() not in CSV_COLUMNS]
+    if unknown:
+        raise UsageError(f"{csv_path}: unknown column(s) {', '.join(unknown)}; known: {', '.join(CSV_COLUMNS)}")
+    base = path.parent
+
+    def rel(v):
+        return str(v if Path(v).is_absolute() else base / v)
+
+    jobs = []
+    for n, row in enumerate(rows, start=2):
+        cell = {k.strip(): (v or "").strip() for k, v in row.items() if k is not None}
+        where = f"{csv_path}, line {n}"
+        try:
+            rng = None
+            if cell.get("style_range"):
+                rng = _split_range(cell["style_range"])
+            elif cell.get("style_range_start") or cell.get("style_range_end"):
+                rng = (_int(cell.get("style_range_start") or 0, "style_range_start"),
+                       _int(cell.get("style_range_end") or -1, "style_range_end"))
+            blend = cell.get("blend") or None
+            job = Job(
+                audio=rel(cell["audio"]) if cell.get("audio") else None,
+                style=rel(cell["style"]) if cell.get("style") else None,
+                style_range=rng,
+                label=cell.get("label") or None,
+                blend=rel(blend) if blend and _is_bvh_ref(blend) else blend,
+                blend_weight=_float(cell["blend_weight"], "blend_weight") if cell.get("blend_weight") else None,
+                out=str(Path(out_dir) / cell["out"]) if cell.get("out") else None,
+                seed=_int(cell["seed"], "seed") if cell.get("seed") else 0,
+                sampler=cell.get("sampler") or "dpmpp",
+                steps=_int(cell["steps"], "steps") if cell.get("steps") else None,
+                guidance=_float(cell["guidance"], "guidance") if cell.get("guidance") else 1.0,
+                temperature=_float(cell["temperature"], "temperature") if cell.get("temperature") else 1.0,
+                first_pose=rel(cell["first_pose"]) if cell.get("first_pose") else None,
+            )
+        except UsageError as e:
+            raise UsageError(f"{where}: {e}") from None
+        if not job.out:
+            raise UsageError(f"{where}: the out column is empty")
+        jobs.append(job)
+    outs = [j.out for j in jobs]
+    dup = sorted({o for o in outs if outs.count(o) > 1})
+    if dup:
+        raise UsageError(f"{csv_path}: several rows write the same output: {', '.join(dup)}")
+    return jobs
+
+
+def cmd_generate(args) -> int:
+    from .generate import resolve_checkpoint, resolve_device
+
+    if args.csv:
+        if args.out or args.audio or args.style or args.label:
+            raise UsageError("--csv takes its jobs from the file; do not combine it with --audio/--style/--label/--out")
+        jobs = read_jobs(args.csv, args.out_dir)
+    else:
+        if args.out_dir:
+            raise UsageError("--out-dir is for batch mode (--csv); use --out for one job")
+        if args.style and args.label:
+            raise UsageError("--style and --label are mutually exclusive")
+        if not args.audio:
+            raise UsageError("--audio is required")
+        if not args.style and not args.label:
+            raise UsageError("one of --style (a BVH) or --label (a stored style) is required")
+        jobs = [
+            Job(
+                audio=args.audio,
+                style=args.style,
+                style_range=tuple(args.style_range) if args.style_range else None,
+                label=args.label,
+                blend=args.blend,
+                blend_weight=args.blend_weight,
+                out=args.out,
+                seed=args.seed,
+                sampler=args.sampler,
+                steps=_int(args.steps, "--steps") if args.steps is not None else None,
+                guidance=args.guidance,
+                temperature=args.temperature,
+                first_pose=args.first_pose,
+            )
+        ]
+        _check_out(args.out)
+    device = resolve_device(args.device)
+    loaded = resolve_checkpoint(args.checkpoint, device)
+    prepared = []
+    for n, job in enumerate(jobs):
+        try:
+            prepared.append(prepare(job, loaded))
+        except UsageError as e:
+            raise UsageError(f"{args.csv}, job {n + 1}: {e}" if args.csv else str(e)) from None
+    for p in prepared:
+        run_job(p, loaded, device, args.quiet)
+        if args.csv:
+            print(p.out)
+    return 0
+
+
+def cmd_info(args) -> int:
+    from .generate import _diffusion_for, _model_geometry, resolve_checkpoint
+
+    loaded = resolve_checkpoint(args.checkpoint)
+    cfg = loaded.config
+    cfg_d = cfg.to_dict() if hasattr(cfg, "to_dict") else dict(cfg)
+    window, seed_frames, kinds = _model_geometry(cfg)
+    print(f"checkpoint:     {loaded.path}")
+    print(f"format version: {loaded.format_version}")
+    print(f"preset:         {loaded.preset or 'custom'}")
+    print(f"parameters:     {loaded.n_parameters:,}")
+    print(f"window:         {window} frames ({window / 60:.2f} s), {seed_frames} seed frames")
+    print(f"diffusion:      {_diffusion_for(loaded).steps} steps")
+    print(f"audio inputs:   {', '.join(kinds)}")
+    print(f"skeleton:       {loaded.skeleton.n_joints} joints")
+    print(f"labels ({len(loaded.labels)}):    {', '.join(loaded.labels) if loaded.labels else '(none)'}")
+    print("training:       " + (json.dumps(loaded.training_info, sort_keys=True) if loaded.training_info else "(none recorded)"))
+    print("config:")
+    for k, v in cfg_d.items():
+        print(f"  {k}: {json.dumps(v)}")
+    return 0
+
+
+def main(argv=None) -> int:
+    from .errors import Cancelled, GestureError
+
+    try:
+        args = build_parser().parse_args(argv)
+        return cmd_generate(args) if args.command == "generate" else cmd_info(args)
+    except UsageError as e:
+        print(f"gesture: error: {e}", file=sys.stderr)
+        return EXIT_USAGE
+    except Cancelled:
+        print("gesture: cancelled", file=sys.stderr)
+        return EXIT_CANCELLED
+    except GestureError as e:
+        print(f"gesture: error: {_one_line(e)}", file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        print("gesture: interrupted", file=sys.stderr)
+        return EXIT_CANCELLED
+    except Exception as e:  # an internal failure: still one line, but a different exit code
+        print(f"gesture: internal error: {type(e).__name__}: {_one_line(e)}", file=sys.stderr)
+        return EXIT_FAILURE
+
+
+def _one_line(e: BaseException) -> str:
+    return " ".join(str(e).split())
+
+
+if __name__ == "__main__":
+    sys.exit(main())
