@@ -1,0 +1,1 @@
+"""Training: dataset preparation, windows, losses, the training loop, synthetic corpus."""
