@@ -97,7 +97,8 @@ def zeggs() -> Skeleton:
 
 def zeggs_mean_pose() -> np.ndarray:
     """(75, 4) wxyz local rotations of the dataset's mean pose (a natural standing stance)."""
-    return np.array(_zeggs_data()["mean_pose"], dtype=np.float64)
+    q = np.array(_zeggs_data()["mean_pose"], dtype=np.float64)
+    return q / np.linalg.norm(q, axis=-1, keepdims=True)  # the file rounds to 6 decimals
 
 
 def zeggs_labels() -> list[str]:
