@@ -1,0 +1,308 @@
+"""Evaluate a checkpoint on a prepared corpus: FGD, beat alignment, diversity, style accuracy, jitter,
+foot sliding, with ablations (ground truth, the model, shuffled audio, shuffled style) in one table.
+
+Usage: ``python -m training.evaluate --checkpoint C --data PREPARED_DIR --out REPORT_DIR``
+
+``--data`` is a folder made by ``training.prepare_zeggs`` (or a raw corpus in the published layout,
+which is prepared into ``REPORT_DIR/prepared`` first). Outputs ``report.md``, ``report.json``,
+``per_style_accuracy.png`` and ``onsets_hand_speed.png``.
+
+Protocol: every validation take (recorded, not mirrored) gives one test segment of ``--seconds``;
+the style example is another stretch of the same take (the paper's training setup), so the target
+style is the example's style. Shuffled audio pairs each segment's style example with another take's
+audio and is scored against the segment's own audio onsets; shuffled style pairs the segment's audio
+with an example from a take of a different style. The style classifier and the FGD autoencoder are
+trained on ground-truth clips of the training split only.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from gesture_core.errors import GestureError
+from training import metrics
+
+STYLE_WINDOW = 300  # frames per classified clip (5 s)
+EXAMPLE_FRAMES = 360  # style example length (6 s, inside the paper's 256-512 range... longer is allowed)
+
+
+def _load_prepared(data: Path, out: Path) -> tuple[Path, dict]:
+    if not (data / "index.json").is_file():
+        if (data / "info.csv").is_file() or (data / "clean").is_dir():
+            from training.prepare_zeggs import prepare
+
+            target = out / "prepared"
+            prepare(data, target)
+            data = target
+        else:
+            raise GestureError(f"{data}: neither a prepared corpus (index.json) nor a dataset folder (info.csv)")
+    return data, json.loads((data / "index.json").read_text())
+
+
+class Corpus:
+    """Prepared arrays plus helpers that turn a take's rows into world positions and audio features."""
+
+    def __init__(self, folder: Path, index: dict):
+        from gesture_core.skeleton import Skeleton
+
+        self.index = index
+        self.motion = np.load(folder / "motion.npy", mmap_mode="r")
+        self.audio = {k: np.load(folder / f"{k}.npy", mmap_mode="r") for k in ("mel", "energy", "raw")}
+        self.skeleton = Skeleton.from_dict(index["skeleton"])
+        self.labels = index["labels"]
+        self.takes = index["takes"]
+
+    def motion_of(self, take: dict, a: int, b: int):
+        from gesture_core.features import features_to_motion
+
+        feats = np.asarray(self.motion[take["start"] + a : take["start"] + b])
+        return features_to_motion(feats, self.skeleton)
+
+    def positions(self, take: dict, a: int, b: int) -> np.ndarray:
+        return self.motion_of(take, a, b).world()[1]
+
+    def audio_of(self, take: dict, a: int, b: int):
+        from gesture_core.audio import AudioFeatures, mfcc_from_log_mel
+
+        s = take["audio_start"]
+        mel = np.asarray(self.audio["mel"][s + a : s + b])
+        return AudioFeatures(mel=mel, energy=np.asarray(self.audio["energy"][s + a : s + b]),
+                             mfcc=mfcc_from_log_mel(mel), raw=np.asarray(self.audio["raw"][s + a : s + b]),
+                             duration=(b - a) / metrics.FPS)
+
+    def length(self, take: dict) -> int:
+        return take["end"] - take["start"]
+
+
+def _segments(corpus: Corpus, seconds: float, max_clips: int | None):
+    """(take, segment [a, b), example [c, d)) for validation takes long enough to hold both."""
+    seg = int(round(seconds * metrics.FPS))
+    out = []
+    for t in corpus.takes:
+        if t["split"] != "valid" or t["mirrored"]:
+            continue
+        n = corpus.length(t)
+        if n >= seg + EXAMPLE_FRAMES:
+            out.append((t, (0, seg), (seg, seg + EXAMPLE_FRAMES)))
+        elif n >= seg and n >= 2 * min(seg, EXAMPLE_FRAMES):
+            out.append((t, (0, seg), (n - EXAMPLE_FRAMES, n) if n - EXAMPLE_FRAMES >= 0 else (0, n)))
+    if max_clips:
+        out = out[:max_clips]
+    if len(out) < 2:
+        raise GestureError(f"need at least 2 validation takes of {seconds + EXAMPLE_FRAMES / 60:.0f} s; found {len(out)}")
+    return out
+
+
+def _joint_ids(skeleton, names) -> list[int]:
+    return [skeleton.index(n) for n in names if n in skeleton.names]
+
+
+def evaluate(checkpoint, data, out, seconds: float = 10.0, max_clips: int | None = None, seeds: int = 3,
+             sampler: str = "dpmpp", steps: int | None = None, guidance: float = 1.0, fgd_steps: int = 1500,
+             log=print) -> dict:
+    """Run the whole protocol; writes the report files into ``out`` and returns the report dict."""
+    from gesture_core.checkpoint import load_checkpoint
+    from gesture_core.generate import StyleSpec, generate
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    folder, index = _load_prepared(Path(data), out)
+    corpus = Corpus(folder, index)
+    loaded = load_checkpoint(checkpoint)
+    hand_ids = _joint_ids(corpus.skeleton, metrics.HAND_JOINTS)
+    foot_ids = _joint_ids(corpus.skeleton, metrics.FOOT_JOINTS)
+    t0 = time.time()
+
+    # --- references trained on the training split's ground truth only
+    train_takes = [t for t in corpus.takes if t["split"] == "train"]
+    train_pos = [corpus.positions(t, 0, corpus.length(t)) for t in train_takes]
+    log(f"FGD autoencoder on {len(train_pos)} training takes ...")
+    fgd = metrics.train_fgd_autoencoder(train_pos, steps=fgd_steps)
+    train_lat = fgd.latents(train_pos)
+    desc, lab = [], []
+    for t, p in zip(train_takes, train_pos):
+        for w in metrics.clip_windows(p, STYLE_WINDOW, STYLE_WINDOW // 2):
+            desc.append(metrics.style_descriptor(w))
+            lab.append(t["label"])
+    present = sorted(set(lab))
+    remap = {lbl: i for i, lbl in enumerate(present)}
+    clf = metrics.train_style_classifier(np.stack(desc), np.array([remap[v] for v in lab]), len(present))
+
+    def classify(pos: np.ndarray) -> int:
+        wins = metrics.clip_windows(pos, STYLE_WINDOW, STYLE_WINDOW // 2) or [pos]
+        votes = clf.predict(np.stack([metrics.style_descriptor(w) for w in wins]))
+        return present[int(np.bincount(votes).argmax())]
+
+    # --- test segments and the four conditions
+    segs = _segments(corpus, seconds, max_clips)
+    rng = np.random.default_rng(0)
+    n = len(segs)
+    audio_perm = np.roll(np.arange(n), 1)  # another take's audio
+    style_perm = []
+    for i, (t, _, _) in enumerate(segs):  # an example of a different style when there is one
+        others = [k for k, (u, _, _) in enumerate(segs) if u["style"] != t["style"]]
+        style_perm.append(int(rng.choice(others)) if others else (i + 1) % n)
+
+    rows = {name: {"positions": [], "example_label": [], "take_label": []}
+            for name in ("ground truth", "model", "shuffled audio", "shuffled style")}
+    onsets, per_clip = [], []
+    diversity_scores = []
+    for i, (t, (a, b), (c, d)) in enumerate(segs):
+        log(f"[{i + 1}/{n}] {t['name']} ({t['style']}), {time.time() - t0:.0f} s elapsed")
+        onsets.append(metrics.onset_times_from_mel(corpus.audio_of(t, a, b).mel))
+        gt = corpus.positions(t, a, b)
+        example = corpus.motion_of(t, c, d)
+        audio = corpus.audio_of(t, a, b)
+        jobs = {
+            "model": (audio, example, t),
+            "shuffled audio": (corpus.audio_of(segs[audio_perm[i]][0], *segs[audio_perm[i]][1]), example, t),
+            "shuffled style": (audio, corpus.motion_of(segs[style_perm[i]][0], *segs[style_perm[i]][2]),
+                               segs[style_perm[i]][0]),
+        }
+        rows["ground truth"]["positions"].append(gt)
+        rows["ground truth"]["example_label"].append(t["label"])
+        rows["ground truth"]["take_label"].append(t["label"])
+        for name, (aud, ex, ex_take) in jobs.items():
+            m = generate(aud, StyleSpec(clip=ex), loaded, seed=i, sampler=sampler, steps=steps, guidance=guidance)
+            pos = m.world()[1][: b - a]
+            rows[name]["positions"].append(pos)
+            rows[name]["example_label"].append(ex_take["label"])
+            rows[name]["take_label"].append(t["label"])
+            if name == "model":
+                per_clip.append({"take": t["name"], "style": t["style"], "gt": gt, "model": pos, "onsets": onsets[-1]})
+        if i < 3 and seeds > 1:
+            samples = [rows["model"]["positions"][-1]] + [
+                generate(audio, StyleSpec(clip=example), loaded, seed=1000 + s, sampler=sampler, steps=steps,
+                         guidance=guidance).world()[1][: b - a] for s in range(seeds - 1)]
+            diversity_scores.append(metrics.diversity(samples))
+
+    valid_gt = rows["ground truth"]["positions"]
+    report = {"checkpoint": str(checkpoint), "data": str(folder), "n_clips": n, "seconds_per_clip": seconds,
+              "sampler": sampler, "steps": steps, "guidance": guidance, "beat_sigma_s": metrics.BEAT_SIGMA_S,
+              "fgd_floor_valid_vs_train": metrics.frechet_distance(train_lat, fgd.latents(valid_gt)), "rows": {}}
+    for name, r in rows.items():
+        pos = r["positions"]
+        preds = [classify(p) for p in pos]
+        ba = [metrics.beat_alignment(on, metrics.kinematic_beats(p, hand_ids)) for on, p in zip(onsets, pos)]
+        report["rows"][name] = {
+            "fgd": metrics.frechet_distance(train_lat, fgd.latents(pos)),
+            "beat_alignment": float(np.mean(ba)),
+            "style_accuracy": float(np.mean([p == e for p, e in zip(preds, r["example_label"])])),
+            "style_accuracy_vs_take": float(np.mean([p == e for p, e in zip(preds, r["take_label"])])),
+            "jitter": float(np.mean([metrics.jitter(p) for p in pos])),
+            "foot_sliding": float(np.mean([metrics.foot_sliding(p, foot_ids) for p in pos])),
+            "per_style": _per_style(preds, r["example_label"], corpus.labels),
+        }
+    report["rows"]["model"]["diversity"] = float(np.mean(diversity_scores)) if diversity_scores else None
+    gt_acc = report["rows"]["ground truth"]["style_accuracy"]
+    report["style_accuracy_ratio"] = report["rows"]["model"]["style_accuracy"] / gt_acc if gt_acc > 0 else None
+    report["seconds"] = time.time() - t0
+    _write(report, per_clip, corpus.labels, out, hand_ids)
+    return report
+
+
+def _per_style(preds, targets, labels) -> dict:
+    out = {}
+    for lbl in sorted(set(targets)):
+        hits = [p == t for p, t in zip(preds, targets) if t == lbl]
+        out[labels[lbl]] = float(np.mean(hits))
+    return out
+
+
+def _write(report: dict, per_clip: list, labels: list, out: Path, hand_ids: list[int]) -> None:
+    cols = [("fgd", "FGD"), ("beat_alignment", "beat align."), ("style_accuracy", "style acc. (example)"),
+            ("style_accuracy_vs_take", "style acc. (take)"), ("jitter", "jitter cm/s^3"),
+            ("foot_sliding", "foot slide cm/s")]
+    lines = ["# Evaluation report", "",
+             f"Checkpoint `{report['checkpoint']}` on `{report['data']}`: {report['n_clips']} validation clips of "
+             f"{report['seconds_per_clip']:.0f} s, sampler {report['sampler']} ({report['steps'] or 'default'} steps), "
+             f"guidance {report['guidance']}.", "",
+             "| condition | " + " | ".join(c[1] for c in cols) + " |",
+             "| --- | " + " | ".join("---" for _ in cols) + " |"]
+    for name, r in report["rows"].items():
+        lines.append(f"| {name} | " + " | ".join(f"{r[k]:.3f}" for k, _ in cols) + " |")
+    ratio = report["style_accuracy_ratio"]
+    lines += ["", f"- FGD floor (validation ground truth vs training ground truth): {report['fgd_floor_valid_vs_train']:.3f}",
+              f"- Style accuracy of the model relative to ground truth: {ratio:.2f}x" if ratio is not None else
+              "- Style accuracy of ground truth is 0: ratio undefined",
+              f"- Diversity across seeds (model, cm per joint per frame): {report['rows']['model']['diversity']}",
+              f"- Beat alignment: mean over audio onsets of exp(-d^2 / 2 sigma^2), sigma = {report['beat_sigma_s']} s, "
+              "d = distance to the nearest local minimum of mean hand/forearm speed.",
+              "- Style accuracy (example): a classifier trained on training-split ground truth labels each clip; "
+              "the target is the style of the example given. (take): target is the style of the take whose audio is used.",
+              f"- Took {report['seconds']:.0f} s.", "", "![per-style accuracy](per_style_accuracy.png)",
+              "", "![onsets over hand speed](onsets_hand_speed.png)", ""]
+    (out / "report.md").write_text("\n".join(lines))
+    (out / "report.json").write_text(json.dumps(report, indent=1))
+    _plots(report, per_clip, out, hand_ids)
+
+
+def _plots(report: dict, per_clip: list, out: Path, hand_ids: list[int]) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    gt, model = report["rows"]["ground truth"]["per_style"], report["rows"]["model"]["per_style"]
+    names = sorted(set(gt) | set(model))
+    x = np.arange(len(names))
+    fig, ax = plt.subplots(figsize=(max(6, len(names) * 0.8), 3.5))
+    ax.bar(x - 0.2, [gt.get(k, 0) for k in names], 0.4, label="ground truth")
+    ax.bar(x + 0.2, [model.get(k, 0) for k in names], 0.4, label="model")
+    ax.set_xticks(x, names, rotation=30, ha="right")
+    ax.set_ylim(0, 1.05)
+    ax.set_ylabel("style accuracy")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(out / "per_style_accuracy.png", dpi=110)
+    plt.close(fig)
+
+    clip = per_clip[0]
+    fig, axes = plt.subplots(2, 1, figsize=(10, 4.5), sharex=True)
+    for ax, key in zip(axes, ("gt", "model")):
+        speed = metrics.joint_speed(clip[key])[:, hand_ids].mean(1)
+        t = np.arange(len(speed)) / metrics.FPS
+        ax.plot(t, speed, lw=1, color="tab:blue", label="mean hand/forearm speed")
+        for o in clip["onsets"]:
+            ax.axvline(o, color="tab:red", lw=0.6, alpha=0.6)
+        ax.set_ylabel("cm/s")
+        ax.set_title(f"{'ground truth' if key == 'gt' else 'model'}: {clip['take']} ({clip['style']}); red = audio onsets",
+                     fontsize=9)
+    axes[-1].set_xlabel("seconds")
+    fig.tight_layout()
+    fig.savefig(out / "onsets_hand_speed.png", dpi=110)
+    plt.close(fig)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m training.evaluate", description=__doc__.split("\n")[0])
+    ap.add_argument("--checkpoint", required=True)
+    ap.add_argument("--data", required=True, help="prepared corpus folder (or a dataset folder to prepare)")
+    ap.add_argument("--out", required=True, help="report folder")
+    ap.add_argument("--seconds", type=float, default=10.0, help="length of each test segment")
+    ap.add_argument("--max-clips", type=int, default=None)
+    ap.add_argument("--seeds", type=int, default=3, help="samples per clip for the diversity score")
+    ap.add_argument("--sampler", default="dpmpp", choices=("ddpm", "ddim", "dpmpp"))
+    ap.add_argument("--steps", type=int, default=None)
+    ap.add_argument("--guidance", type=float, default=1.0)
+    ap.add_argument("--fgd-steps", type=int, default=1500)
+    args = ap.parse_args(argv)
+    try:
+        report = evaluate(args.checkpoint, args.data, args.out, args.seconds, args.max_clips, args.seeds,
+                          args.sampler, args.steps, args.guidance, args.fgd_steps)
+    except GestureError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print((Path(args.out) / "report.md").read_text())
+    print(f"style accuracy ratio {report['style_accuracy_ratio']}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
