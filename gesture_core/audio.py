@@ -1,0 +1,328 @@
+"""Speech audio in, per-frame features out, aligned with 60 fps motion frame for frame.
+
+Frame f of a take stands for time f / 60 s. Every feature of frame f is computed from a window
+centred on the sample nearest to f * 16000 / 60 (rounding error at most 1/3 sample, 21 us): the
+frames are cut at fractional hops of 266.67 samples directly, instead of running an STFT at hop
+200 (80 fps, ZeroEGGS) and interpolating to 60 fps. Direct cutting lands exactly on the motion
+frame times, does not blur onsets by interpolation, and computes 25% fewer spectra.
+
+Features per frame:
+- mel:    natural log of an 80-band mel power spectrum (Slaney mel scale and filter norm,
+          0-8 kHz) of a 25 ms Hann window (400 samples, FFT size 512), floored at MEL_FLOOR.
+- energy: log RMS of the frame's own 267-sample chunk, floored at ENERGY_FLOOR.
+- mfcc:   first 13 orthonormal DCT-II coefficients of that log-mel (natural log, not dB).
+- raw:    267 waveform samples (one frame period at 16 kHz, rounded up), centre at index 133;
+          zero padded beyond either end of the audio.
+Silence is valid input: it gives the floor values, not NaN or -inf.
+"""
+
+from __future__ import annotations
+
+import os
+import struct
+from dataclasses import dataclass
+
+import numpy as np
+
+from .errors import AudioError, ConfigError
+
+SAMPLE_RATE = 16000
+FPS = 60
+N_MELS = 80
+N_MFCC = 13
+SAMPLES_PER_FRAME = 267  # ceil(16000 / 60)
+AUDIO_DIM = {"mel": N_MELS, "energy": 1, "mfcc": N_MFCC, "raw": SAMPLES_PER_FRAME, "mel_energy": N_MELS + 1}
+
+WIN_LENGTH = 400  # 25 ms at 16 kHz: the usual speech analysis window, short enough to keep onsets sharp
+N_FFT = 512  # 257 bins of 31 Hz: with 80 Slaney mel bands over 0-8 kHz no filter is empty
+MEL_FLOOR = 1e-10  # power floor before the log (about -100 dB re. full-scale amplitude)
+ENERGY_FLOOR = 1e-5  # RMS floor before the log (-100 dBFS), matching MEL_FLOOR
+# soxr "HQ": a linear-phase polyphase resampler in C (no time shift, 20-bit quality, passband to
+# ~91% of Nyquist, i.e. ~7.3 kHz at 16 kHz, above the speech band that matters for gesture). It is
+# librosa's default, ~0.15 s for 10 min at 44.1 kHz (far faster than resampy's kaiser_best or the
+# FFT method) and streams in memory linear in the length.
+RES_TYPE = "soxr_hq"
+_BLOCK = 8192  # frames per STFT block: bounds temporary memory to ~60 MB for any length
+
+_KINDS = ("mel", "energy", "mfcc", "raw", "mel_energy")
+
+
+def n_frames_for(n_samples: int, sr: int, fps: float = FPS) -> int:
+    """Motion frames for n_samples at rate sr: round(n / sr * fps), the project-wide rule."""
+    return int(round(n_samples / sr * fps))
+
+
+# ----------------------------------------------------------------------------------------- loading
+
+
+def _check_wave(
+    wave: np.ndarray, sr: int, where: str, channels_last: bool | None = None, fps: float = FPS
+) -> np.ndarray:
+    """Mix (n,), (n, ch) or (ch, n) to mono float32 and reject what cannot give even one frame.
+
+    channels_last=None guesses the layout: the channel axis is the short one.
+    """
+    wave = np.asarray(wave)
+    if wave.dtype.kind not in "fiu":
+        raise AudioError(where, f"audio samples must be numbers, got dtype {wave.dtype}")
+    if wave.dtype.kind in "iu":  # integer PCM handed over in memory: scale to [-1, 1)
+        half = float(2 ** (8 * wave.dtype.itemsize - 1))
+        wave = (wave - half if wave.dtype.kind == "u" else wave) / half
+    wave = wave.astype(np.float32, copy=False)
+    if wave.ndim == 2 and wave.size == 0:
+        raise AudioError(where, "contains no audio samples (header only, or truncated)")
+    if wave.ndim == 2:
+        # (ch, n) from librosa, (n, ch) from soundfile. A matrix product mixes ~10x faster than
+        # mean() on the strided layout (0.04 s for 10 min of stereo).
+        if channels_last is None:
+            channels_last = wave.shape[1] <= wave.shape[0]
+        if not channels_last:
+            wave = np.full(wave.shape[0], 1.0 / wave.shape[0], np.float32) @ wave
+        else:
+            wave = wave @ np.full(wave.shape[1], 1.0 / wave.shape[1], np.float32)
+    elif wave.ndim != 1:
+        raise AudioError(where, f"audio must be 1-D (samples) or 2-D (samples x channels), got shape {wave.shape}")
+    wave = np.ascontiguousarray(wave, dtype=np.float32)
+    if not sr or sr <= 0:
+        raise AudioError(where, f"invalid sample rate {sr}")
+    n = wave.shape[0]
+    if n == 0:
+        raise AudioError(where, "contains no audio samples (header only, or truncated)")
+    if n_frames_for(n, sr, fps) < 1:
+        raise AudioError(
+            where, f"audio is too short: {n} sample(s) at {sr} Hz is less than half a frame (1/{2 * fps:g} s)"
+        )
+    bad = ~np.isfinite(wave)
+    if bad.any():
+        first = int(np.argmax(bad))
+        raise AudioError(
+            where, f"contains {int(bad.sum())} NaN/inf sample(s), the first at sample {first} ({first / sr:.3f} s)"
+        )
+    return wave
+
+
+def _resample(wave: np.ndarray, sr: int, target_sr: int) -> np.ndarray:
+    if sr == target_sr:
+        return wave
+    import librosa
+
+    return np.ascontiguousarray(librosa.resample(wave, orig_sr=sr, target_sr=target_sr, res_type=RES_TYPE), np.float32)
+
+
+def _wav_truncation(path: str, size: int) -> str | None:
+    """A reason if a RIFF/WAVE file's data chunk is shorter than its header says.
+
+    libsndfile silently reads what is there, so a half-copied WAV would otherwise pass as a
+    shorter take and the motion would come out too short without any warning.
+    """
+    with open(path, "rb") as fh:
+        head = fh.read(12)
+        if len(head) < 12 or head[:4] != b"RIFF" or head[8:12] != b"WAVE":
+            return None
+        pos = 12
+        while pos + 8 <= size:
+            fh.seek(pos)
+            cid, csize = struct.unpack("<4sI", fh.read(8))
+            if cid == b"data":
+                have = size - (pos + 8)
+                # Writers that stream to a pipe cannot seek back and leave a placeholder: 0, or a
+                # value near 2 or 4 GiB (espeak-ng/sox --stdout write 0x7FFFF000, ffmpeg 0xFFFFFFFF).
+                streamed = csize == 0 or csize >= 0x7FFF0000
+                if not streamed and have < csize:
+                    return f"truncated: the data chunk declares {csize} bytes but only {have} are present"
+                return None
+            pos += 8 + csize + (csize & 1)
+    return None
+
+
+def _read_file(path) -> tuple[np.ndarray, int]:
+    """The file's samples as (n, channels) float32 and its rate, or AudioError saying why not."""
+    import soundfile as sf
+
+    path = os.fspath(path)
+    if not os.path.exists(path):
+        raise AudioError(path, "file does not exist")
+    if os.path.isdir(path):
+        raise AudioError(path, "is a directory, not an audio file")
+    size = os.path.getsize(path)
+    if size == 0:
+        raise AudioError(path, "file is empty (0 bytes)")
+    try:
+        with sf.SoundFile(path) as f:
+            sr, declared = f.samplerate, f.frames
+            data = f.read(dtype="float32", always_2d=True)
+    except sf.LibsndfileError as e:
+        msg = str(e.error_string) if hasattr(e, "error_string") else str(e)
+        if "recognised" in msg or "recognized" in msg:
+            raise AudioError(path, "not an audio file soundfile can read (format not recognised)") from None
+        if "System error" in msg:
+            raise AudioError(path, "cannot be opened (permission denied or unreadable)") from None
+        raise AudioError(path, f"cannot decode the audio (corrupt or truncated file?): {msg}") from None
+    except (RuntimeError, TypeError, ValueError, OSError) as e:
+        raise AudioError(path, f"cannot read the audio: {e}") from None
+    if data.shape[0] < declared:
+        raise AudioError(
+            path, f"truncated: the header declares {declared} samples but only {data.shape[0]} could be read"
+        )
+    reason = _wav_truncation(path, size)
+    if reason is not None:
+        raise AudioError(path, reason)
+    return data, sr
+
+
+def load_audio(path, sr: int = SAMPLE_RATE) -> np.ndarray:
+    """Read WAV/FLAC/OGG (anything libsndfile reads), mix to mono, resample to sr: float32 (n,)."""
+    data, file_sr = _read_file(path)
+    return _resample(_check_wave(data, file_sr, os.fspath(path), channels_last=True), file_sr, sr)
+
+
+def load_audio_array(wave, sr: int, target_sr: int = SAMPLE_RATE, source: str = "<memory>") -> np.ndarray:
+    """In-memory twin of load_audio: wave (n,), (n, ch) or (ch, n) at rate sr -> mono float32 at target_sr.
+
+    Integer arrays are taken as PCM and scaled to [-1, 1). `source` names the audio in errors.
+    """
+    return _resample(_check_wave(wave, sr, source), sr, target_sr)
+
+
+# ---------------------------------------------------------------------------------------- features
+
+
+def frame_centres(n_frames: int, sr: int = SAMPLE_RATE, fps: float = FPS) -> np.ndarray:
+    """Sample index nearest to each frame time f / fps (half rounds up), int64 (n_frames,)."""
+    return np.floor(np.arange(n_frames, dtype=np.float64) * (sr / fps) + 0.5).astype(np.int64)
+
+
+def _gather(wave: np.ndarray, centres: np.ndarray, length: int, centre_index: int) -> np.ndarray:
+    """(F, length) windows with sample `centres[f]` at column `centre_index`; zeros outside the audio."""
+    lo = int(centres[0]) - centre_index if len(centres) else 0
+    hi = int(centres[-1]) - centre_index + length if len(centres) else 0
+    pad_l, pad_r = max(0, -lo), max(0, hi - len(wave))
+    padded = np.pad(wave, (pad_l, pad_r)) if (pad_l or pad_r) else wave
+    # Row-indexing a strided window view copies whole rows: ~2x faster than a (F, length) index array.
+    return np.lib.stride_tricks.sliding_window_view(padded, length)[centres - centre_index + pad_l]
+
+
+_MEL_BASIS: np.ndarray | None = None
+_WINDOW: np.ndarray | None = None
+
+
+def _mel_basis() -> tuple[np.ndarray, np.ndarray]:
+    global _MEL_BASIS, _WINDOW
+    if _MEL_BASIS is None:
+        import librosa
+        import scipy.signal
+
+        _MEL_BASIS = np.ascontiguousarray(
+            librosa.filters.mel(sr=SAMPLE_RATE, n_fft=N_FFT, n_mels=N_MELS).T.astype(np.float32)
+        )
+        # Periodic Hann: its peak (index WIN_LENGTH // 2) sits exactly on the frame's centre sample.
+        _WINDOW = scipy.signal.get_window("hann", WIN_LENGTH, fftbins=True).astype(np.float32)
+    return _MEL_BASIS, _WINDOW
+
+
+def log_mel_frames(wave: np.ndarray, centres: np.ndarray) -> np.ndarray:
+    """(F, 80) log mel power of 16 kHz `wave` around each centre sample."""
+    import scipy.fft
+
+    basis, window = _mel_basis()
+    out = np.empty((len(centres), N_MELS), np.float32)
+    for a in range(0, len(centres), _BLOCK):
+        frames = _gather(wave, centres[a : a + _BLOCK], WIN_LENGTH, WIN_LENGTH // 2) * window
+        spec = scipy.fft.rfft(frames, n=N_FFT, axis=-1)
+        power = spec.real**2 + spec.imag**2
+        out[a : a + _BLOCK] = np.log(np.maximum(power @ basis, MEL_FLOOR))
+    return out
+
+
+def mfcc_from_log_mel(log_mel: np.ndarray, n_mfcc: int = N_MFCC) -> np.ndarray:
+    """(F, n_mfcc) cepstra: orthonormal DCT-II over the mel axis of the log-mel, first coefficients."""
+    import scipy.fft
+
+    return scipy.fft.dct(log_mel, type=2, norm="ortho", axis=-1)[:, :n_mfcc].astype(np.float32)
+
+
+def raw_frames(wave: np.ndarray, centres: np.ndarray) -> np.ndarray:
+    """(F, 267) waveform chunks, centre sample at index 133."""
+    return _gather(wave, centres, SAMPLES_PER_FRAME, SAMPLES_PER_FRAME // 2).astype(np.float32, copy=False)
+
+
+def log_rms_frames(wave: np.ndarray, centres: np.ndarray) -> np.ndarray:
+    """(F, 1) log RMS of each frame's 267-sample chunk (chunks tile the audio without gaps)."""
+    chunks = raw_frames(wave, centres)
+    rms = np.sqrt(np.einsum("ij,ij->i", chunks, chunks, dtype=np.float64) / SAMPLES_PER_FRAME)
+    return np.log(np.maximum(rms, ENERGY_FLOOR)).astype(np.float32)[:, None]
+
+
+@dataclass
+class AudioFeatures:
+    """Per-frame features of one take at `fps`; row f stands for time f / fps.
+
+    duration: seconds of the source audio (frames past it, when n_frames asked for more, are silence).
+    """
+
+    mel: np.ndarray  # (F, 80)
+    energy: np.ndarray  # (F, 1)
+    mfcc: np.ndarray  # (F, 13)
+    raw: np.ndarray  # (F, 267)
+    fps: float = FPS
+    duration: float = 0.0
+
+    @property
+    def n_frames(self) -> int:
+        return self.mel.shape[0]
+
+    def as_array(self, kind: str) -> np.ndarray:
+        """(F, AUDIO_DIM[kind]) float32; "mel_energy" is [energy (1), mel (80)], the project's agreed order.
+
+        (ZeroEGGS' own stats.npz puts its energy last; the order here only has to match training.)
+        """
+        if kind == "mel_energy":
+            return np.concatenate([self.energy, self.mel], axis=1)
+        if kind not in _KINDS:
+            raise ConfigError(f"unknown audio feature kind {kind!r}; expected one of {', '.join(_KINDS)}")
+        return getattr(self, kind)
+
+    def as_dict(self, kinds=("mel", "energy", "raw")) -> dict[str, np.ndarray]:
+        """{kind: (F, dim)} for the model's encode_audio."""
+        return {k: self.as_array(k) for k in kinds}
+
+    def slice(self, a: int, b: int) -> AudioFeatures:
+        """Frames a:b (same convention as Motion.slice), duration clipped to the slice."""
+        n = len(range(*slice(a, b).indices(self.n_frames)))
+        return AudioFeatures(self.mel[a:b], self.energy[a:b], self.mfcc[a:b], self.raw[a:b], self.fps, n / self.fps)
+
+
+def _features(wave16: np.ndarray, n_frames: int, fps: float, duration: float) -> AudioFeatures:
+    if isinstance(n_frames, bool) or not isinstance(n_frames, (int, np.integer)) or n_frames < 1:
+        raise ValueError(f"n_frames must be a positive integer, got {n_frames!r}")
+    centres = frame_centres(int(n_frames), SAMPLE_RATE, fps)
+    mel = log_mel_frames(wave16, centres)
+    return AudioFeatures(
+        mel=mel,
+        energy=log_rms_frames(wave16, centres),
+        mfcc=mfcc_from_log_mel(mel),
+        raw=raw_frames(wave16, centres),
+        fps=fps,
+        duration=duration,
+    )
+
+
+def compute_features(wave, sr: int = SAMPLE_RATE, fps: float = FPS, n_frames: int | None = None) -> AudioFeatures:
+    """Features of a waveform (any rate; resampled to 16 kHz first).
+
+    n_frames defaults to the frame rule on the input length; pass a motion's frame count to get
+    exactly that many rows (extra rows are silence, missing ones are cut from the end).
+    """
+    mono = _check_wave(wave, sr, "<memory>", fps=fps)
+    if n_frames is None:
+        n_frames = n_frames_for(len(mono), sr, fps)
+    return _features(_resample(mono, sr, SAMPLE_RATE), n_frames, fps, len(mono) / sr)
+
+
+def features_for_file(path, n_frames: int | None = None, fps: float = FPS) -> AudioFeatures:
+    """load_audio + compute_features; the default frame count comes from the file's own rate and length."""
+    data, file_sr = _read_file(path)
+    mono = _check_wave(data, file_sr, os.fspath(path), channels_last=True, fps=fps)
+    if n_frames is None:
+        n_frames = n_frames_for(len(mono), file_sr, fps)
+    return _features(_resample(mono, file_sr, SAMPLE_RATE), n_frames, fps, len(mono) / file_sr)
