@@ -28,14 +28,15 @@ import numpy as np
 import torch
 
 from . import audio as audio_mod
+from .diffusion import guidance as cfg_mix
 from .errors import Cancelled, ConfigError, SkeletonError
 from .motion import Motion
 from .skeleton import Skeleton
 
 FPS = 60
 MIN_STYLE_FRAMES = 60  # one second: shorter examples carry too little of a style to encode
-MAX_STYLE_FRAMES = 1024  # longer examples are encoded in chunks of at most this many frames and averaged
 AUDIO_CONTEXT = 30  # frames of audio context either side of a window (0.5 s)
+SCHEDULE_ANCHOR = 8  # frames between exactly fused style embeddings inside a schedule transition
 SAMPLERS = ("ddpm", "ddim", "dpmpp")
 DEFAULT_STEPS = {"ddpm": None, "ddim": 50, "dpmpp": 12}  # None = every diffusion step (the paper)
 
@@ -196,32 +197,18 @@ def _model_device(model) -> torch.device:
 
 
 @torch.no_grad()
-def encode_style_posterior(loaded, feats: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
-    """(mu, logvar), each (D_s,), of a style example's unnormalised features; long examples in chunks."""
-    dev = _model_device(loaded.model)
-    x = torch.as_tensor(np.asarray(loaded.stats.normalize(feats), dtype=np.float32), device=dev)
-    n_chunks = max(1, math.ceil(x.shape[0] / MAX_STYLE_FRAMES))
-    mus, logvars = [], []
-    for chunk in torch.tensor_split(x, n_chunks, dim=0):
-        _, mu, logvar = loaded.model.encode_style(chunk[None], sample=False, temperature=0.0)
-        mus.append(mu[0])
-        logvars.append(logvar[0])
-    mu = torch.stack(mus).mean(0)
-    logvar = torch.log(torch.stack(logvars).exp().mean(0))
-    return mu, logvar
-
-
 def style_embedding(loaded, style: StyleSpec, temperature: float = 1.0, generator: torch.Generator | None = None):
-    """(D_s,) embedding of a StyleSpec: sampled from the example's posterior (mu + temperature * sigma * n)
-    or the stored label mean; blends interpolate linearly."""
+    """(D_s,) embedding of a StyleSpec: drawn from the example's VAE posterior (mu + temperature * sigma * n,
+    temperature 0 = mu exactly) or the stored label mean; a blend interpolates the two embeddings linearly."""
     if style.label is not None:
         e = loaded.label_embedding(style.label).to(_model_device(loaded.model))
     else:
-        mu, logvar = encode_style_posterior(loaded, style_features(style.clip, style.frame_range, loaded.skeleton))
-        e = mu
-        if temperature > 0:
-            noise = torch.randn(mu.shape, generator=generator, device=mu.device, dtype=mu.dtype)
-            e = mu + float(temperature) * torch.exp(0.5 * logvar) * noise
+        feats = style_features(style.clip, style.frame_range, loaded.skeleton)
+        dev = _model_device(loaded.model)
+        x = torch.as_tensor(np.asarray(loaded.stats.normalize(feats), dtype=np.float32), device=dev)[None]
+        t = float(temperature)
+        e, _, _ = loaded.model.encode_style(x, sample=t > 0, temperature=t, generator=generator)
+        e = e[0]
     if style.blend is not None:
         e2 = style_embedding(loaded, style.blend, temperature, generator)
         w = float(style.blend_weight)
@@ -252,6 +239,8 @@ class _AudioSource:
     def window(self, a: int, b: int) -> dict[str, np.ndarray]:
         """{kind: (b - a, dim)} for frames a..b-1; frames outside the clip are silence."""
         if self.features is not None:
+            if "fbank" in self.kinds:
+                raise ConfigError("this model reads a 100 fps fbank: pass the audio as a file or waveform, not AudioFeatures")
             out = {}
             for k in self.kinds:
                 arr = self.features.as_array(k)
@@ -270,7 +259,15 @@ class _AudioSource:
             mfcc=audio_mod.mfcc_from_log_mel(mel),
             raw=audio_mod.raw_frames(self.wave, centres),
         )
-        return {k: feats.as_array(k) for k in self.kinds}
+        out = {k: feats.as_array(k) for k in self.kinds if k != "fbank"}
+        if "fbank" in self.kinds:
+            lo, hi = int(round(a * audio_mod.SAMPLE_RATE / FPS)), int(round(b * audio_mod.SAMPLE_RATE / FPS))
+            seg = np.zeros(hi - lo, np.float32)
+            s0, s1 = max(lo, 0), min(hi, len(self.wave))
+            if s1 > s0:
+                seg[s0 - lo : s1 - lo] = self.wave[s0:s1]
+            out["fbank"] = kaldi_fbank(seg)
+        return out
 
     @staticmethod
     def _silence(kind: str, dim: int) -> np.ndarray:
@@ -283,6 +280,30 @@ class _AudioSource:
         if kind == "mfcc":
             return audio_mod.mfcc_from_log_mel(np.full((1, audio_mod.N_MELS), math.log(audio_mod.MEL_FLOOR), np.float32))[0]
         return np.zeros(dim, np.float32)
+
+
+def kaldi_fbank(wave: np.ndarray, n_mels: int = 128) -> np.ndarray:
+    """(n, 128) Kaldi-style log mel fbank at 100 fps (25 ms Povey window, 10 ms hop, pre-emphasis 0.97, no
+    dither), normalised as the AudioSet AST expects: (fbank + 4.2677393) / (2 * 4.5689974).
+
+    Only the pretrained-AST layout (ModelConfig.ast_pretrained, the paper preset) reads it."""
+    sr, win, hop, n_fft = audio_mod.SAMPLE_RATE, 400, 160, 512
+    wave = np.asarray(wave, np.float64) * 32768.0  # Kaldi works on 16-bit sample values
+    if len(wave) < win:
+        wave = np.pad(wave, (0, win - len(wave)))
+    n = 1 + (len(wave) - win) // hop
+    frames = wave[np.arange(n)[:, None] * hop + np.arange(win)]
+    frames = frames - frames.mean(axis=1, keepdims=True)
+    frames = np.concatenate([frames[:, :1] * (1 - 0.97), frames[:, 1:] - 0.97 * frames[:, :-1]], axis=1)
+    povey = (0.5 - 0.5 * np.cos(2 * np.pi * np.arange(win) / (win - 1))) ** 0.85
+    power = np.abs(np.fft.rfft(frames * povey, n=n_fft, axis=1)) ** 2
+    mel = lambda f: 1127.0 * np.log1p(np.asarray(f) / 700.0)  # noqa: E731
+    edges = np.linspace(mel(20.0), mel(sr / 2), n_mels + 2)
+    fm = mel(np.arange(n_fft // 2 + 1) * sr / n_fft)
+    left, centre, right = edges[:-2, None], edges[1:-1, None], edges[2:, None]
+    bank = np.maximum(0.0, np.minimum((fm - left) / (centre - left), (right - fm) / (right - centre)))
+    fb = np.log(np.maximum(power @ bank.T, np.finfo(np.float32).eps))
+    return ((fb + 4.2677393) / (2 * 4.5689974)).astype(np.float32)
 
 
 # ----------------------------------------------------------------------------------------- generation
@@ -345,26 +366,14 @@ def resolve_device(device) -> torch.device:
 
 
 def _model_geometry(cfg) -> tuple[int, int, tuple[str, ...]]:
-    """(window W, seed frames S, audio feature kinds) of a model config."""
-    window = int(cfg.window)
-    seed = int(cfg.seed_frames)
-    kinds = tuple(getattr(cfg, "audio_kinds", ("mel", "energy", "raw")))
-    return window, seed, kinds
+    """(window W, seed frames S, audio feature kinds the model reads) of a ModelConfig."""
+    kinds = ["raw"] if cfg.audio_input == "raw" else ["energy", "mel"]
+    kinds.append("fbank" if cfg.ast_pretrained else "mel")
+    return int(cfg.window), int(cfg.seed_frames), tuple(dict.fromkeys(kinds))
 
 
 def _diffusion_for(loaded):
-    from .diffusion import GaussianDiffusion
-
-    cfg = loaded.config
-    d = getattr(loaded.model, "diffusion", None)
-    if d is not None:
-        return d
-    return GaussianDiffusion(
-        steps=int(getattr(cfg, "diffusion_steps", 1000)),
-        beta_start=float(getattr(cfg, "beta_start", 1e-4)),
-        beta_end=float(getattr(cfg, "beta_end", 0.1)),
-        schedule=getattr(cfg, "beta_schedule", "linear"),
-    )
+    return loaded.model.diffusion
 
 
 def check_steps(sampler: str, steps, total_steps: int) -> int:
@@ -437,13 +446,11 @@ def generate_result(
             if progress is not None:
                 progress(done, total)
 
-    null = _null_style(model, keys.shape[-1], dev) if guidance != 1.0 else None
     prev_tail = None
     for k, a in enumerate(starts):
         if cancel is not None and cancel():
             raise Cancelled("generation cancelled")
-        c = _window_condition(loaded, src, a, W, keys, schedule, dev)
-        c_null = _window_condition(loaded, src, a, W, null[None], None, dev) if null is not None else None
+        c, c_null = _window_condition(loaded, src, a, W, keys, schedule, dev, with_null=guidance != 1.0)
         seed_x = seed_first if k == 0 else (torch.as_tensor(prev_tail, device=dev) if prev_tail is not None else None)
         seed_t = seed_m = None
         if seed_x is not None:
@@ -451,36 +458,42 @@ def generate_result(
             seed_t[0, :S] = seed_x
             seed_m = torch.zeros(1, W, 1, device=dev)
             seed_m[0, :S] = 1.0
-        calls = 0
 
-        def model_fn(x_t, t, _c=c, _cn=c_null, _s=seed_t, _m=seed_m, _k=k):
-            nonlocal calls
-            if cancel is not None and cancel():
-                raise Cancelled("generation cancelled")
+        def model_fn(x_t, t, _c=c, _cn=c_null, _s=seed_t, _m=seed_m):
             B = x_t.shape[0]
-            t = t.reshape(-1).expand(B) if t.numel() == 1 else t
             sd = _s.expand(B, -1, -1) if _s is not None else None
             sm = _m.expand(B, -1, -1) if _m is not None else None
             if _cn is None:
-                eps = model.denoise(x_t, t, _c.expand(B, -1, -1), seed=sd, seed_mask=sm)
-            else:
-                both = model.denoise(
-                    torch.cat([x_t, x_t]),
-                    torch.cat([t, t]),
-                    torch.cat([_c.expand(B, -1, -1), _cn.expand(B, -1, -1)]),
-                    seed=torch.cat([sd, sd]) if sd is not None else None,
-                    seed_mask=torch.cat([sm, sm]) if sm is not None else None,
-                )
-                eps_c, eps_u = both.chunk(2)
-                eps = eps_u + float(guidance) * (eps_c - eps_u)
-            calls += 1
-            report(_k * n_steps + min(calls, n_steps - 1))
-            return eps
+                return model.denoise(x_t, t, _c.expand(B, -1, -1), seed=sd, seed_mask=sm)
+            both = model.denoise(
+                torch.cat([x_t, x_t]),
+                torch.cat([t, t]),
+                torch.cat([_c.expand(B, -1, -1), _cn.expand(B, -1, -1)]),
+                seed=torch.cat([sd, sd]) if sd is not None else None,
+                seed_mask=torch.cat([sm, sm]) if sm is not None else None,
+            )
+            eps_c, eps_u = both.chunk(2)
+            return cfg_mix(eps_u, eps_c, float(guidance))
 
-        x0 = diffusion.sample(model_fn, (1, W, D), sampler=sampler, steps=n_steps, eta=eta, generator=gen_noise)
+        def step_done(i, n, _k=k):
+            report(_k * n_steps + min(n_steps - 1, (i * n_steps) // n))
+
+        x0 = diffusion.sample(
+            model_fn,
+            (1, W, D),
+            sampler=sampler,
+            steps=n_steps,
+            eta=eta,
+            generator=gen_noise,
+            progress=step_done,
+            cancel=cancel,
+            device=dev,
+        )
         win = x0[0].float().cpu().numpy()
         if k == 0:
             out[a : a + W] = win
+            if seed_first is not None:  # start from the given pose, blending into the generated motion
+                out[:S] = crossfade(seed_first.cpu().numpy(), win[:S])
         else:
             out[a : a + S] = crossfade(out[a : a + S], win[:S])
             out[a + S : a + W] = win[S:]
@@ -511,33 +524,39 @@ def generate(audio, style=None, checkpoint=None, seed=0, sampler="dpmpp", steps=
 # ------------------------------------------------------------------------------------------- helpers
 
 
-def _null_style(model, dim: int, dev) -> torch.Tensor:
-    ns = getattr(model, "null_style", None)
-    if ns is None:
-        return torch.zeros(dim, device=dev)
-    ns = ns() if callable(ns) and not isinstance(ns, torch.Tensor) else ns
-    return torch.as_tensor(ns, device=dev).reshape(-1)
-
-
-def _window_condition(loaded, src: _AudioSource, a: int, W: int, keys: torch.Tensor, schedule, dev) -> torch.Tensor:
-    """c (1, W, D_c) for frames a..a+W: audio encoded with context, style per key, mixed per frame."""
+def _window_condition(loaded, src: _AudioSource, a: int, W: int, keys, schedule, dev, with_null=False):
+    """(c, c_null) (1, W, D_c) for frames a..a+W: audio encoded with context on both sides, then fused with the
+    style; a schedule mixes the conditions of its keys per frame. c_null (None unless with_null) uses the null
+    style, the unconditional branch of classifier-free guidance."""
     m = AUDIO_CONTEXT
-    raw = src.window(a - m, a + W + m)
     feats = {}
-    for kind, arr in raw.items():
+    for kind, arr in src.window(a - m, a + W + m).items():
         st = loaded.audio_stats.get(kind)
         arr = st.normalize(arr) if st is not None else arr
         feats[kind] = torch.as_tensor(np.asarray(arr, dtype=np.float32), device=dev)[None]
-    a_emb = loaded.model.encode_audio(feats)[:, m : m + W]
+    model = loaded.model
+    a_emb = model.encode_audio(feats)[:, m : m + W]
+    c_null = model.condition(a_emb, None) if with_null else None
     if schedule is None:
-        return loaded.model.condition(a_emb, keys[:1])
+        return model.condition(a_emb, keys[:1]), c_null
     w = schedule.weights(np.arange(a, a + W))  # (W, K)
-    active = np.flatnonzero(w.max(axis=0) > 0)
-    if len(active) == 1:
-        return loaded.model.condition(a_emb, keys[int(active[0]) : int(active[0]) + 1])
-    cs = loaded.model.condition(a_emb.expand(len(active), -1, -1), keys[torch.as_tensor(active, device=dev)])
-    wt = torch.as_tensor(w[:, active].T, dtype=cs.dtype, device=dev)[..., None]  # (K', W, 1)
-    return (cs * wt).sum(0, keepdim=True)
+    if np.allclose(w, w[:1]):
+        return model.condition(a_emb, torch.as_tensor(w[:1], dtype=keys.dtype, device=dev) @ keys), c_null
+    # Per-frame style embedding w(f) @ keys, fused exactly at anchor frames every SCHEDULE_ANCHOR frames and
+    # interpolated linearly in between (the fusion takes one style vector per window, so each anchor's
+    # embedding is fused over the whole window and only the frames near the anchor are kept).
+    anchors = np.unique(np.r_[np.arange(0, W, SCHEDULE_ANCHOR), W - 1])
+    emb = torch.as_tensor(w[anchors], dtype=keys.dtype, device=dev) @ keys  # (n_a, D_s)
+    cs = model.condition(a_emb.expand(len(anchors), -1, -1), emb)  # (n_a, W, D_c)
+    f = np.arange(W)
+    hi = np.clip(np.searchsorted(anchors, f, side="right"), 1, len(anchors) - 1)
+    lo = hi - 1
+    t = (f - anchors[lo]) / (anchors[hi] - anchors[lo])
+    t = torch.as_tensor(t, dtype=cs.dtype, device=dev)[:, None]
+    fi = torch.arange(W, device=dev)
+    lo_t, hi_t = torch.as_tensor(lo, device=dev), torch.as_tensor(hi, device=dev)
+    c = (1 - t) * cs[lo_t, fi] + t * cs[hi_t, fi]
+    return c[None], c_null
 
 
 def _first_pose_seed(first_pose, loaded, S: int) -> torch.Tensor:
