@@ -1,0 +1,169 @@
+"""Checkpoints: safetensors + JSON round trip, and a clear CheckpointError for every way a checkpoint can be broken."""
+
+from __future__ import annotations
+
+import json
+import pickle
+
+import numpy as np
+import pytest
+import torch
+
+from gesture_core.checkpoint import DEFAULT_CHECKPOINT, FORMAT_VERSION, json_path_for, load_checkpoint, save_checkpoint
+from gesture_core.errors import CheckpointError
+from gesture_core.features import FeatureStats
+from gesture_core.models.gesture_model import GestureModel, ModelConfig
+from gesture_core.skeleton import zeggs, zeggs_labels
+
+N_LABELS = 3
+
+
+def make_tiny(path, seed: int = 0, **cfg_overrides):
+    """A tiny-preset model with random (not zero-initialised) weights saved through save_checkpoint.
+
+    adaLN-Zero starts the DiT's output layers at zero, which would make every prediction 0 and hide
+    differences between conditions, so every parameter gets a small random perturbation.
+    """
+    torch.manual_seed(seed)
+    cfg = ModelConfig.preset("tiny", **cfg_overrides)
+    model = GestureModel(cfg)
+    with torch.no_grad():
+        for p in model.parameters():
+            p.add_(0.05 * torch.randn_like(p))
+    rng = np.random.default_rng(seed)
+    stats = FeatureStats(rng.normal(0, 1, cfg.pose_dim), rng.uniform(0.5, 2.0, cfg.pose_dim))
+    labels = zeggs_labels()[:N_LABELS]
+    emb = torch.randn(N_LABELS, cfg.d_style)
+    return save_checkpoint(
+        path, model, cfg, stats, zeggs(), labels, emb, training_info={"preset": "tiny", "steps": 0, "note": "random"}
+    ), model, stats, emb
+
+
+def test_round_trip(tmp_path):
+    path, model, stats, emb = make_tiny(tmp_path / "m.safetensors")
+    assert path.is_file() and json_path_for(path).is_file()
+    loaded = load_checkpoint(path)
+    ref = model.state_dict()
+    got = loaded.model.state_dict()
+    assert set(ref) == set(got)
+    for k in ref:
+        assert torch.equal(ref[k], got[k]), k
+    np.testing.assert_array_equal(loaded.stats.mean, stats.mean)
+    np.testing.assert_array_equal(loaded.stats.std, stats.std)
+    assert loaded.labels == zeggs_labels()[:N_LABELS]
+    assert torch.equal(loaded.label_embeddings, emb)
+    assert torch.equal(loaded.label_embedding(loaded.labels[1]), emb[1])
+    assert loaded.config.to_dict() == model.cfg.to_dict()
+    assert loaded.skeleton.same_topology(zeggs())
+    np.testing.assert_allclose(loaded.skeleton.offsets, zeggs().offsets)
+    assert loaded.training_info["note"] == "random"
+    assert loaded.preset == "tiny"
+    assert loaded.n_parameters == sum(p.numel() for p in model.parameters())
+    assert not loaded.model.training
+    meta = json.loads(json_path_for(path).read_text())
+    assert meta["format_version"] == FORMAT_VERSION
+
+
+def test_loading_never_unpickles(tmp_path, monkeypatch):
+    path, *_ = make_tiny(tmp_path / "m.safetensors")
+
+    def boom(*a, **k):
+        raise AssertionError("checkpoint loading must not unpickle")
+
+    monkeypatch.setattr(torch, "load", boom)
+    monkeypatch.setattr(pickle, "load", boom)
+    monkeypatch.setattr(pickle, "loads", boom)
+    assert load_checkpoint(path).n_parameters > 0
+
+
+def _edit_tensors(path, fn):
+    from safetensors.torch import load_file, save_file
+
+    t = load_file(str(path))
+    fn(t)
+    save_file(t, str(path))
+
+
+def test_missing_file(tmp_path):
+    with pytest.raises(CheckpointError, match="not found"):
+        load_checkpoint(tmp_path / "nope.safetensors")
+
+
+def test_default_checkpoint_absent_says_so():
+    if DEFAULT_CHECKPOINT.is_file():
+        pytest.skip("the bundled model exists")
+    with pytest.raises(CheckpointError, match="bundled model has not been trained"):
+        load_checkpoint(None)
+
+
+def test_missing_json(tmp_path):
+    path, *_ = make_tiny(tmp_path / "m.safetensors")
+    json_path_for(path).unlink()
+    with pytest.raises(CheckpointError, match="JSON missing"):
+        load_checkpoint(path)
+
+
+def test_wrong_format_version(tmp_path):
+    path, *_ = make_tiny(tmp_path / "m.safetensors")
+    jp = json_path_for(path)
+    meta = json.loads(jp.read_text())
+    meta["format_version"] = 999
+    jp.write_text(json.dumps(meta))
+    with pytest.raises(CheckpointError, match="format version 999"):
+        load_checkpoint(path)
+
+
+def test_corrupt_json_and_weights(tmp_path):
+    path, *_ = make_tiny(tmp_path / "m.safetensors")
+    json_path_for(path).write_text("{not json")
+    with pytest.raises(CheckpointError, match="unreadable"):
+        load_checkpoint(path)
+    path2, *_ = make_tiny(tmp_path / "n.safetensors")
+    path2.write_bytes(b"\x00garbage" * 10)
+    with pytest.raises(CheckpointError, match="safetensors"):
+        load_checkpoint(path2)
+
+
+def test_missing_tensor(tmp_path):
+    path, *_ = make_tiny(tmp_path / "m.safetensors")
+    _edit_tensors(path, lambda t: t.pop(next(k for k in t if k.startswith("model.dit."))))
+    with pytest.raises(CheckpointError, match="missing tensors"):
+        load_checkpoint(path)
+
+
+def test_extra_tensor(tmp_path):
+    path, *_ = make_tiny(tmp_path / "m.safetensors")
+    _edit_tensors(path, lambda t: t.__setitem__("model.dit.surplus", torch.zeros(2)))
+    with pytest.raises(CheckpointError, match="unexpected tensors"):
+        load_checkpoint(path)
+    path2, *_ = make_tiny(tmp_path / "n.safetensors")
+    _edit_tensors(path2, lambda t: t.__setitem__("stray", torch.zeros(2)))
+    with pytest.raises(CheckpointError, match="unexpected tensors"):
+        load_checkpoint(path2)
+
+
+def test_shape_mismatch(tmp_path):
+    path, *_ = make_tiny(tmp_path / "m.safetensors")
+    jp = json_path_for(path)
+    meta = json.loads(jp.read_text())
+    meta["config"]["hidden"] = 32  # the weights were made for hidden 64
+    jp.write_text(json.dumps(meta))
+    with pytest.raises(CheckpointError, match="shape"):
+        load_checkpoint(path)
+
+
+def test_bad_config_key(tmp_path):
+    path, *_ = make_tiny(tmp_path / "m.safetensors")
+    jp = json_path_for(path)
+    meta = json.loads(jp.read_text())
+    meta["config"]["no_such_key"] = 1
+    jp.write_text(json.dumps(meta))
+    with pytest.raises(CheckpointError, match="no_such_key"):
+        load_checkpoint(path)
+
+
+def test_label_embeddings_must_match_labels(tmp_path):
+    path, *_ = make_tiny(tmp_path / "m.safetensors")
+    _edit_tensors(path, lambda t: t.__setitem__("labels.embeddings", t["labels.embeddings"][:1].clone()))
+    with pytest.raises(CheckpointError, match="label embeddings"):
+        load_checkpoint(path)
