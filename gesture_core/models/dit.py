@@ -1,0 +1,240 @@
+"""Diffusion Transformer over pose-feature sequences with adaLN-Zero conditioning (Peebles & Xie), plus the shared
+attention / MLP / positional-encoding layers the other modules use.
+
+Tokens are temporal patches of `patch` frames. Each token is conditioned on timestep embedding + the fusion
+output c pooled over its patch, so the modulation is per token (B, N, H) rather than one vector per sample.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+
+def modulate(x: torch.Tensor, shift: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
+    """adaLN: LayerNorm output scaled and shifted by conditioning (all (B, N, H))."""
+    return x * (1 + scale) + shift
+
+
+def sincos_1d(n: int, dim: int, device=None, dtype=torch.float32, offset: int = 0) -> torch.Tensor:
+    """Fixed sinusoidal positional encoding (n, dim) for positions offset..offset+n-1."""
+    pos = torch.arange(offset, offset + n, device=device, dtype=torch.float32)[:, None]
+    freqs = torch.exp(-math.log(10000.0) * torch.arange(0, dim, 2, device=device, dtype=torch.float32) / dim)
+    pe = torch.zeros(n, dim, device=device)
+    pe[:, 0::2] = torch.sin(pos * freqs)
+    pe[:, 1::2] = torch.cos(pos * freqs)[:, : dim // 2]
+    return pe.to(dtype)
+
+
+def timestep_embedding(t: torch.Tensor, dim: int, max_period: float = 10000.0) -> torch.Tensor:
+    """Sinusoidal embedding (B, dim) of (possibly fractional) timesteps t (B,)."""
+    half = dim // 2
+    freqs = torch.exp(-math.log(max_period) * torch.arange(half, device=t.device, dtype=torch.float32) / half)
+    args = t.float()[:, None] * freqs[None]
+    emb = torch.cat([torch.cos(args), torch.sin(args)], dim=-1)
+    return F.pad(emb, (0, dim % 2))
+
+
+class Attention(nn.Module):
+    """Multi-head attention (self when kv is None) on batch-first tensors, via scaled_dot_product_attention."""
+
+    def __init__(self, dim: int, heads: int, kv_dim: int | None = None, dropout: float = 0.0):
+        super().__init__()
+        assert dim % heads == 0, f"dim {dim} not divisible by heads {heads}"
+        self.heads, self.dropout, self.cross = heads, dropout, kv_dim is not None
+        if self.cross:
+            self.q = nn.Linear(dim, dim)
+            self.kv = nn.Linear(kv_dim, 2 * dim)
+        else:
+            self.qkv = nn.Linear(dim, 3 * dim)
+        self.proj = nn.Linear(dim, dim)
+
+    def forward(self, x: torch.Tensor, kv: torch.Tensor | None = None, mask: torch.Tensor | None = None):
+        """x (B, N, D), kv (B, M, Dkv), mask (B, M) bool True = attend -> (B, N, D)."""
+        b, n, d = x.shape
+        if self.cross:
+            q = self.q(x)
+            k, v = self.kv(kv).chunk(2, dim=-1)
+        else:
+            q, k, v = self.qkv(x).chunk(3, dim=-1)
+        q, k, v = (y.reshape(b, y.shape[1], self.heads, -1).transpose(1, 2) for y in (q, k, v))  # (B, h, *, d/h)
+        attn_mask = None if mask is None else mask[:, None, None, :]
+        y = F.scaled_dot_product_attention(
+            q, k, v, attn_mask=attn_mask, dropout_p=self.dropout if self.training else 0.0
+        )
+        return self.proj(y.transpose(1, 2).reshape(b, n, d))
+
+
+class Mlp(nn.Module):
+    """Two-layer feed-forward network."""
+
+    def __init__(self, dim: int, hidden: int, out: int | None = None, dropout: float = 0.0, approximate="none"):
+        super().__init__()
+        self.fc1, self.fc2 = nn.Linear(dim, hidden), nn.Linear(hidden, out or dim)
+        self.act, self.drop = nn.GELU(approximate=approximate), nn.Dropout(dropout)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.fc2(self.drop(self.act(self.fc1(x))))
+
+
+class TransformerBlock(nn.Module):
+    """Pre-LN transformer block (self-attention + MLP), the layout of ViT / AST."""
+
+    def __init__(self, dim: int, heads: int, mlp_ratio: float = 4.0, dropout: float = 0.0, eps: float = 1e-6):
+        super().__init__()
+        self.norm1 = nn.LayerNorm(dim, eps=eps)
+        self.attn = Attention(dim, heads, dropout=dropout)
+        self.norm2 = nn.LayerNorm(dim, eps=eps)
+        self.mlp = Mlp(dim, int(dim * mlp_ratio), dropout=dropout)
+        self.drop = nn.Dropout(dropout)
+
+    def forward(self, x: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+        x = x + self.drop(self.attn(self.norm1(x), mask=mask))
+        return x + self.drop(self.mlp(self.norm2(x)))
+
+
+def blocked(x: torch.Tensor, block: int) -> tuple[torch.Tensor, torch.Tensor, int]:
+    """Split (B, T, D) into non-overlapping blocks (B*nb, block, D) plus a validity mask, so attention is O(T)."""
+    b, t, d = x.shape
+    block = max(1, min(block, t))  # short inputs are one unpadded block
+    nb = math.ceil(t / block)
+    pad = nb * block - t
+    xb = F.pad(x, (0, 0, 0, pad)).reshape(b * nb, block, d)
+    valid = torch.arange(nb * block, device=x.device) < t
+    return xb, valid.reshape(1, nb, block).expand(b, nb, block).reshape(b * nb, block), nb
+
+
+class TimestepEmbedder(nn.Module):
+    """Sinusoidal timestep features -> MLP -> hidden."""
+
+    def __init__(self, hidden: int, freq_dim: int = 256):
+        super().__init__()
+        self.freq_dim = freq_dim
+        self.mlp = nn.Sequential(nn.Linear(freq_dim, hidden), nn.SiLU(), nn.Linear(hidden, hidden))
+
+    def forward(self, t: torch.Tensor) -> torch.Tensor:
+        return self.mlp(timestep_embedding(t, self.freq_dim))
+
+
+class DiTBlock(nn.Module):
+    """Transformer block whose LayerNorms are modulated (shift, scale) and residuals gated by the condition."""
+
+    def __init__(self, hidden: int, heads: int, mlp_ratio: float = 4.0, dropout: float = 0.0):
+        super().__init__()
+        self.norm1 = nn.LayerNorm(hidden, elementwise_affine=False, eps=1e-6)
+        self.attn = Attention(hidden, heads, dropout=dropout)
+        self.norm2 = nn.LayerNorm(hidden, elementwise_affine=False, eps=1e-6)
+        self.mlp = Mlp(hidden, int(hidden * mlp_ratio), dropout=dropout, approximate="tanh")
+        self.adaLN_modulation = nn.Sequential(nn.SiLU(), nn.Linear(hidden, 6 * hidden))
+
+    def forward(self, x: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+        """x, cond (B, N, H) -> (B, N, H); identity while adaLN_modulation is zero (gates = 0)."""
+        sh1, sc1, g1, sh2, sc2, g2 = self.adaLN_modulation(cond).chunk(6, dim=-1)
+        x = x + g1 * self.attn(modulate(self.norm1(x), sh1, sc1))
+        return x + g2 * self.mlp(modulate(self.norm2(x), sh2, sc2))
+
+
+class FinalLayer(nn.Module):
+    """adaLN-modulated LayerNorm + linear back to patch features; zero-initialised so eps_hat starts at 0."""
+
+    def __init__(self, hidden: int, out: int):
+        super().__init__()
+        self.norm = nn.LayerNorm(hidden, elementwise_affine=False, eps=1e-6)
+        self.linear = nn.Linear(hidden, out)
+        self.adaLN_modulation = nn.Sequential(nn.SiLU(), nn.Linear(hidden, 2 * hidden))
+
+    def forward(self, x: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+        shift, scale = self.adaLN_modulation(cond).chunk(2, dim=-1)
+        return self.linear(modulate(self.norm(x), shift, scale))
+
+
+class GestureDiT(nn.Module):
+    """Noise predictor eps_theta(x_t, t, c) over (B, T, pose_dim) with seed-frame channels.
+
+    Input per frame: [x_t, seed * mask, mask] (2 P + 1). A per-frame linear (`frame_dim`, a bottleneck that keeps
+    the 1131-wide pose features cheap) is followed by patchify of `patch` frames into one token; the output
+    mirrors it. T is padded to a multiple of `patch` and cropped back.
+    """
+
+    def __init__(
+        self,
+        pose_dim: int,
+        cond_dim: int,
+        hidden: int = 256,
+        depth: int = 4,
+        heads: int = 4,
+        patch: int = 4,
+        frame_dim: int = 128,
+        mlp_ratio: float = 4.0,
+        dropout: float = 0.0,
+        pos_embed: str = "sin",
+        max_frames: int = 1024,
+    ):
+        super().__init__()
+        self.pose_dim, self.patch, self.hidden, self.pos_kind = pose_dim, patch, hidden, pos_embed
+        self.max_tokens = math.ceil(max_frames / patch)
+        self.frame_in = nn.Linear(2 * pose_dim + 1, frame_dim)
+        self.x_embedder = nn.Linear(patch * frame_dim, hidden)
+        self.t_embedder = TimestepEmbedder(hidden)
+        self.c_embedder = nn.Sequential(nn.Linear(cond_dim, hidden), nn.SiLU(), nn.Linear(hidden, hidden))
+        if pos_embed == "learned":
+            self.pos_embed = nn.Parameter(torch.zeros(1, self.max_tokens, hidden))
+        elif pos_embed != "sin":
+            raise ValueError(f"pos_embed must be 'sin' or 'learned', got {pos_embed!r}")
+        self.blocks = nn.ModuleList([DiTBlock(hidden, heads, mlp_ratio, dropout) for _ in range(depth)])
+        self.final_layer = FinalLayer(hidden, patch * frame_dim)
+        self.frame_out = nn.Linear(frame_dim, pose_dim)
+        self.initialize_weights()
+
+    def initialize_weights(self):
+        """Xavier linears; sincos learned pos; zero adaLN modulation and final layer (adaLN-Zero)."""
+
+        def _basic(m):
+            if isinstance(m, nn.Linear):
+                nn.init.xavier_uniform_(m.weight)
+                nn.init.zeros_(m.bias)
+
+        self.apply(_basic)
+        if self.pos_kind == "learned":
+            self.pos_embed.data.copy_(sincos_1d(self.max_tokens, self.hidden)[None])
+        nn.init.normal_(self.t_embedder.mlp[0].weight, std=0.02)
+        nn.init.normal_(self.t_embedder.mlp[2].weight, std=0.02)
+        for blk in self.blocks:
+            nn.init.zeros_(blk.adaLN_modulation[-1].weight)
+            nn.init.zeros_(blk.adaLN_modulation[-1].bias)
+        nn.init.zeros_(self.final_layer.adaLN_modulation[-1].weight)
+        nn.init.zeros_(self.final_layer.adaLN_modulation[-1].bias)
+        nn.init.zeros_(self.final_layer.linear.weight)
+        nn.init.zeros_(self.final_layer.linear.bias)
+
+    def forward(
+        self,
+        x_t: torch.Tensor,
+        t: torch.Tensor,
+        c: torch.Tensor,
+        seed: torch.Tensor | None = None,
+        seed_mask: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """x_t (B,T,P), t (B,), c (B,T,Dc), seed (B,T,P), seed_mask (B,T,1) -> eps_hat (B,T,P)."""
+        b, n_frames, _ = x_t.shape
+        p = self.patch
+        if seed is None or seed_mask is None:
+            seed, seed_mask = torch.zeros_like(x_t), x_t.new_zeros(b, n_frames, 1)
+        seed_mask = seed_mask.to(x_t.dtype)
+        h = torch.cat([x_t, seed * seed_mask, seed_mask], dim=-1)  # (B, T, 2P+1)
+        pad = (-n_frames) % p
+        h = F.pad(self.frame_in(h), (0, 0, 0, pad))  # (B, T', F)
+        c = F.pad(c, (0, 0, 0, pad), mode="replicate") if pad else c
+        n = h.shape[1] // p
+        if self.pos_kind == "learned" and n > self.max_tokens:
+            raise ValueError(f"{n_frames} frames exceed the model's max_frames ({self.max_tokens * p})")
+        x = self.x_embedder(h.reshape(b, n, -1))  # (B, N, H)
+        x = x + (self.pos_embed[:, :n] if self.pos_kind == "learned" else sincos_1d(n, self.hidden, x.device, x.dtype))
+        cond = self.t_embedder(t)[:, None] + self.c_embedder(c.reshape(b, n, p, -1).mean(2))  # (B, N, H)
+        for blk in self.blocks:
+            x = blk(x, cond)
+        x = self.final_layer(x, cond).reshape(b, n * p, -1)  # (B, T', F)
+        return self.frame_out(x)[:, :n_frames]

@@ -1,0 +1,272 @@
+"""GestureModel: dual-stream audio encoder + VAE style encoder + cross-attention fusion + adaLN-Zero DiT, and the
+ModelConfig (with named size presets) that builds it.
+
+Classifier-free guidance: a learned `null_style` vector replaces the style embedding e where a drop mask is set
+(training: batch["style_drop"], else drawn with p = cfg.style_dropout); at sampling c_uncond = condition(A, None).
+Seed frames: the first `seed_frames` frames of a window may be given (values + mask channels into the DiT);
+training shows them with probability cfg.seed_prob so the model learns both the first window and continuation.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+
+import torch
+import torch.nn as nn
+
+from gesture_core.diffusion import GaussianDiffusion, guidance
+from gesture_core.errors import ConfigError
+from gesture_core.models.audio_encoder import DualStreamAudioEncoder
+from gesture_core.models.dit import GestureDiT
+from gesture_core.models.fusion import CrossAttentionFusion
+from gesture_core.models.style_encoder import StyleEncoder
+
+AUDIO_INPUTS = ("raw", "mel_energy")
+
+
+@dataclass
+class ModelConfig:
+    """Every size and switch of the model; to_dict()/from_dict() round-trip it through checkpoint JSON."""
+
+    pose_dim: int = 1131  # 6 + 18 * 75 ZeroEGGS features
+    # audio encoder
+    audio_input: str = "mel_energy"  # time stream input: "raw" (267 samples / frame) or "mel_energy" (1 + n_mels)
+    n_mels: int = 80
+    audio_window: int = 13  # frames each time-stream output sees (odd, >= 7; 13 = paper kernels 1,3,5,7)
+    audio_channels: tuple[int, ...] = (64, 128, 256, 512)
+    ast_pretrained: bool = False  # True: MIT AudioSet AST layout on a 128-bin 100 fps fbank (audio key "fbank")
+    ast_mel_bins: int = 80
+    ast_frames: int = 32  # AST window length in spectrogram frames (pos-embedding size)
+    ast_patch: tuple[int, int] = (16, 4)  # (freq, time)
+    ast_stride: tuple[int, int] = (16, 4)
+    ast_hidden: int = 96
+    ast_depth: int = 2
+    ast_heads: int = 4
+    d_audio: int = 96
+    # style encoder (VAE)
+    d_style: int = 64
+    style_hidden: int = 128
+    style_depth: int = 2
+    style_heads: int = 4
+    # fusion
+    d_cond: int = 128
+    fusion_hidden: int = 128
+    fusion_self_layers: int = 1
+    fusion_cross_layers: int = 1
+    fusion_heads: int = 4
+    style_tokens: int = 4
+    # DiT
+    hidden: int = 240
+    depth: int = 4
+    heads: int = 4
+    mlp_ratio: float = 2.0
+    patch: int = 4  # frames per token
+    frame_dim: int = 96  # per-frame bottleneck before patchify / after unpatchify
+    pos_embed: str = "sin"  # "sin" (any length) or "learned" (up to max_frames)
+    max_frames: int = 1024
+    # generation windows
+    window: int = 160  # W frames generated per window
+    seed_frames: int = 20  # S frames overlapping the previous window
+    # regularisation
+    dropout: float = 0.1
+    style_dropout: float = 0.1  # classifier-free guidance drop rate
+    seed_prob: float = 0.5
+    # diffusion
+    diffusion_steps: int = 1000
+    beta_start: float = 1e-4
+    beta_end: float = 0.1
+    schedule: str = "linear"
+    preset_name: str = field(default="custom", compare=False)
+
+    def __post_init__(self):
+        self.audio_channels = tuple(int(c) for c in self.audio_channels)
+        self.ast_patch = tuple(int(c) for c in self.ast_patch)
+        self.ast_stride = tuple(int(c) for c in self.ast_stride)
+        self.validate()
+
+    def validate(self) -> None:
+        """Raise ConfigError naming the first field whose value cannot build a model."""
+        checks = [
+            ("audio_input", self.audio_input in AUDIO_INPUTS, f"must be one of {AUDIO_INPUTS}"),
+            ("audio_window", self.audio_window >= 7 and self.audio_window % 2 == 1, "must be odd and >= 7"),
+            ("audio_channels", len(self.audio_channels) == 4, "needs 4 conv widths"),
+            ("ast_patch", len(self.ast_patch) == 2 and len(self.ast_stride) == 2, "needs (freq, time) pairs"),
+            ("ast_frames", self.ast_frames >= self.ast_patch[1], "shorter than one AST time patch"),
+            ("ast_mel_bins", self.ast_mel_bins >= self.ast_patch[0], "fewer bins than one AST frequency patch"),
+            ("ast_heads", self.ast_hidden % self.ast_heads == 0, "ast_hidden must divide by ast_heads"),
+            ("style_heads", self.style_hidden % self.style_heads == 0, "style_hidden must divide by style_heads"),
+            ("fusion_heads", self.fusion_hidden % self.fusion_heads == 0, "fusion_hidden must divide by heads"),
+            ("heads", self.hidden % self.heads == 0, "hidden must divide by heads"),
+            ("patch", self.patch >= 1, "must be >= 1"),
+            ("pos_embed", self.pos_embed in ("sin", "learned"), "must be 'sin' or 'learned'"),
+            ("window", self.window >= self.patch and self.window <= self.max_frames, "must be in [patch, max_frames]"),
+            ("seed_frames", 0 <= self.seed_frames < self.window, "must be in [0, window)"),
+            ("style_dropout", 0.0 <= self.style_dropout < 1.0, "must be in [0, 1)"),
+            ("seed_prob", 0.0 <= self.seed_prob <= 1.0, "must be in [0, 1]"),
+            ("schedule", self.schedule in ("linear", "cosine"), "must be 'linear' or 'cosine'"),
+            ("beta_end", 0 < self.beta_start <= self.beta_end < 1, "need 0 < beta_start <= beta_end < 1"),
+            ("diffusion_steps", self.diffusion_steps >= 1, "must be >= 1"),
+        ]
+        for name, ok, why in checks:
+            if not ok:
+                raise ConfigError(f"ModelConfig.{name} = {getattr(self, name)!r}: {why}")
+
+    def to_dict(self) -> dict:
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> ModelConfig:
+        """Build from a dict (e.g. checkpoint JSON); unknown keys raise ConfigError naming the key."""
+        known = {f.name for f in dataclasses.fields(cls)}
+        for key in d:
+            if key not in known:
+                raise ConfigError(f"unknown ModelConfig key {key!r}")
+        return cls(**d)
+
+    @classmethod
+    def preset(cls, name: str, **overrides) -> ModelConfig:
+        """'paper' (DiT hidden 1024, pretrained-AST layout), 'fast' (CPU-sized, the bundled model), 'tiny' (tests)."""
+        if name not in PRESETS:
+            raise ConfigError(f"unknown model preset {name!r} (expected one of {', '.join(PRESETS)})")
+        for key in overrides:
+            if key not in {f.name for f in dataclasses.fields(cls)}:
+                raise ConfigError(f"unknown ModelConfig key {key!r}")
+        return cls(**{**PRESETS[name], "preset_name": name, **overrides})
+
+
+PRESETS: dict[str, dict] = {
+    # Paper sizes where stated (DiT hidden 1024, 1000 steps linear 1e-4..0.1, pretrained AST on 128-bin fbank);
+    # the rest scaled to match.
+    "paper": dict(
+        ast_pretrained=True, ast_mel_bins=128, ast_frames=1024, ast_patch=(16, 16), ast_stride=(10, 10),
+        ast_hidden=768, ast_depth=12, ast_heads=12, d_audio=256, d_style=128, style_hidden=512, style_depth=4,
+        style_heads=8, d_cond=512, fusion_hidden=512, fusion_self_layers=4, fusion_cross_layers=2, fusion_heads=8,
+        style_tokens=8, hidden=1024, mlp_ratio=4.0, depth=8, heads=16, patch=2, frame_dim=512, max_frames=2048, window=240,
+        seed_frames=30,
+    ),  # fmt: skip
+    # CPU-sized: see the class defaults (the fast preset is the default configuration).
+    "fast": dict(),
+    "tiny": dict(
+        audio_channels=(8, 16, 16, 32), audio_window=9, ast_frames=16, ast_hidden=32, ast_depth=1, ast_heads=2,
+        d_audio=32, d_style=16, style_hidden=32, style_depth=1, style_heads=2, d_cond=32, fusion_hidden=32,
+        fusion_self_layers=1, fusion_cross_layers=1, fusion_heads=2, style_tokens=2, hidden=64, depth=2, heads=2,
+        frame_dim=32, max_frames=256, window=32, seed_frames=8,
+    ),  # fmt: skip
+}
+
+
+class GestureModel(nn.Module):
+    """The four components of the paper tied together; see the module docstring for CFG and seed handling."""
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        self.cfg = cfg
+        self.audio_encoder = DualStreamAudioEncoder(cfg)
+        self.style_encoder = StyleEncoder(
+            cfg.pose_dim, cfg.d_style, cfg.style_hidden, cfg.style_depth, cfg.style_heads, cfg.dropout
+        )
+        self.fusion = CrossAttentionFusion(
+            cfg.d_audio, cfg.d_style, cfg.d_cond, cfg.fusion_hidden, cfg.fusion_self_layers,
+            cfg.fusion_cross_layers, cfg.fusion_heads, cfg.style_tokens, cfg.window, cfg.dropout,
+        )  # fmt: skip
+        self.dit = GestureDiT(
+            cfg.pose_dim, cfg.d_cond, cfg.hidden, cfg.depth, cfg.heads, cfg.patch, cfg.frame_dim, cfg.mlp_ratio,
+            cfg.dropout, cfg.pos_embed, cfg.max_frames,
+        )  # fmt: skip
+        self.null_style = nn.Parameter(torch.zeros(cfg.d_style))
+        self.diffusion = GaussianDiffusion(cfg.diffusion_steps, cfg.beta_start, cfg.beta_end, cfg.schedule)
+        self.initialize_weights()
+
+    def initialize_weights(self):
+        """Components initialise themselves; the null style starts as a small random vector."""
+        nn.init.normal_(self.null_style, std=0.02)
+
+    # -- the four stages ----------------------------------------------------------------------------------------
+    def encode_audio(self, audio: dict[str, torch.Tensor]) -> torch.Tensor:
+        """{'mel' (B,T,80), 'energy' (B,T,1) | 'raw' (B,T,267), ['fbank' (B,T100,128)]} -> A (B, T, d_audio)."""
+        return self.audio_encoder(audio)
+
+    def encode_style(self, style_feats: torch.Tensor, sample: bool = True, temperature: float = 1.0, generator=None):
+        """Normalised style clip (B, Ts, P) -> (e (B, d_style), mu, logvar); temperature scales the posterior std."""
+        return self.style_encoder(style_feats, sample=sample, temperature=temperature, generator=generator)
+
+    def drop_style(self, e: torch.Tensor, drop: torch.Tensor | None) -> torch.Tensor:
+        """Replace rows of e where drop (B,) is True by the learned null style."""
+        if drop is None:
+            return e
+        return torch.where(drop.bool().view(-1, 1), self.null_style.to(e.dtype).expand_as(e), e)
+
+    def condition(self, audio_emb: torch.Tensor, style_emb: torch.Tensor | None) -> torch.Tensor:
+        """A (B,T,Da), e (B,Ds) or None (= null style, unconditional for CFG) -> c (B, T, d_cond)."""
+        if style_emb is None:
+            style_emb = self.null_style.to(audio_emb.dtype).expand(audio_emb.shape[0], -1)
+        return self.fusion(audio_emb, style_emb)
+
+    def denoise(self, x_t, t, c, seed=None, seed_mask=None) -> torch.Tensor:
+        """eps_theta(x_t (B,T,P), t (B,), c (B,T,Dc), seed (B,T,P), seed_mask (B,T,1)) -> eps_hat (B,T,P)."""
+        return self.dit(x_t, t, c, seed, seed_mask)
+
+    # -- training -----------------------------------------------------------------------------------------------
+    def default_seed_mask(self, batch: int, n_frames: int, device, generator=None) -> torch.Tensor:
+        """(B, T, 1) mask with the first seed_frames set, for a random seed_prob share of the batch."""
+        use = torch.rand(batch, generator=generator, device=device) < self.cfg.seed_prob
+        first = torch.arange(n_frames, device=device) < self.cfg.seed_frames
+        return (use[:, None] & first[None]).float()[..., None]
+
+    def forward_train(self, batch: dict) -> dict[str, torch.Tensor]:
+        """One diffusion training pass. batch: 'x0' (B,T,P) normalised motion, 'audio' dict, 'style' (B,Ts,P);
+        optional 'style_drop' (B,) bool, 'seed_mask' (B,T,1) (seed values are x0's), 't' (B,), 'noise' (B,T,P).
+
+        Returns eps_hat, eps, x_t, t, x0_hat, x0, mu, logvar, style_drop, seed_mask and recon_weight (B,) = ab_t:
+        losses on x0_hat should be weighted by it, since x0_hat is (x_t - sqrt(1-ab) eps_hat)/sqrt(ab) and
+        sqrt(ab_t) reaches ~1e-11 at t = 999 with the paper's schedule.
+        """
+        x0 = batch["x0"]
+        b, n_frames, _ = x0.shape
+        a = self.encode_audio(batch["audio"])
+        e, mu, logvar = self.encode_style(batch["style"], sample=True)
+        drop = batch.get("style_drop")
+        if drop is None and self.training and self.cfg.style_dropout > 0:
+            drop = torch.rand(b, device=x0.device) < self.cfg.style_dropout
+        c = self.condition(a, self.drop_style(e, drop))
+        seed_mask = batch.get("seed_mask")
+        if seed_mask is None:
+            seed_mask = self.default_seed_mask(b, n_frames, x0.device)
+        t = batch.get("t")
+        if t is None:
+            t = self.diffusion.sample_t(b, x0.device)
+        noise = batch.get("noise")
+        if noise is None:
+            noise = torch.randn_like(x0)
+        x_t = self.diffusion.q_sample(x0, t, noise)
+        eps_hat = self.denoise(x_t, t, c, x0, seed_mask)
+        return {
+            "eps_hat": eps_hat,
+            "eps": noise,
+            "x_t": x_t,
+            "t": t,
+            "x0_hat": self.diffusion.predict_x0(x_t, t, eps_hat),
+            "x0": x0,
+            "mu": mu,
+            "logvar": logvar,
+            "style_drop": drop if drop is not None else torch.zeros(b, dtype=torch.bool, device=x0.device),
+            "seed_mask": seed_mask,
+            "recon_weight": self.diffusion.recon_weight(t),
+        }
+
+    # -- sampling -----------------------------------------------------------------------------------------------
+    def make_model_fn(self, c, c_uncond=None, guidance_scale: float = 1.0, seed=None, seed_mask=None):
+        """model_fn(x_t, t) -> eps for GaussianDiffusion.sample; with c_uncond and g != 1 both passes run as one
+        batch and are mixed by classifier-free guidance."""
+        use_cfg = c_uncond is not None and guidance_scale != 1.0
+
+        def fn(x_t, t):
+            if not use_cfg:
+                return self.denoise(x_t, t, c, seed, seed_mask)
+            two = lambda v: None if v is None else torch.cat([v, v])  # noqa: E731
+            eps = self.denoise(two(x_t), two(t), torch.cat([c, c_uncond]), two(seed), two(seed_mask))
+            eps_c, eps_u = eps.chunk(2)
+            return guidance(eps_u, eps_c, guidance_scale)
+
+        return fn

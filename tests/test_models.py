@@ -1,0 +1,228 @@
+"""Model components: shapes, gradient flow to every parameter, adaLN-Zero identity, config, presets."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from gesture_core.errors import ConfigError
+from gesture_core.models import (
+    AudioSpectrogramTransformer,
+    GestureModel,
+    ModelConfig,
+    TimeDomainStream,
+    kl_divergence,
+)
+from gesture_core.models.dit import DiTBlock, blocked
+from gesture_core.models.style_encoder import StyleEncoder
+
+
+def _audio(b, t, fbank_frames=None, g=None):
+    d = {"mel": torch.randn(b, t, 80, generator=g), "energy": torch.randn(b, t, 1, generator=g),
+         "raw": torch.randn(b, t, 267, generator=g)}  # fmt: skip
+    if fbank_frames:
+        d["fbank"] = torch.randn(b, fbank_frames, 128, generator=g)
+    return d
+
+
+def _batch(cfg, b=2, t=None, ts=40):
+    t = t or cfg.window
+    g = torch.Generator().manual_seed(0)
+    return {"x0": torch.randn(b, t, cfg.pose_dim, generator=g), "audio": _audio(b, t, g=g),
+            "style": torch.randn(b, ts, cfg.pose_dim, generator=g)}  # fmt: skip
+
+
+@pytest.fixture
+def tiny():
+    torch.manual_seed(0)
+    return GestureModel(ModelConfig.preset("tiny"))
+
+
+def test_component_shapes(tiny):
+    cfg = tiny.cfg
+    b, t = 2, 37  # not a multiple of the patch or the window
+    a = tiny.encode_audio(_audio(b, t))
+    assert a.shape == (b, t, cfg.d_audio)
+    e, mu, logvar = tiny.encode_style(torch.randn(b, 300, cfg.pose_dim))  # longer than the attention block
+    assert e.shape == mu.shape == logvar.shape == (b, cfg.d_style)
+    c = tiny.condition(a, e)
+    assert c.shape == (b, t, cfg.d_cond)
+    assert tiny.condition(a, None).shape == (b, t, cfg.d_cond)
+    eps = tiny.denoise(torch.randn(b, t, cfg.pose_dim), torch.tensor([3, 900]), c)
+    assert eps.shape == (b, t, cfg.pose_dim)
+    seed_mask = torch.zeros(b, t, 1)
+    seed_mask[:, :8] = 1
+    eps2 = tiny.denoise(torch.randn(b, t, cfg.pose_dim), torch.tensor([3, 900]), c, torch.randn(b, t, cfg.pose_dim), seed_mask)
+    assert eps2.shape == (b, t, cfg.pose_dim)
+
+
+def test_forward_train_outputs(tiny):
+    out = tiny.forward_train(_batch(tiny.cfg))
+    b, t, p = 2, tiny.cfg.window, tiny.cfg.pose_dim
+    for k in ("eps_hat", "eps", "x_t", "x0_hat", "x0"):
+        assert out[k].shape == (b, t, p), k
+    assert out["t"].shape == (b,) and out["mu"].shape == (b, tiny.cfg.d_style)
+    assert out["recon_weight"].shape == (b,) and (out["recon_weight"] <= 1).all()
+    expect_x0 = tiny.diffusion.predict_x0(out["x_t"], out["t"], out["eps_hat"])
+    assert torch.allclose(out["x0_hat"], expect_x0)
+
+
+def test_time_stream_window_is_exact():
+    """Frame t's output depends on exactly frames t-N//2..t+N//2 (N = audio_window)."""
+    for n in (9, 13, 15):
+        net = TimeDomainStream(5, 4, window=n, channels=(4, 4, 4, 4), dropout=0.0).eval()
+        x = torch.randn(1, 40, 5, requires_grad=True)
+        net(x)[0, 20].sum().backward()
+        touched = (x.grad[0].abs().sum(-1) > 0).nonzero().flatten().tolist()
+        assert touched == list(range(20 - n // 2, 20 + n // 2 + 1))
+
+
+def test_ast_frame_features_long_input_linear():
+    ast = AudioSpectrogramTransformer(mel_bins=80, max_frames=16, patch=(16, 4), stride=(16, 4), hidden=32, depth=1,
+                                      heads=2).eval()  # fmt: skip
+    for s in (5, 16, 17, 100):
+        out = ast.frame_features(torch.randn(2, s, 80), s)
+        assert out.shape == (2, s, 32) and torch.isfinite(out).all()
+    assert ast.frame_features(torch.randn(1, 50, 80), 30).shape == (1, 30, 32)  # resampled to motion frames
+
+
+def test_style_encoder_temperature_and_kl():
+    enc = StyleEncoder(20, 8, hidden=16, depth=1, heads=2, dropout=0.0).eval()
+    x = torch.randn(3, 64, 20)
+    e0, mu, logvar = enc(x, sample=True, temperature=0.0)
+    assert torch.allclose(e0, mu)
+    e_mean, _, _ = enc(x, sample=False)
+    assert torch.allclose(e_mean, mu)
+    g1, g2 = torch.Generator().manual_seed(0), torch.Generator().manual_seed(0)
+    e1, _, _ = enc(x, temperature=1.0, generator=g1)
+    e2, _, _ = enc(x, temperature=2.0, generator=g2)
+    assert torch.allclose(e2 - mu, 2 * (e1 - mu), atol=1e-6)
+    assert kl_divergence(torch.zeros(4, 8), torch.zeros(4, 8)).item() == 0.0
+    mu_, lv_ = torch.randn(4, 8), torch.randn(4, 8)
+    expect = 0.5 * (mu_**2 + lv_.exp() - 1 - lv_).sum(-1).mean()
+    assert torch.allclose(kl_divergence(mu_, lv_), expect)
+
+
+def test_adaln_zero_blocks_identity_at_init(tiny):
+    blk = DiTBlock(32, 4)
+    blk.adaLN_modulation[-1].weight.data.zero_()
+    blk.adaLN_modulation[-1].bias.data.zero_()
+    x, c = torch.randn(2, 7, 32), torch.randn(2, 7, 32)
+    assert torch.equal(blk(x, c), x)
+    for blk in tiny.dit.blocks:  # the model's own blocks are zero-initialised
+        x, c = torch.randn(2, 5, tiny.cfg.hidden), torch.randn(2, 5, tiny.cfg.hidden)
+        assert torch.equal(blk(x, c), x)
+    c = torch.randn(1, 12, tiny.cfg.d_cond)
+    eps = tiny.denoise(torch.randn(1, 12, tiny.cfg.pose_dim), torch.tensor([10]), c)
+    assert torch.equal(eps, torch.zeros_like(eps))  # zero final layer
+
+
+def test_gradients_reach_every_parameter(tiny):
+    """Noise MSE + recon MAE on x0_hat + KL reaches all parameters of all four components and the null style.
+
+    Zero-initialised layers (adaLN-Zero, final layer) block gradients to everything upstream at step 0 by design,
+    so they are first given small random values, as any optimiser step would.
+    """
+    torch.manual_seed(1)
+    for p in tiny.parameters():
+        if p.detach().abs().max() == 0:
+            p.data.normal_(0, 0.02)
+    batch = _batch(tiny.cfg)
+    batch["style_drop"] = torch.tensor([True, False])
+    batch["seed_mask"] = tiny.default_seed_mask(2, tiny.cfg.window, "cpu") * 0 + 1  # seed channels in use
+    batch["seed_mask"][:, tiny.cfg.seed_frames :] = 0
+    batch["t"] = torch.tensor([10, 200])
+    out = tiny.forward_train(batch)
+    mse = (out["eps_hat"] - out["eps"]).pow(2).mean()
+    recon = (out["recon_weight"][:, None, None] * (out["x0_hat"] - out["x0"]).abs()).mean()
+    loss = mse + recon + 1e-3 * kl_divergence(out["mu"], out["logvar"])
+    loss.backward()
+    dead = [n for n, p in tiny.named_parameters() if p.grad is None or p.grad.abs().max() == 0]
+    assert not dead, dead
+    for comp in ("audio_encoder", "style_encoder", "fusion", "dit"):
+        assert any(n.startswith(comp) for n, _ in tiny.named_parameters())
+
+
+def test_style_drop_uses_null(tiny):
+    tiny.eval()
+    a = tiny.encode_audio(_audio(2, 16))
+    e, _, _ = tiny.encode_style(torch.randn(2, 32, tiny.cfg.pose_dim), sample=False)
+    dropped = tiny.drop_style(e, torch.tensor([True, False]))
+    assert torch.equal(dropped[0], tiny.null_style) and torch.equal(dropped[1], e[1])
+    assert torch.allclose(tiny.condition(a, dropped)[0], tiny.condition(a[:1], None)[0], atol=1e-6)
+
+
+def test_cfg_model_fn_and_sampling_deterministic(tiny):
+    tiny.eval()
+    for p in tiny.dit.parameters():  # make the output depend on c
+        if p.detach().abs().max() == 0:
+            p.data.normal_(0, 0.02)
+    cfg = tiny.cfg
+    with torch.no_grad():
+        a = tiny.encode_audio(_audio(1, cfg.window))
+        e, _, _ = tiny.encode_style(torch.randn(1, 40, cfg.pose_dim), sample=False)
+        c, cu = tiny.condition(a, e), tiny.condition(a, None)
+        x, t = torch.randn(1, cfg.window, cfg.pose_dim), torch.tensor([100])
+        fn = tiny.make_model_fn(c, cu, guidance_scale=2.5)
+        expect = cu_eps = tiny.denoise(x, t, cu)
+        expect = cu_eps + 2.5 * (tiny.denoise(x, t, c) - cu_eps)
+        assert torch.allclose(fn(x, t), expect, atol=1e-5)
+        shape = (1, cfg.window, cfg.pose_dim)
+        s1 = tiny.diffusion.sample(fn, shape, "dpmpp", steps=5, generator=torch.Generator().manual_seed(4))
+        s2 = tiny.diffusion.sample(fn, shape, "dpmpp", steps=5, generator=torch.Generator().manual_seed(4))
+        assert torch.equal(s1, s2) and torch.isfinite(s1).all()
+
+
+def test_blocked_attention_helper():
+    x = torch.randn(2, 10, 3)
+    xb, valid, nb = blocked(x, 4)
+    assert xb.shape == (6, 4, 3) and nb == 3 and valid.sum() == 20
+    assert torch.equal(xb.reshape(2, 12, 3)[:, :10], x)
+
+
+def test_config_roundtrip_and_errors():
+    for name in ("paper", "fast", "tiny"):
+        cfg = ModelConfig.preset(name)
+        assert ModelConfig.from_dict(cfg.to_dict()) == cfg
+    with pytest.raises(ConfigError, match="bogus"):
+        ModelConfig.from_dict({**ModelConfig.preset("tiny").to_dict(), "bogus": 1})
+    with pytest.raises(ConfigError, match="audio_input"):
+        ModelConfig.preset("tiny", audio_input="wav")
+    with pytest.raises(ConfigError, match="audio_window"):
+        ModelConfig.preset("tiny", audio_window=8)
+    with pytest.raises(ConfigError, match="preset"):
+        ModelConfig.preset("huge")
+    assert ModelConfig.preset("paper").hidden == 1024
+
+
+def test_raw_audio_input_switch():
+    torch.manual_seed(0)
+    m = GestureModel(ModelConfig.preset("tiny", audio_input="raw"))
+    audio = _audio(1, 20)
+    a = m.encode_audio(audio)
+    audio["mel"] = audio["mel"].clone()
+    audio["raw"] = audio["raw"] * 2
+    assert not torch.allclose(m.encode_audio(audio), a)
+
+
+def test_fast_preset_size_and_forward():
+    cfg = ModelConfig.preset("fast")
+    m = GestureModel(cfg).eval()
+    n_params = sum(p.numel() for p in m.parameters())
+    assert n_params * 4 <= 30e6, n_params  # bundled fp32 safetensors <= 30 MB
+    with torch.no_grad():
+        out = m.forward_train(_batch(cfg, b=1))
+    assert out["eps_hat"].shape == (1, cfg.window, cfg.pose_dim)
+
+
+def test_paper_preset_builds_and_runs():
+    """The paper sizes (pretrained-AST layout on a 128-bin fbank, DiT hidden 1024) at a short T."""
+    cfg = ModelConfig.preset("paper", depth=2, ast_depth=2, style_depth=1, fusion_self_layers=1)
+    m = GestureModel(cfg).eval()
+    t = 24
+    batch = _batch(cfg, b=1, t=t, ts=32)
+    batch["audio"] = _audio(1, t, fbank_frames=40)
+    with torch.no_grad():
+        out = m.forward_train(batch)
+    assert out["eps_hat"].shape == (1, t, cfg.pose_dim) and torch.isfinite(out["x0_hat"]).all()
+    assert m.dit.hidden == 1024 and m.audio_encoder.freq_stream.n_freq * m.audio_encoder.freq_stream.n_time == 1212
