@@ -371,15 +371,26 @@ def euler_to_quat(angles, order: str = "ZYX", degrees: bool = False):
     ops, angles = _ops(angles)
     if degrees:
         angles = angles * (math.pi / 180.0)
-    q = None
-    for i, axis in enumerate(order):
-        half = angles[..., i] / 2
-        zero = half * 0
-        comps = [ops.cos(half), zero, zero, zero]
-        comps[1 + _AXIS[axis]] = ops.sin(half)
-        qi = ops.stack(comps)
-        q = qi if q is None else quat_mul(q, qi)
-    return q
+    i, j, k = (_AXIS[a] for a in order)
+    p = 1.0 if (j - i) % 3 == 1 else -1.0  # e_i x e_j = p e_k
+    # NumPy: components first and contiguous, which is several times faster on big (F, J, 3) batches
+    half = np.moveaxis(angles, -1, 0) * 0.5 if ops is _NP else angles / 2
+    c, s = ops.cos(half), ops.sin(half)
+    c0, c1, c2 = (c[0], c[1], c[2]) if ops is _NP else _unbind(c)
+    s0, s1, s2 = (s[0], s[1], s[2]) if ops is _NP else _unbind(s)
+    # closed form of q_i(a0) * q_j(a1) * q_k(a2); one pass instead of two general products
+    cc, ss, sc, cs = c0 * c1, s0 * s1, s0 * c1, c0 * s1
+    comps = [None] * 4
+    comps[0] = cc * c2 - p * ss * s2
+    comps[1 + i] = sc * c2 + p * cs * s2
+    comps[1 + j] = cs * c2 - p * sc * s2
+    comps[1 + k] = cc * s2 + p * ss * c2
+    if ops is _NP:
+        out = np.empty(angles.shape[:-1] + (4,), dtype=comps[0].dtype)
+        for n, comp in enumerate(comps):
+            out[..., n] = comp
+        return out
+    return ops.stack(comps)
 
 
 def quat_to_euler(q, order: str = "ZYX", degrees: bool = False):

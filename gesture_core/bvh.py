@@ -1,0 +1,427 @@
+"""BVH reading and writing: any channel layout per joint, End Sites, and fast bulk parsing of the MOTION block.
+
+The skeleton keeps each joint's channel list so that writing a read file reproduces its layout. Euler
+channels compose in the order listed (intrinsic): "Zrotation Yrotation Xrotation" is R = Rz @ Ry @ Rx.
+A joint's position channels replace its rest offset (for the root they give the world position).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import re
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+from .errors import BVHError
+from .motion import Motion
+from .rotations import euler_to_quat, quat_mul, quat_normalize, quat_to_euler
+from .skeleton import JOINT_CHANNELS, ROOT_CHANNELS, Skeleton
+
+_CHANNEL_NAMES = {f"{a}{k}".lower(): f"{a}{k}" for a in "XYZ" for k in ("position", "rotation")}
+_MOTION_RE = re.compile(r"^[ \t]*MOTION\b", re.MULTILINE)
+_FRAMES_RE = re.compile(r"[ \t]*Frames[ \t]*:[ \t]*(\S*)[ \t]*\r?$")
+_FRAME_TIME_RE = re.compile(r"[ \t]*Frame[ \t]+Time[ \t]*:[ \t]*(\S*)[ \t]*\r?$")
+
+
+def read_bvh(path) -> Motion:
+    """Read a BVH file into a Motion whose skeleton carries the file's channels and End Sites."""
+    path = Path(path)
+    try:
+        data = path.read_bytes()
+    except FileNotFoundError:
+        raise BVHError(path, "file not found") from None
+    except OSError as e:
+        raise BVHError(path, f"cannot read file ({e.strerror or e})") from None
+    if b"\x00" in data[:65536]:
+        raise BVHError(path, "binary file, not a text BVH")
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError:
+        text = data.decode("latin-1")  # joint names in legacy encodings; the structure is ASCII
+    return parse_bvh_text(text, path)
+
+
+# --- hierarchy -----------------------------------------------------------------------------------
+
+
+def _tokens(text: str):
+    """(token, line number) pairs; braces are tokens even when glued to a name."""
+    for lineno, line in enumerate(text.splitlines(), 1):
+        for tok in line.replace("{", " { ").replace("}", " } ").split():
+            yield tok, lineno
+
+
+class _Hierarchy:
+    def __init__(self):
+        self.names: list[str] = []
+        self.parents: list[int] = []
+        self.offsets: list[list[float]] = []
+        self.channels: list[tuple[str, ...]] = []
+        self.end_sites: dict[int, np.ndarray] = {}
+
+
+def _parse_hierarchy(text: str, path, motion_found: bool) -> _Hierarchy:
+    h = _Hierarchy()
+    toks = _tokens(text)
+    last_line = max(1, text.count("\n") + (0 if text.endswith("\n") else 1))
+
+    def nxt(what):
+        try:
+            return next(toks)
+        except StopIteration:
+            raise _eof(what) from None
+
+    def _eof(what):
+        if stack:
+            kind, name, line = stack[-1]
+            label = "End Site" if kind == "end" else f"joint {name!r}"
+            if motion_found:
+                return BVHError(
+                    path,
+                    f"unbalanced braces: MOTION reached while the '{{' of {label} (line {line}) is still open",
+                    last_line,
+                )
+            return BVHError(
+                path,
+                f"truncated hierarchy: file ends inside {label} (its '{{' at line {line} is never closed)",
+                last_line,
+            )
+        return BVHError(path, f"truncated hierarchy: file ends while expecting {what}", last_line)
+
+    def number(what):
+        tok, line = nxt(what)
+        try:
+            v = float(tok)
+        except ValueError:
+            raise BVHError(path, f"expected a number for {what}, got {tok!r}", line) from None
+        if not math.isfinite(v):
+            raise BVHError(path, f"{what} is not finite ({tok})", line)
+        return v
+
+    stack: list[tuple[str, str, int]] = []  # (kind, name, line of '{'); kind "joint" or "end"
+    joint_stack: list[int] = []
+    tok, line = nxt("HIERARCHY")
+    if tok.upper() != "HIERARCHY":
+        raise BVHError(path, f"not a BVH file: expected 'HIERARCHY', found {tok[:40]!r}", line)
+    tok, line = nxt("ROOT")
+    if tok.upper() != "ROOT":
+        raise BVHError(path, f"expected 'ROOT' after HIERARCHY, found {tok[:40]!r}", line)
+    pending = ("joint", *nxt("a root joint name"), -1)
+    while True:
+        if pending is not None:
+            kind, name, name_line, parent = pending
+            pending = None
+            tok, line = nxt("'{'")
+            if tok != "{":
+                raise BVHError(
+                    path,
+                    f"expected '{{' after {'End Site' if kind == 'end' else 'joint ' + repr(name)}, found {tok!r}",
+                    line,
+                )
+            stack.append((kind, name, line))
+            if kind == "joint":
+                if name in h.names:
+                    raise BVHError(path, f"duplicate joint name {name!r}", name_line)
+                h.names.append(name)
+                h.parents.append(parent)
+                h.offsets.append([0.0, 0.0, 0.0])
+                h.channels.append(())
+                joint_stack.append(len(h.names) - 1)
+            continue
+        tok, line = nxt("'}'")
+        key = tok.upper()
+        kind = stack[-1][0]
+        if key == "OFFSET":
+            off = [number("OFFSET x"), number("OFFSET y"), number("OFFSET z")]
+            if kind == "end":
+                h.end_sites[joint_stack[-1]] = np.array(off)
+            else:
+                h.offsets[joint_stack[-1]] = off
+        elif key == "CHANNELS" and kind == "joint":
+            ctok, cline = nxt("the channel count")
+            if not ctok.isdigit() or int(ctok) > 6:
+                raise BVHError(path, f"CHANNELS count must be 0-6, got {ctok!r}", cline)
+            chans = []
+            for _ in range(int(ctok)):
+                c, cl = nxt("a channel name")
+                if c.lower() not in _CHANNEL_NAMES:
+                    raise BVHError(path, f"unknown channel {c!r} (expected X/Y/Z position or rotation)", cl)
+                chans.append(_CHANNEL_NAMES[c.lower()])
+            if len(set(chans)) != len(chans):
+                raise BVHError(path, f"joint {stack[-1][1]!r} repeats a channel: {' '.join(chans)}", cline)
+            h.channels[joint_stack[-1]] = tuple(chans)
+        elif key == "JOINT" and kind == "joint":
+            pending = ("joint", *nxt("a joint name"), joint_stack[-1])
+        elif key == "END" and kind == "joint":
+            site, sl = nxt("'Site'")
+            if site.upper() != "SITE":
+                raise BVHError(path, f"expected 'End Site', found 'End {site}'", sl)
+            pending = ("end", "End Site", sl, joint_stack[-1])
+        elif tok == "}":
+            kind, _, _ = stack.pop()
+            if kind == "joint":
+                joint_stack.pop()
+            if not stack:
+                break
+        elif key == "ROOT":
+            raise BVHError(path, "unbalanced braces: a second ROOT starts inside the first joint's '{'", line)
+        else:
+            raise BVHError(
+                path,
+                f"unexpected {tok[:40]!r} inside {'End Site' if kind == 'end' else 'joint ' + repr(stack[-1][1])}",
+                line,
+            )
+    # anything after the root's closing brace
+    for tok, line in toks:
+        if tok == "}":
+            raise BVHError(path, "unbalanced braces: '}' after the root joint was closed", line)
+        if tok.upper() == "ROOT":
+            raise BVHError(path, "more than one ROOT: only single-rooted skeletons are supported", line)
+        raise BVHError(path, f"unexpected {tok[:40]!r} after the hierarchy (expected MOTION)", line)
+    return h
+
+
+# --- motion block --------------------------------------------------------------------------------
+
+
+def _header_value(line, regex, label, path, lineno):
+    m = regex.match(line)
+    if m is None:
+        raise BVHError(path, f"missing '{label}' line after MOTION (found {line.strip()[:60]!r})", lineno)
+    return m.group(1)
+
+
+def _diagnose_rows(lines, first_line, n_cols, path):
+    """Slow path, only when the bulk parse failed: find the first bad line and say what is wrong."""
+    for i, line in enumerate(lines):
+        toks = line.split()
+        if not toks:
+            continue
+        for t in toks:
+            try:
+                v = float(t)
+            except ValueError:
+                raise BVHError(path, f"non-numeric value {t[:40]!r} in frame data", first_line + i) from None
+            if not math.isfinite(v):
+                raise BVHError(path, f"non-finite value {t!r} in frame data", first_line + i)
+        if len(toks) != n_cols:
+            raise BVHError(
+                path, f"frame row has {len(toks)} values, the hierarchy's channels need {n_cols}", first_line + i
+            )
+    raise BVHError(path, "frame data could not be parsed", first_line)
+
+
+def _parse_rows(body: str, first_line: int, n_cols: int, path) -> np.ndarray:
+    """(rows, n_cols) float64 from the frame lines; one np.fromstring per line (C speed, row lengths checked)."""
+    lines = body.splitlines()
+    while lines and not lines[-1].strip():
+        lines.pop()
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")  # numpy warns (future: raises) when a line has a non-number
+            rows = [np.fromstring(line, dtype=np.float64, sep=" ") for line in lines]
+    except (DeprecationWarning, ValueError):
+        _diagnose_rows(lines, first_line, n_cols, path)
+    lens = np.fromiter(map(len, rows), dtype=np.int64, count=len(rows))
+    bad = np.flatnonzero(lens != n_cols)
+    keep = np.ones(len(rows), dtype=bool)
+    for i in bad:  # blank lines inside the data are tolerated; anything else is a bad row
+        if lens[i] == 0 and not lines[i].strip():
+            keep[i] = False
+        else:
+            _diagnose_rows(lines[i : i + 1], first_line + int(i), n_cols, path)
+    if not keep.all():
+        rows = [r for r, k in zip(rows, keep) if k]
+        idx = np.flatnonzero(keep)
+    else:
+        idx = None
+    data = np.stack(rows) if rows else np.zeros((0, n_cols))
+    finite = np.isfinite(data)
+    if not finite.all():
+        r = int(np.flatnonzero(~finite.all(axis=1))[0])
+        c = int(np.flatnonzero(~finite[r])[0])
+        row_line = first_line + (int(idx[r]) if idx is not None else r)
+        raise BVHError(path, f"non-finite value ({data[r, c]}) in frame data, column {c + 1}", row_line)
+    return data
+
+
+def parse_bvh_text(text: str, path="<memory>") -> Motion:
+    """Parse BVH text; errors are BVHError naming `path` and, where one applies, the line."""
+    if "\x00" in text[:65536]:
+        raise BVHError(path, "binary file, not a text BVH")
+    if not text or text.isspace():  # isspace stops at the first visible character
+        raise BVHError(path, "empty file")
+    m = _MOTION_RE.search(text)
+    head = text if m is None else text[: m.start()]
+    h = _parse_hierarchy(head, path, motion_found=m is not None)
+    if m is None:
+        raise BVHError(path, "missing MOTION section after the hierarchy")
+    motion_line = text.count("\n", 0, m.start()) + 1
+
+    # "Frames:" and "Frame Time:" lines, then the data rows
+    pos = m.end()
+    nl = text.find("\n", pos)
+    pos = len(text) if nl < 0 else nl + 1
+    header = []
+    while len(header) < 2 and pos < len(text):
+        nl = text.find("\n", pos)
+        end = len(text) if nl < 0 else nl
+        if text[pos:end].strip():
+            header.append((text[pos:end], text.count("\n", 0, pos) + 1))
+        pos = end + 1
+    if not header:
+        raise BVHError(path, "missing 'Frames:' line after MOTION", motion_line)
+    frames_line = header[0][1]
+    frames_tok = _header_value(header[0][0], _FRAMES_RE, "Frames:", path, frames_line)
+    if not frames_tok.isdigit():
+        raise BVHError(path, f"'Frames:' must be a whole number, got {frames_tok!r}", frames_line)
+    n_frames = int(frames_tok)
+    if len(header) < 2:
+        raise BVHError(path, "missing 'Frame Time:' line after 'Frames:'", frames_line)
+    ft_line = header[1][1]
+    ft_tok = _header_value(header[1][0], _FRAME_TIME_RE, "Frame Time:", path, ft_line)
+    try:
+        frame_time = float(ft_tok)
+    except ValueError:
+        raise BVHError(path, f"'Frame Time:' is not a number ({ft_tok!r})", ft_line) from None
+    if not (math.isfinite(frame_time) and frame_time > 0):
+        raise BVHError(path, f"'Frame Time:' must be positive, got {ft_tok}", ft_line)
+    if n_frames == 0:
+        raise BVHError(path, "the file has zero frames ('Frames: 0')", frames_line)
+
+    n_cols = sum(len(c) for c in h.channels)
+    if n_cols == 0:
+        raise BVHError(path, "the hierarchy declares no channels, so there is no motion to read")
+    data = _parse_rows(text[pos:], ft_line + 1, n_cols, path) if pos < len(text) else np.zeros((0, n_cols))
+    if len(data) != n_frames:
+        raise BVHError(path, f"'Frames: {n_frames}' but the file has {len(data)} frame rows", frames_line)
+
+    skel = Skeleton(h.names, h.parents, h.offsets, h.end_sites, [tuple(c) for c in h.channels])
+    positions, rotations = _channels_to_motion(skel, data)
+    return Motion(skel, _fps_from_frame_time(frame_time), positions, rotations)
+
+
+def _fps_from_frame_time(frame_time: float) -> float:
+    """1 / frame_time, snapped to a whole rate when the file merely rounded it (0.0166667 -> 60, not 59.99988)."""
+    fps = 1.0 / frame_time
+    whole = round(fps)
+    return float(whole) if whole > 0 and abs(fps - whole) < 1e-4 * fps else fps
+
+
+def _channels_to_motion(skel: Skeleton, data: np.ndarray):
+    """Frame rows (F, C) -> local positions (F, J, 3) and rotations (F, J, 4), grouped by Euler order."""
+    n, j = len(data), skel.n_joints
+    positions = np.empty((n, j, 3))
+    positions[:] = skel.offsets
+    rotations = np.zeros((n, j, 4))
+    rotations[..., 0] = 1.0
+    by_order: dict[str, tuple[list[int], list[int]]] = {}
+    col = 0
+    for ji, chans in enumerate(skel.channels):
+        rot_cols, rot_axes = [], ""
+        for c in chans:
+            axis = "XYZ".index(c[0])
+            if c.endswith("position"):
+                positions[:, ji, axis] = data[:, col]
+            else:
+                rot_cols.append(col)
+                rot_axes += c[0]
+            col += 1
+        if len(rot_axes) == 3:
+            joints, cols = by_order.setdefault(rot_axes, ([], []))
+            joints.append(ji)
+            cols.extend(rot_cols)
+        elif rot_axes:  # one or two rotation channels: compose the single-axis turns in the listed order
+            q = rotations[:, ji]
+            for c, axis in zip(rot_cols, rot_axes):
+                half = np.radians(data[:, c]) / 2
+                qa = np.zeros((n, 4))
+                qa[:, 0] = np.cos(half)
+                qa[:, 1 + "XYZ".index(axis)] = np.sin(half)
+                q = quat_mul(q, qa)
+            rotations[:, ji] = quat_normalize(q)
+    for order, (joints, cols) in by_order.items():
+        angles = data[:, cols].reshape(n, len(joints), 3)
+        rotations[:, joints] = euler_to_quat(angles, order, degrees=True)
+    return positions, rotations
+
+
+# --- writing -------------------------------------------------------------------------------------
+
+
+def _default_channels(n_joints: int) -> list[tuple[str, ...]]:
+    return [ROOT_CHANNELS] + [JOINT_CHANNELS] * (n_joints - 1)
+
+
+def _fmt(v) -> str:
+    return f"{float(v):.6f}"
+
+
+def write_bvh(motion: Motion, path, channels=None) -> None:
+    """Write `motion` as BVH text.
+
+    channels: per-joint channel tuples; default the skeleton's own (as read), which for a skeleton
+    without channel info are root 6 (X/Y/Zposition Z/Y/Xrotation) and others 3 (Z/Y/Xrotation).
+    Values get 6 decimals (degrees and the skeleton's unit), far below the 1e-4 round-trip tolerance.
+    """
+    skel = motion.skeleton
+    chans = channels if channels is not None else (skel.channels or _default_channels(skel.n_joints))
+    chans = [tuple(_CHANNEL_NAMES.get(str(c).lower(), c) for c in cs) for cs in chans]
+    if len(chans) != skel.n_joints:
+        raise ValueError(f"write_bvh: {len(chans)} channel lists for {skel.n_joints} joints")
+    for ji, cs in enumerate(chans):
+        bad = [c for c in cs if c not in _CHANNEL_NAMES.values()]
+        rot = "".join(c[0] for c in cs if c.endswith("rotation"))
+        if bad or len(set(cs)) != len(cs) or len(rot) not in (0, 3):
+            raise ValueError(
+                f"write_bvh: joint {skel.names[ji]!r} needs 0 or 3 distinct rotation channels and known names, got {cs}"
+            )
+
+    n = motion.n_frames
+    columns = []
+    for ji, cs in enumerate(chans):
+        rot_order = "".join(c[0] for c in cs if c.endswith("rotation"))
+        euler = quat_to_euler(motion.rotations[:, ji], rot_order, degrees=True) if rot_order else None
+        for c in cs:
+            axis = "XYZ".index(c[0])
+            if c.endswith("position"):
+                columns.append(motion.positions[:, ji, axis])
+            else:
+                columns.append(euler[:, rot_order.index(c[0])])
+    data = np.stack(columns, axis=1) if columns else np.zeros((n, 0))
+
+    out = ["HIERARCHY"]
+    children = [[] for _ in range(skel.n_joints)]
+    for ji, p in enumerate(skel.parents):
+        if p >= 0:
+            children[p].append(ji)
+
+    def emit(ji, depth):
+        ind = "\t" * depth
+        out.append(f"{ind}{'ROOT' if depth == 0 else 'JOINT'} {skel.names[ji]}")
+        out.append(f"{ind}{{")
+        out.append(f"{ind}\tOFFSET {' '.join(_fmt(v) for v in skel.offsets[ji])}")
+        out.append(f"{ind}\tCHANNELS {len(chans[ji])}{''.join(' ' + c for c in chans[ji])}")
+        for c in children[ji]:
+            emit(c, depth + 1)
+        if ji in skel.end_sites:
+            out.append(f"{ind}\tEnd Site")
+            out.append(f"{ind}\t{{")
+            out.append(f"{ind}\t\tOFFSET {' '.join(_fmt(v) for v in np.asarray(skel.end_sites[ji]).reshape(3))}")
+            out.append(f"{ind}\t}}")
+        out.append(f"{ind}}}")
+
+    # iterative order would be nicer for deep rigs, but BVH rigs are shallow (tens of levels)
+    emit(0, 0)
+    out.append("MOTION")
+    out.append(f"Frames: {n}")
+    out.append(f"Frame Time: {1.0 / motion.fps:.10f}")
+    row_fmt = " ".join(["%.6f"] * data.shape[1])
+    data = np.where(np.abs(data) < 5e-7, 0.0, data)  # no "-0.000000"
+    body = "\n".join(row_fmt % tuple(r) for r in data.tolist())
+    text = "\n".join(out) + "\n" + body + "\n"
+    with open(os.fspath(path), "w", encoding="utf-8", newline="\n") as f:
+        f.write(text)
