@@ -1,0 +1,113 @@
+"""The Gesture tab of the 3D Viewport sidebar: target, audio, style, sampling, backend status, progress."""
+
+from __future__ import annotations
+
+import bpy
+
+from gesture_core.errors import GestureError
+
+
+def _armature_status(context, settings):
+    """(object or None, message or None): the armature that would be animated, or why there is none."""
+    from . import operators
+
+    try:
+        return operators.resolve_armature(context, settings.armature.name if settings.armature else None), None
+    except GestureError as e:
+        return None, " ".join(str(e).split())
+
+
+def _wrapped(layout, text: str, icon: str = "NONE", width: int = 48):
+    import textwrap
+
+    lines = textwrap.wrap(text, width) or [""]
+    col = layout.column(align=True)
+    for i, line in enumerate(lines):
+        col.label(text=line, icon=icon if i == 0 else "BLANK1")
+
+
+class GESTURE_PT_main(bpy.types.Panel):
+    bl_label = "Speech Gestures"
+    bl_idname = "GESTURE_PT_main"
+    bl_space_type = "VIEW_3D"
+    bl_region_type = "UI"
+    bl_category = "Gesture"
+
+    def draw(self, context):
+        from . import operators, preferences
+
+        layout = self.layout
+        s = getattr(context.scene, "gesture_settings", None)
+        if s is None:
+            layout.label(text="Add-on settings not registered", icon="ERROR")
+            return
+
+        box = layout.box()
+        box.label(text="Target", icon="ARMATURE_DATA")
+        box.prop(s, "armature")
+        ob, problem = _armature_status(context, s)
+        if ob is not None:
+            box.label(text=f"Animating {ob.name!r} (75 ZeroEGGS bones)", icon="CHECKMARK")
+        else:
+            _wrapped(box, problem, "ERROR")
+            box.operator("gesture.add_zeggs_armature", text="Add ZeroEGGS Armature", icon="ADD")
+
+        box = layout.box()
+        box.label(text="Speech", icon="SOUND")
+        box.row().prop(s, "audio_source", expand=True)
+        if s.audio_source == "STRIP":
+            box.prop(s, "audio_strip")
+        else:
+            box.prop(s, "audio_file")
+            box.prop(s, "audio_start")
+
+        box = layout.box()
+        box.label(text="Style", icon="POSE_HLT")
+        box.row().prop(s, "style_source", expand=True)
+        if s.style_source == "ACTION":
+            box.prop(s, "style_action", text="")
+            row = box.row(align=True)
+            row.prop(s, "style_use_range")
+            sub = row.row(align=True)
+            sub.enabled = s.style_use_range
+            sub.prop(s, "style_frame_start")
+            sub.prop(s, "style_frame_end")
+        else:
+            box.prop(s, "style_label")
+        box.prop(s, "use_blend")
+        if s.use_blend:
+            box.row().prop(s, "blend_source", expand=True)
+            box.prop(s, "blend_action" if s.blend_source == "ACTION" else "blend_label", text="")
+            box.prop(s, "blend_weight")
+
+        box = layout.box()
+        box.label(text="Sampling", icon="SETTINGS")
+        col = box.column(align=True)
+        for name in ("seed", "takes", "sampler", "steps", "guidance", "temperature"):
+            col.prop(s, name)
+        box.prop(s, "push_to_nla")
+
+        choice = preferences.backend_choice(context)
+        if choice.ok:
+            layout.label(text=f"Backend: {choice.kind}", icon="CHECKMARK")
+        else:
+            box = layout.box()
+            box.label(text="No generation backend", icon="ERROR")
+            _wrapped(box, choice.advice())
+
+        runner = operators.active_runner()
+        if runner is not None and runner.busy:
+            text = f"Generating {100 * runner.fraction:.0f}%"
+            if hasattr(layout, "progress"):  # UILayout.progress: Blender 4.0+
+                layout.progress(factor=runner.fraction, text=text)
+            else:
+                layout.label(text=text)
+            layout.operator("gesture.cancel", text="Cancel", icon="CANCEL")
+        else:
+            row = layout.row()
+            row.scale_y = 1.5
+            row.enabled = choice.ok
+            row.operator("gesture.generate", icon="PLAY")
+
+
+classes = (GESTURE_PT_main,)

@@ -1,0 +1,128 @@
+"""Per-scene generation settings (Scene.gesture_settings), drawn by the panel and read by the operator.
+
+Dynamic enum items (sound strips, checkpoint labels) are cached in module lists: Blender keeps only
+pointers to the item strings, so the Python strings must outlive the callback.
+"""
+
+from __future__ import annotations
+
+import bpy
+from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty, PointerProperty, StringProperty
+
+NO_ITEM = "__none__"
+_strip_items: list = []
+_label_items: list = []
+
+
+def _sound_strip_items(self, context):
+    from . import compat
+
+    scene = getattr(context, "scene", None)
+    names = sorted(s.name for s in compat.sequencer_strips(scene) if s.type == "SOUND") if scene else []
+    _strip_items[:] = [(NO_ITEM, "(active sound strip)", "Use the active sound strip, or the only one")]
+    _strip_items.extend((n, n, f"Sound strip {n!r}") for n in names)
+    return _strip_items
+
+
+def _label_enum_items(self, context):
+    from . import backend, preferences
+
+    labels = backend.checkpoint_labels(preferences.checkpoint_path(context))
+    _label_items[:] = [(NO_ITEM, "(no labels in checkpoint)", "")] if not labels else []
+    _label_items.extend((n, n, f"Style label {n!r} stored in the checkpoint") for n in labels)
+    return _label_items
+
+
+def _is_armature(self, ob):
+    return ob.type == "ARMATURE"
+
+
+STYLE_SOURCES = [
+    ("ACTION", "Action", "An action in this file (e.g. a BVH imported with Blender's importer, or an earlier take)"),
+    ("LABEL", "Label", "A style label stored in the checkpoint"),
+]
+SAMPLER_ITEMS = [
+    ("dpmpp", "DPM++", "Fast: 12 steps by default"),
+    ("ddim", "DDIM", "50 steps by default"),
+    ("ddpm", "DDPM", "Every diffusion step, as in the paper (slow)"),
+]
+
+
+class GESTURE_PG_settings(bpy.types.PropertyGroup):
+    armature: PointerProperty(
+        name="Armature",
+        type=bpy.types.Object,
+        poll=_is_armature,
+        description="ZeroEGGS armature to animate (empty: the active object, or the only ZeroEGGS armature)",
+    )
+    audio_source: EnumProperty(
+        name="Audio",
+        items=[("STRIP", "Sound Strip", "A sound strip of the scene's Video Sequencer"), ("FILE", "File", "An audio file")],
+        default="STRIP",
+    )
+    audio_strip: EnumProperty(name="Strip", items=_sound_strip_items, description="Sound strip with the speech")
+    audio_file: StringProperty(name="Audio File", subtype="FILE_PATH", description="Speech audio (// = relative to the .blend)")
+    audio_start: IntProperty(name="Start Frame", default=1, description="Scene frame where an audio file starts")
+
+    style_source: EnumProperty(name="Style", items=STYLE_SOURCES, default="ACTION")
+    style_action: PointerProperty(name="Style Action", type=bpy.types.Action, description="Example motion of the style")
+    style_use_range: BoolProperty(name="Frame Range", default=False, description="Use only part of the style action")
+    style_frame_start: IntProperty(name="Start", default=1)
+    style_frame_end: IntProperty(name="End", default=250)
+    style_label: EnumProperty(name="Label", items=_label_enum_items)
+
+    use_blend: BoolProperty(name="Blend", default=False, description="Blend a second style into the first")
+    blend_source: EnumProperty(name="Blend Style", items=STYLE_SOURCES, default="LABEL")
+    blend_action: PointerProperty(name="Blend Action", type=bpy.types.Action)
+    blend_label: EnumProperty(name="Blend Label", items=_label_enum_items)
+    blend_weight: FloatProperty(name="Weight", default=0.5, min=0.0, max=1.0, subtype="FACTOR")
+
+    seed: IntProperty(name="Seed", default=0, min=0)
+    takes: IntProperty(name="Takes", default=1, min=1, max=16, description="Takes with seeds seed, seed+1, ...")
+    sampler: EnumProperty(name="Sampler", items=SAMPLER_ITEMS, default="dpmpp")
+    steps: IntProperty(name="Steps", default=0, min=0, description="Sampling steps (0: the sampler's default)")
+    guidance: FloatProperty(name="Guidance", default=1.0, min=0.0, soft_max=5.0, description="Style guidance (1: off)")
+    temperature: FloatProperty(name="Temperature", default=1.0, min=0.0, soft_max=2.0, description="Style spread (0: mean)")
+    push_to_nla: BoolProperty(name="Push to NLA", default=False, description="Put each take on its own NLA track")
+
+
+classes = (GESTURE_PG_settings,)
+
+
+def register_extra():
+    bpy.types.Scene.gesture_settings = PointerProperty(type=GESTURE_PG_settings)
+
+
+def unregister_extra():
+    if hasattr(bpy.types.Scene, "gesture_settings"):
+        del bpy.types.Scene.gesture_settings
+
+
+def keywords(settings) -> dict:
+    """The settings as plain keywords for operators.prepare_job (names match its parameters)."""
+
+    def opt(v):
+        return None if v in ("", NO_ITEM) else v
+
+    def style(src, action, label):
+        return {"kind": src, "action": action.name if (src == "ACTION" and action) else None,
+                "label": opt(label) if src == "LABEL" else None}  # fmt: skip
+
+    kw = {
+        "armature": settings.armature.name if settings.armature else None,
+        "audio_strip": opt(settings.audio_strip) if settings.audio_source == "STRIP" else None,
+        "audio_file": settings.audio_file if settings.audio_source == "FILE" else None,
+        "audio_start": settings.audio_start,
+        "style": style(settings.style_source, settings.style_action, settings.style_label),
+        "style_range": (settings.style_frame_start, settings.style_frame_end) if settings.style_use_range else None,
+        "blend": style(settings.blend_source, settings.blend_action, settings.blend_label) if settings.use_blend else None,
+        "blend_weight": settings.blend_weight,
+        "seed": settings.seed,
+        "takes": settings.takes,
+        "sampler": settings.sampler,
+        "steps": settings.steps or None,
+        "guidance": settings.guidance,
+        "temperature": settings.temperature,
+        "push_to_nla": settings.push_to_nla,
+    }
+    return kw
