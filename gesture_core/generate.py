@@ -149,7 +149,7 @@ def _resample_motion(motion: Motion, fps: float) -> Motion:
     i1 = np.clip(i0 + 1, 0, motion.n_frames - 1)
     a = (src - i0)[:, None]
     pos = motion.positions[i0] * (1 - a[..., None]) + motion.positions[i1] * a[..., None]
-    rot = quat_slerp(motion.rotations[i0], motion.rotations[i1], np.broadcast_to(a, motion.rotations.shape[:2]))
+    rot = quat_slerp(motion.rotations[i0], motion.rotations[i1], np.broadcast_to(a, (n, motion.skeleton.n_joints)))
     return Motion(motion.skeleton, fps, pos, rot)
 
 
