@@ -138,7 +138,7 @@ def read_info(info: Path, clean: Path) -> list[TakeRow]:
 def canonical_motion(motion: Motion, path: Path, canon: Skeleton) -> Motion:
     """Put a take on the canonical skeleton: same joints (reordered by name), canonical rest offsets."""
     names = motion.skeleton.names
-    missing = canon.missing_joints(names)
+    missing = motion.skeleton.missing_joints(canon.names)
     extra = [n for n in names if n not in set(canon.names)]
     if missing or extra:
         parts = []
@@ -174,9 +174,8 @@ def _check_lengths(n_motion: int, n_audio: int, path: Path, max_s: float, max_fr
 
 def process_take(row: TakeRow, canon: Skeleton, max_s: float, max_frac: float):
     """(features, mirrored features, audio feature dict) for one take, trimmed to a common length."""
-    from gesture_core.bvh import read_bvh
-
     from gesture_core import audio as gaudio
+    from gesture_core.bvh import read_bvh
     from gesture_core.features import mirror, motion_to_features, normalize_facing
 
     try:

@@ -36,7 +36,7 @@ from gesture_core.errors import ConfigError, GestureError
 DEFAULTS: dict = {
     "data": "data/prepared",  # prepared corpus (python -m training.prepare_zeggs)
     "out": "runs/train",  # run folder
-    "model": {"preset": "fast"},  # ModelConfig preset + any ModelConfig field overrides
+    "model": {"preset": "fast"},  # ModelConfig preset + field overrides (incl. style_dropout, seed_prob, diffusion)
     "steps": 10000,
     "batch_size": 32,  # global batch (split over DDP ranks)
     "lr": 1e-4,
@@ -45,16 +45,11 @@ DEFAULTS: dict = {
     "weight_decay": 0.0,
     "grad_clip": 1.0,
     "ema_decay": 0.999,
-    "style_dropout": 0.1,  # fraction of samples trained with the null style (classifier-free guidance)
-    "seed_drop": 0.1,  # fraction of samples trained without seed frames
     "style_min": 256,
     "style_max": 512,
     "audio_context": 30,  # audio frames either side of the window (matches gesture_core.generate)
     "window_stride": 0,  # slot stride of the window sampler; 0 = window // 4
     "normalize_audio": True,
-    "diffusion_steps": 1000,
-    "beta_start": 1e-4,
-    "beta_end": 0.1,
     "loss": {},  # training.losses.LossWeights overrides
     "seed": 0,
     "device": "auto",  # auto | cpu | cuda
@@ -67,6 +62,7 @@ DEFAULTS: dict = {
     "keep_checkpoints": 3,
     "label_windows": 16,  # style windows per label for the stored mean label embeddings
     "max_minutes": 0,  # stop (and checkpoint) after this many minutes; 0 = no limit
+    "stop_after": 0,  # stop (and checkpoint) at this step without changing the schedule; 0 = run to `steps`
     "progress": True,
 }
 
@@ -137,11 +133,11 @@ def build_model_config(cfg: dict):
 class TrainStep(nn.Module):
     """One diffusion training forward pass; a module so DDP sees (and syncs) every parameter use."""
 
-    def __init__(self, model, diffusion, style_dropout: float, audio_context: int, audio_kinds):
+    def __init__(self, model, audio_context: int, audio_kinds):
         super().__init__()
         self.model = model
-        self.diffusion = diffusion
-        self.style_dropout = style_dropout
+        self.diffusion = model.diffusion
+        self.style_dropout = float(model.cfg.style_dropout)
         self.c = audio_context
         self.kinds = tuple(audio_kinds)
 
@@ -153,10 +149,8 @@ class TrainStep(nn.Module):
         x_t = self.diffusion.q_sample(x0, t, noise)
         a_emb = self.model.encode_audio({k: batch[k] for k in self.kinds})[:, self.c : self.c + w]
         e, mu, logvar = self.model.encode_style(batch["style"], sample=True)
-        if self.style_dropout > 0:
-            drop = torch.rand(b, device=x0.device) < self.style_dropout
-            null = null_style(self.model, e.shape[-1], e.device).to(e.dtype)
-            e = torch.where(drop[:, None], null.expand_as(e), e)
+        if self.style_dropout > 0 and self.training:
+            e = self.model.drop_style(e, torch.rand(b, device=x0.device) < self.style_dropout)
         c = self.model.condition(a_emb, e)
         eps_hat = self.model.denoise(x_t, t, c, seed=x0 * seed_mask, seed_mask=seed_mask)
         return {
@@ -167,15 +161,6 @@ class TrainStep(nn.Module):
             "mu": mu,
             "logvar": logvar,
         }
-
-
-def null_style(model, dim: int, device) -> torch.Tensor:
-    ns = getattr(model, "null_style", None)
-    if ns is None:
-        return torch.zeros(dim, device=device)
-    if callable(ns) and not isinstance(ns, torch.Tensor):
-        ns = ns()
-    return ns.reshape(-1)
 
 
 class EMA:
@@ -314,10 +299,8 @@ def label_embeddings(model, ds, n_per_label: int, device, seed: int = 0) -> tupl
 
 def train(cfg: dict, resume: bool = False, command: list[str] | None = None) -> dict:
     """Run (or continue) training; returns a summary dict (final losses, paths, timings)."""
-    from gesture_core.models.gesture_model import GestureModel
-
     from gesture_core.checkpoint import save_checkpoint
-    from gesture_core.diffusion import GaussianDiffusion
+    from gesture_core.models.gesture_model import GestureModel
     from gesture_core.skeleton import Skeleton
     from training.dataset import GestureWindows, StreamBatchSampler, collate, load_audio_stats, load_stats
     from training.losses import LossWeights, ReconLoss, total_loss
@@ -355,13 +338,12 @@ def train(cfg: dict, resume: bool = False, command: list[str] | None = None) -> 
     weights = LossWeights.from_dict(cfg["loss"])
     torch.manual_seed(cfg["seed"])
     model = GestureModel(mcfg).to(device)
-    diffusion = GaussianDiffusion(cfg["diffusion_steps"], cfg["beta_start"], cfg["beta_end"])
     stats = load_stats(cfg["data"])
     audio_stats = load_audio_stats(cfg["data"]) if cfg["normalize_audio"] else {}
     kinds = tuple(getattr(mcfg, "audio_kinds", ("mel", "energy", "raw")))
     ds_args = dict(window=int(mcfg.window), seed_frames=int(mcfg.seed_frames), style_min=cfg["style_min"],
                    style_max=cfg["style_max"], audio_context=cfg["audio_context"], stride=cfg["window_stride"] or None,
-                   seed_drop=cfg["seed_drop"], batch_size=cfg["batch_size"], seed=cfg["seed"], audio_kinds=kinds,
+                   seed_drop=1.0 - float(mcfg.seed_prob), batch_size=cfg["batch_size"], seed=cfg["seed"], audio_kinds=kinds,
                    stats=stats, normalize_audio=cfg["normalize_audio"])
     ds = GestureWindows(cfg["data"], "train", **ds_args)
     skeleton = Skeleton.from_dict(ds.index["skeleton"])
@@ -370,7 +352,7 @@ def train(cfg: dict, resume: bool = False, command: list[str] | None = None) -> 
     except GestureError:
         val_ds = None
     recon = ReconLoss(stats, skeleton, weights)
-    step_module = TrainStep(model, diffusion, cfg["style_dropout"], cfg["audio_context"], kinds)
+    step_module = TrainStep(model, cfg["audio_context"], kinds)
     runner = nn.parallel.DistributedDataParallel(step_module, device_ids=[local_rank] if dev_type == "cuda" else None) if ddp else step_module
 
     opt = torch.optim.RAdam(model.parameters(), lr=cfg["lr"], weight_decay=cfg["weight_decay"])
@@ -512,7 +494,8 @@ def train(cfg: dict, resume: bool = False, command: list[str] | None = None) -> 
             if master and vl is not None:
                 writer.add_scalar("valid/total", vl, step)
                 csv_rows.append({"step": step, "valid_total": f"{vl:.6g}"})
-        out_of_time = cfg["max_minutes"] and (elapsed + now - t_start) > 60 * cfg["max_minutes"]
+        out_of_time = bool(cfg["max_minutes"] and (elapsed + now - t_start) > 60 * cfg["max_minutes"])
+        out_of_time = out_of_time or bool(cfg["stop_after"] and step >= cfg["stop_after"])
         if ddp:
             flag = torch.tensor([1.0 if out_of_time else 0.0], device=device)
             dist.all_reduce(flag)
@@ -521,7 +504,7 @@ def train(cfg: dict, resume: bool = False, command: list[str] | None = None) -> 
             checkpoint(f"ckpt_{step:07d}")
         if out_of_time:
             if master:
-                print(f"max_minutes={cfg['max_minutes']} reached at step {step}: stopping")
+                print(f"stopping at step {step} (max_minutes={cfg['max_minutes']}, stop_after={cfg['stop_after']})")
             break
     if bar is not None:
         bar.close()
@@ -538,7 +521,8 @@ def train(cfg: dict, resume: bool = False, command: list[str] | None = None) -> 
         dist.barrier()
     timed = step_times[1:] or step_times
     return {"step": step, "losses": losses, "final": str(out / "final.safetensors"),
-            "step_time_s": float(np.median(timed)) if timed else None}
+            "step_time_s": float(np.median(timed)) if timed else None,
+            "param_sums": [float(p.detach().double().sum()) for p in model.parameters()]}
 
 
 def main(argv=None) -> int:

@@ -1,0 +1,177 @@
+"""training.train with the tiny preset: a few steps, overfitting one batch, checkpoint + exact resume, config errors, DDP."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import socket
+import time
+from pathlib import Path
+
+import pytest
+import torch
+from test_prepare import make_fake_dataset
+
+REPO = Path(__file__).resolve().parents[1]
+TINY = REPO / "training" / "configs" / "tiny_test.json"
+
+
+@pytest.fixture(scope="module")
+def prepared_dir(tmp_path_factory):
+    from training.prepare_zeggs import prepare
+
+    src = make_fake_dataset(tmp_path_factory.mktemp("zeggs_src_tr"))
+    out = tmp_path_factory.mktemp("prep_tr") / "prepared"
+    prepare(src, out, log=lambda *a: None)
+    return out
+
+
+def _cfg(prepared_dir, out, *overrides):
+    from training.train import load_config
+
+    return load_config(TINY, [f"data={json.dumps(str(prepared_dir))}", f"out={json.dumps(str(out))}", *overrides])
+
+
+def test_few_steps_checkpoint_loadable(prepared_dir, tmp_path):
+    from gesture_core.checkpoint import load_checkpoint
+    from training.train import train
+
+    summary = train(_cfg(prepared_dir, tmp_path / "run"))
+    assert summary["step"] == 6 and len(summary["losses"]) == 6
+    assert all(torch.isfinite(torch.tensor(summary["losses"])))
+    run = tmp_path / "run"
+    for name in ("final.safetensors", "final.json", "ckpt_0000003.safetensors", "ckpt_0000003.config.json",
+                 "ckpt_0000003.train.safetensors", "ckpt_0000003.train.json", "ckpt_0000006.json", "latest.json"):
+        assert (run / name).is_file(), name
+    assert json.loads((run / "latest.json").read_text()) == {"prefix": "ckpt_0000006", "step": 6}
+    loaded = load_checkpoint(run / "final.safetensors")
+    assert loaded.stats.mean.shape == (1131,)
+    assert sorted(loaded.labels) == ["Happy", "Neutral", "Sad"]  # the train split's styles
+    assert loaded.label_embedding("Happy").shape == (loaded.config.d_style,)
+    assert set(loaded.audio_stats) == {"mel", "energy", "raw"}
+    info = loaded.training_info
+    assert info["steps"] == 6 and info["seed"] == 0 and "command" in info
+    rows = list(csv.DictReader((run / "log.csv").open()))
+    assert [int(r["step"]) for r in rows] == [1, 2, 3, 4, 5, 6]
+    assert list((run / "tb").iterdir())  # TensorBoard event file
+
+
+def test_generation_from_checkpoint(prepared_dir, tmp_path):
+    """The trained checkpoint drives gesture_core.generate end to end."""
+    import numpy as np
+
+    from gesture_core.generate import StyleSpec, generate
+    from training.train import train
+
+    train(_cfg(prepared_dir, tmp_path / "run", "steps=2", "ckpt_every=100"))
+    wave = np.sin(np.arange(16000) / 16000 * 2 * np.pi * 200).astype(np.float32) * 0.1
+    m = generate(wave, style=StyleSpec.from_label("Happy"), checkpoint=tmp_path / "run" / "final.safetensors",
+                 steps=2, sampler="ddim")
+    assert m.n_frames == 60 and m.skeleton.n_joints == 75
+
+
+def test_loss_decreases_on_repeated_batch(prepared_dir):
+    from gesture_core.models.gesture_model import GestureModel, ModelConfig
+    from gesture_core.skeleton import zeggs
+    from training.dataset import GestureWindows, collate, load_stats
+    from training.losses import LossWeights, ReconLoss, total_loss
+    from training.train import TrainStep
+
+    torch.manual_seed(0)
+    cfg = ModelConfig.preset("tiny", dropout=0.0, style_dropout=0.0)
+    model = GestureModel(cfg)
+    stats = load_stats(prepared_dir)
+    ds = GestureWindows(prepared_dir, window=cfg.window, seed_frames=cfg.seed_frames, style_min=32, style_max=32,
+                        audio_context=30, batch_size=8)
+    batch = collate([ds[i] for i in range(8)])
+    step = TrainStep(model, 30, ("mel", "energy", "raw"))
+    recon = ReconLoss(stats, zeggs(), LossWeights())
+    # Adam, not the loop's RAdam: RAdam's first steps are deliberately tiny (variance rectification)
+    opt = torch.optim.Adam(model.parameters(), lr=3e-3)
+    losses = []
+    for _ in range(20):
+        torch.manual_seed(1)  # same t and noise every step: only the weights change
+        o = step(batch)
+        loss, _ = total_loss(o["eps_hat"], o["eps"], o["x0_hat"], batch["motion"], o["abar"],
+                             1 - batch["seed_mask"][..., 0], recon, o["mu"], o["logvar"], step=0)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(float(loss.detach()))
+    assert all(torch.isfinite(torch.tensor(losses)))
+    assert losses[-1] < 0.85 * losses[0], losses
+
+
+def test_resume_is_exact(prepared_dir, tmp_path):
+    from training.train import train
+
+    straight = train(_cfg(prepared_dir, tmp_path / "a"))["losses"]
+    first = train(_cfg(prepared_dir, tmp_path / "b", "stop_after=3"))
+    assert first["step"] == 3
+    second = train(_cfg(prepared_dir, tmp_path / "b"), resume=True)
+    assert second["step"] == 6
+    assert first["losses"] + second["losses"] == straight
+    rows = list(csv.DictReader((tmp_path / "b" / "log.csv").open()))
+    assert [int(r["step"]) for r in rows] == [1, 2, 3, 4, 5, 6]
+
+
+def test_unknown_config_keys(tmp_path):
+    from gesture_core.errors import ConfigError
+    from training.train import build_model_config, load_config, main
+
+    with pytest.raises(ConfigError, match="'bogus'"):
+        load_config(TINY, ["bogus=1"])
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({"steps": 3, "lerning_rate": 1e-4}))
+    with pytest.raises(ConfigError, match="'lerning_rate'"):
+        load_config(bad)
+    with pytest.raises(ConfigError, match="'widthh'"):
+        build_model_config(load_config(TINY, ["model.widthh=3"]))
+    with pytest.raises(ConfigError, match="'klx'"):
+        from training.losses import LossWeights
+
+        LossWeights.from_dict(load_config(TINY, ["loss.klx=3"])["loss"])
+    assert main(["--config", str(TINY), "nope=2"]) == 2
+
+
+def test_config_files_parse():
+    from training.train import build_model_config, load_config
+
+    for name in ("tiny_test.json", "bundled_fast.json", "paper_gpu.json"):
+        cfg = load_config(REPO / "training" / "configs" / name)
+        build_model_config(cfg)
+    assert load_config(REPO / "training" / "configs" / "paper_gpu.json")["batch_size"] == 32
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _ddp_worker(rank: int, world: int, port: int, cfg: dict, result_dir: str):
+    os.environ.update(RANK=str(rank), WORLD_SIZE=str(world), LOCAL_RANK=str(rank), MASTER_ADDR="127.0.0.1",
+                      MASTER_PORT=str(port))
+    torch.set_num_threads(1)
+    import torch.distributed as dist
+
+    from training.train import train
+
+    summary = train(cfg)
+    Path(result_dir, f"rank{rank}.json").write_text(json.dumps(summary["param_sums"]))
+    dist.destroy_process_group()
+
+
+@pytest.mark.slow
+def test_ddp_two_cpu_ranks_stay_in_sync(prepared_dir, tmp_path):
+    import torch.multiprocessing as mp
+
+    cfg = _cfg(prepared_dir, tmp_path / "ddp", "steps=3", "ckpt_every=100", "label_windows=1")
+    t0 = time.time()
+    mp.spawn(_ddp_worker, args=(2, _free_port(), cfg, str(tmp_path)), nprocs=2, join=True)
+    a = json.loads((tmp_path / "rank0.json").read_text())
+    b = json.loads((tmp_path / "rank1.json").read_text())
+    assert a == b  # bit-identical parameters on both ranks
+    assert (tmp_path / "ddp" / "final.safetensors").is_file()
+    print(f"DDP test took {time.time() - t0:.1f} s")
