@@ -166,7 +166,7 @@ class GaussianDiffusion:
         if sampler not in SAMPLERS:
             raise ConfigError(f"unknown sampler {sampler!r} (expected one of {', '.join(SAMPLERS)})")
         ts = self.timesteps(steps, spacing)
-        ab = self.alphas_cumprod
+        ab, log_snr = self.alphas_cumprod.tolist(), self.log_snr.tolist()  # python floats: cheap per-step lookups
         x = torch.randn(shape, generator=generator, device=device, dtype=dtype) if x_T is None else x_T.clone()
         b = shape[0]
         prev_x0: torch.Tensor | None = None
@@ -180,8 +180,8 @@ class GaussianDiffusion:
             if known is not None:
                 x = self._impose(x, known, known_mask, t, generator)
             eps = model_fn(x, tt)
-            a_t = float(ab[t])
-            a_p = float(ab[t_prev]) if t_prev >= 0 else 1.0
+            a_t = ab[t]
+            a_p = ab[t_prev] if t_prev >= 0 else 1.0
             x0 = (x - math.sqrt(1 - a_t) * eps) / math.sqrt(a_t)
             if sampler == "ddim" or (sampler == "ddpm" and t_prev < 0):
                 sigma = 0.0
@@ -200,7 +200,7 @@ class GaussianDiffusion:
                 if t_prev < 0:
                     x_new = x0  # last step to sigma = 0 returns the denoised sample (first order, as usual)
                 else:
-                    lam_t, lam_p = float(self.log_snr[t]), float(self.log_snr[t_prev])
+                    lam_t, lam_p = log_snr[t], log_snr[t_prev]
                     h = lam_p - lam_t
                     d = x0
                     if prev_x0 is not None and prev_h is not None:

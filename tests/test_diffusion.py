@@ -134,6 +134,7 @@ def test_known_frames_are_reimposed():
 
     out = d.sample(fn, known.shape, sampler="ddim", steps=6, known=known, known_mask=mask)
     assert torch.equal(out[:, :4], known[:, :4])
+    assert seen_t == sorted(seen_t, reverse=True) and seen_t[-1] == 0
     assert not torch.allclose(out[:, 4:], known[:, 4:])
 
 

@@ -173,6 +173,15 @@ def test_cfg_model_fn_and_sampling_deterministic(tiny):
         assert torch.equal(s1, s2) and torch.isfinite(s1).all()
 
 
+def test_learned_positions_and_max_frames():
+    torch.manual_seed(0)
+    m = GestureModel(ModelConfig.preset("tiny", pos_embed="learned", max_frames=64)).eval()
+    c = torch.randn(1, 50, m.cfg.d_cond)
+    assert m.denoise(torch.randn(1, 50, m.cfg.pose_dim), torch.tensor([5]), c).shape == (1, 50, m.cfg.pose_dim)
+    with pytest.raises(ValueError, match="max_frames"):
+        m.denoise(torch.randn(1, 80, m.cfg.pose_dim), torch.tensor([5]), torch.randn(1, 80, m.cfg.d_cond))
+
+
 def test_blocked_attention_helper():
     x = torch.randn(2, 10, 3)
     xb, valid, nb = blocked(x, 4)
@@ -200,7 +209,7 @@ def test_raw_audio_input_switch():
     m = GestureModel(ModelConfig.preset("tiny", audio_input="raw"))
     audio = _audio(1, 20)
     a = m.encode_audio(audio)
-    audio["mel"] = audio["mel"].clone()
+    assert m.audio_encoder.time_stream.convs[0].in_channels == 267
     audio["raw"] = audio["raw"] * 2
     assert not torch.allclose(m.encode_audio(audio), a)
 
