@@ -53,12 +53,13 @@ def resolve_armature(context, name: str | None = None):
             raise SkeletonError(f"no object named {name!r} in this file")
         arm.check_armature(ob)
         return ob
+    active = getattr(context, "active_object", None)
+    if active is not None and active.type == "ARMATURE":
+        arm.check_armature(active)  # the user picked this one: name its missing bones rather than look elsewhere
+        return active
     ob = arm.find_armature(context)
     if ob is not None:
         return ob
-    active = getattr(context, "active_object", None)
-    if active is not None and active.type == "ARMATURE":
-        arm.check_armature(active)  # names the missing bones
     others = [o for o in context.scene.objects if o.type == "ARMATURE"]
     if len(others) == 1:
         arm.check_armature(others[0])

@@ -1,0 +1,351 @@
+"""Generate operator end to end in headless Blender: keys, scene safety, frame rates, paths, bad input, backends.
+
+Blender runs in a subprocess (tests/blender/runner.py), so pytest never imports bpy. The model is a
+tiny random-weight checkpoint saved through gesture_core.checkpoint.save_checkpoint.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from .runner import run_blender
+
+pytestmark = pytest.mark.blender
+
+TESTS = Path(__file__).resolve().parents[1]
+if str(TESTS) not in sys.path:
+    sys.path.insert(0, str(TESTS))
+
+
+@pytest.fixture(scope="module")
+def assets(tmp_path_factory):
+    """A tiny checkpoint, 2 s of speech-like audio (44.1 kHz), a 150-frame style BVH, a corrupt 'wav'."""
+    import soundfile as sf
+    from test_checkpoint import make_tiny
+    from test_generate import gesture_motion
+
+    from gesture_core.bvh import write_bvh
+
+    d = tmp_path_factory.mktemp("assets")
+    ckpt, *_ = make_tiny(d / "tiny.safetensors")
+    sr = 44100
+    t = np.arange(int(2.0 * sr)) / sr
+    wave = 0.3 * np.clip(np.sin(2 * np.pi * 3 * t), 0, None) ** 2 * np.sin(2 * np.pi * 180 * t)
+    sf.write(d / "speech.wav", wave.astype(np.float32), sr)
+    write_bvh(gesture_motion(150, sway=5.0), d / "style.bvh")
+    (d / "broken.wav").write_bytes(b"RIFF\x10\x00\x00\x00WAVEjunkjunkjunk")
+    return {k: str(d / v) for k, v in
+            dict(ckpt="tiny.safetensors", wav="speech.wav", bvh="style.bvh", broken="broken.wav").items()}  # fmt: skip
+
+
+# Shared scene: the style BVH imported with Blender's importer, our ZeroEGGS armature with a user action,
+# an unrelated object, a sound strip; helpers to snapshot the file and to read keys back.
+SETUP = """
+import os
+import blender_addon
+from blender_addon import armature, backend, compat, keying, operators, properties
+from gesture_core.errors import GestureError
+blender_addon.register()
+import atexit
+atexit.register(blender_addon.unregister)
+os.environ["SPEECH_GESTURES_CHECKPOINT"] = PARAMS["ckpt"]
+ctx = bpy.context
+scene = ctx.scene
+
+def build(fps=30, fps_base=1.0, strip_at=10, trim=0):
+    scene.render.fps, scene.render.fps_base = fps, fps_base
+    scene.frame_start, scene.frame_end = 5, 77
+    bpy.ops.import_anim.bvh(filepath=PARAMS["bvh"], update_scene_fps=False)
+    style_ob = ctx.active_object
+    ob = armature.create_zeggs_armature(ctx)
+    ob.location = (1.0, 0.0, 0.0)
+    ob.keyframe_insert("location", frame=1)
+    ob.animation_data.action.name = "UserAction"
+    bpy.data.objects.new("Other", None)
+    scene.collection.objects.link(bpy.data.objects["Other"])
+    ctx.view_layer.objects.active = ob
+    strip = compat.new_sound_strip(scene, "Speech", PARAMS["wav"], 1, strip_at)
+    if trim:
+        strip.frame_offset_start = trim
+    s = scene.gesture_settings
+    s.style_action = style_ob.animation_data.action
+    return ob, style_ob, strip
+
+def snapshot():
+    acts = {}
+    for a in bpy.data.actions:
+        fcs = compat.action_fcurves(a)
+        acts[a.name] = [(fc.data_path, fc.array_index, len(fc.keyframe_points),
+                         round(float(sum(k.co[1] for k in fc.keyframe_points)), 5)) for fc in fcs]
+    objs = {}
+    for o in bpy.data.objects:
+        ad = o.animation_data
+        objs[o.name] = (tuple(round(v, 6) for v in o.matrix_world.translation),
+                        ad.action.name if ad and ad.action else None, len(ad.nla_tracks) if ad else 0)
+    return {"actions": acts, "objects": objs, "range": [scene.frame_start, scene.frame_end],
+            "n_actions": len(bpy.data.actions)}
+
+def keys_of(action, ob):
+    out = {}
+    for fc in compat.action_fcurves(action, ob=ob):
+        co = np.empty(2 * len(fc.keyframe_points), np.float32)
+        fc.keyframe_points.foreach_get("co", co)
+        out[(fc.data_path, fc.array_index)] = co.reshape(-1, 2)
+    return out
+
+def run_op():
+    try:
+        res = bpy.ops.gesture.generate()
+        return sorted(res), None
+    except RuntimeError as e:
+        return ["CANCELLED"], " ".join(str(e).split())
+"""
+
+
+def test_generate_operator_keys_the_strip(assets, tmp_path):
+    body = (
+        SETUP
+        + """
+ob, style_ob, strip = build(fps=30, strip_at=10, trim=6)
+before = snapshot()
+res, err = run_op()
+after = snapshot()
+new = [n for n in after["actions"] if n not in before["actions"]]
+act = ob.animation_data.action
+keys = keys_of(act, ob)
+# expected: the same job run directly, resampled to the scene rate and converted to the rig's pose
+prep = operators.prepare_job(ctx, **{**properties.keywords(scene.gesture_settings)})
+m = operators.fit_to_scene_frames(backend.run_job(prep.job)[0], prep.n_frames, 30.0)
+r, p = keying.resample(m.rotations, m.root_positions, m.fps, 30.0)
+basis, loc = armature.rig_conversion(ob).to_pose(r, p)
+err_rot = max(float(np.abs(keys[(keying.ROT_PATH.format(n), i)][:, 1] - basis[:, j, i]).max())
+              for j, n in enumerate(armature.zeggs().names) for i in range(4))
+err_loc = max(float(np.abs(keys[(keying.LOC_PATH.format("Hips"), i)][:, 1] - loc[:, i]).max()) for i in range(3))
+frames = sorted({tuple(v[:, 0]) for v in keys.values()})
+emit({"res": res, "err": err, "new": new, "n_fc": len(keys), "frames": [float(frames[0][0]), float(frames[0][-1]), len(frames[0])],
+      "n_frame_sets": len(frames), "strip": [strip.frame_final_start, strip.frame_final_end],
+      "err_rot": err_rot, "err_loc": err_loc, "user_kept": before["actions"]["UserAction"] == after["actions"]["UserAction"],
+      "other": before["objects"]["Other"] == after["objects"]["Other"],
+      "style_kept": before["actions"][style_ob.animation_data.action.name] == after["actions"][style_ob.animation_data.action.name],
+      "range": after["range"], "offset": prep.job.audio_offset, "action_name": act.name})
+"""
+    )
+    out = run_blender(body, tmp_path, **assets)
+    assert out["res"] == ["FINISHED"], out["err"]
+    assert out["new"] == [out["action_name"]] and out["action_name"].startswith("speech_style_s0")
+    assert out["n_fc"] == 75 * 4 + 3  # rotation quaternion of every bone + the Hips location
+    assert out["n_frame_sets"] == 1
+    start, end = out["strip"]
+    assert start == 16 and out["frames"] == [start, end - 1, end - start]  # every scene frame of the trimmed strip
+    assert out["offset"] == pytest.approx(6 / 30)
+    assert out["err_rot"] < 1e-5 and out["err_loc"] < 1e-3
+    assert out["user_kept"] and out["other"] and out["style_kept"]
+    assert out["range"] == [5, 77]
+
+
+def test_thread_runner_cancel_and_takes(assets, tmp_path):
+    body = (
+        SETUP
+        + """
+import time
+ob, style_ob, strip = build(fps=24)
+s = scene.gesture_settings
+s.takes, s.seed, s.push_to_nla = 2, 7, True
+kw = properties.keywords(s)
+before = snapshot()
+# cancelled mid-run (after the first diffusion step): nothing changes
+prep = operators.prepare_job(ctx, **kw)
+runner = backend.Runner(prep.job, backend.choose_backend()).start()
+t0 = time.time()
+while runner.done == 0 and runner.busy and time.time() - t0 < 60:
+    time.sleep(0.01)
+runner.cancel(); runner.join(60)
+msgs = []
+res_cancel = operators.finish(ctx, lambda k, m: msgs.append(m), prep, runner)
+mid = snapshot()
+# a worker failure (the audio vanished after prepare): nothing changes either
+prep_f = operators.prepare_job(ctx, **kw)
+prep_f.job.audio_path = PARAMS["broken"]
+rf = backend.Runner(prep_f.job, backend.choose_backend()).start(); rf.join(60)
+res_fail = operators.finish(ctx, lambda k, m: msgs.append(m), prep_f, rf)
+mid2 = snapshot()
+# two takes in a worker thread, pushed to the NLA
+prep2 = operators.prepare_job(ctx, **kw)
+r2 = backend.Runner(prep2.job, backend.choose_backend()).start(); r2.join(120)
+res_ok = operators.finish(ctx, lambda k, m: msgs.append(m), prep2, r2)
+after = snapshot()
+tracks = [t.strips[0].action.name for t in ob.animation_data.nla_tracks]
+emit({"cancel": [sorted(res_cancel), runner.state], "fail": [sorted(res_fail), rf.state], "ok": [sorted(res_ok), r2.state],
+      "same_after_cancel": before == mid, "same_after_fail": before == mid2, "msgs": msgs, "tracks": tracks,
+      "frac": r2.fraction, "user_in_file": "UserAction" in bpy.data.actions, "range": after["range"]})
+"""
+    )
+    out = run_blender(body, tmp_path, **assets)
+    assert out["cancel"] == [["CANCELLED"], "cancelled"]
+    assert out["fail"] == [["CANCELLED"], "failed"] and "broken.wav" in out["msgs"][1]
+    assert out["same_after_cancel"] and out["same_after_fail"]
+    assert out["ok"] == [["FINISHED"], "done"], out["msgs"]
+    assert [t.rsplit("_s", 1)[1] for t in out["tracks"]] == ["7", "8"]
+    assert out["frac"] == 1.0 and out["user_in_file"] and out["range"] == [5, 77]
+
+
+@pytest.mark.slow
+def test_frame_rates_relative_and_packed_sounds(assets, tmp_path):
+    body = (
+        SETUP
+        + """
+import shutil
+ob, style_ob, strip = build(fps=30, strip_at=3)
+res = {}
+for fps, base in [(24, 1.0), (25, 1.0), (50, 1.0), (60, 1.0), (30000, 1001.0)]:
+    scene.render.fps, scene.render.fps_base = fps, base
+    strip.frame_start = 3  # re-derive the strip length at the new rate is Blender's job; we follow its frames
+    prep = operators.prepare_job(ctx, **properties.keywords(scene.gesture_settings))
+    r = backend.Runner(prep.job, backend.choose_backend()).run_here()
+    made = operators.apply_result(ctx, prep, r.result)
+    fc = compat.action_fcurves(made[0].action, ob=ob)[0]
+    res[f"{fps}/{base:g}"] = [float(fc.keyframe_points[0].co[0]), float(fc.keyframe_points[-1].co[0]), len(fc.keyframe_points),
+                               strip.frame_final_start, strip.frame_final_end]
+# '//' relative path after saving the file next to a copy of the audio
+blend = os.path.join(PARAMS["tmp"], "scene.blend")
+shutil.copy(PARAMS["wav"], os.path.join(PARAMS["tmp"], "speech_rel.wav"))
+strip.sound.filepath = os.path.join(PARAMS["tmp"], "speech_rel.wav")
+bpy.ops.wm.save_as_mainfile(filepath=blend, relative_remap=True)
+strip.sound.filepath = "//speech_rel.wav"
+prep = operators.prepare_job(ctx, **properties.keywords(scene.gesture_settings))
+rel = [prep.job.audio_path, os.path.isfile(prep.job.audio_path)]
+# packed: the file is gone, the sound lives in the .blend
+strip.sound.pack()
+os.remove(os.path.join(PARAMS["tmp"], "speech_rel.wav"))
+prep = operators.prepare_job(ctx, **properties.keywords(scene.gesture_settings))
+r = backend.Runner(prep.job, backend.choose_backend()).run_here()
+tmp_dir = prep.job.temp_dir
+prep.job.cleanup()
+packed = [r.state, tmp_dir is not None and not os.path.exists(tmp_dir)]
+emit({"rates": res, "rel": rel, "packed": packed})
+"""
+    )
+    out = run_blender(body, tmp_path, tmp=str(tmp_path), **assets)
+    for key, (k0, k1, n, s0, s1) in out["rates"].items():
+        assert (k0, k1, n) == (s0, s1 - 1, s1 - s0), key
+    assert out["rel"][1] and Path(out["rel"][0]).name == "speech_rel.wav"
+    assert out["packed"] == ["done", True]
+
+
+def test_bad_input_reports_and_changes_nothing(assets, tmp_path):
+    body = (
+        SETUP
+        + """
+ob, style_ob, strip = build()
+s = scene.gesture_settings
+cases = {}
+def case(name, setup, undo):
+    setup()
+    before = snapshot()
+    res, err = run_op()
+    cases[name] = [res, err, before == snapshot()]
+    undo()
+
+# wrong armature: a 2-bone rig is active
+def wrong():
+    global other_arm
+    data = bpy.data.armatures.new("Small")
+    other_arm = bpy.data.objects.new("Small", data)
+    scene.collection.objects.link(other_arm)
+    ctx.view_layer.objects.active = other_arm
+    bpy.ops.object.mode_set(mode="EDIT")
+    for n in ("Hips", "Spine"):
+        b = data.edit_bones.new(n); b.tail = (0, 1, 0)
+    bpy.ops.object.mode_set(mode="OBJECT")
+def unwrong():
+    bpy.data.objects.remove(other_arm); ctx.view_layer.objects.active = ob
+case("wrong_armature", wrong, unwrong)
+
+def noarm():
+    for o in (ob, style_ob):
+        for c in o.users_collection: c.objects.unlink(o)
+    ctx.view_layer.objects.active = None
+def unnoarm():
+    scene.collection.objects.link(ob); scene.collection.objects.link(style_ob); ctx.view_layer.objects.active = ob
+case("no_armature", noarm, unnoarm)
+
+case("muted_strip", lambda: setattr(strip, "mute", True), lambda: setattr(strip, "mute", False))
+def zero(): strip.frame_offset_end = strip.frame_duration
+case("zero_strip", zero, lambda: setattr(strip, "frame_offset_end", 0))
+path = strip.sound.filepath
+def missing(): strip.sound.filepath = PARAMS["wav"] + ".gone.wav"
+case("missing_audio", missing, lambda: setattr(strip.sound, "filepath", path))
+def broken(): strip.sound.filepath = PARAMS["broken"]
+case("unreadable_audio", broken, lambda: setattr(strip.sound, "filepath", path))
+
+style = s.style_action
+empty = bpy.data.actions.new("EmptyAction")
+case("empty_style", lambda: setattr(s, "style_action", empty), lambda: setattr(s, "style_action", style))
+other = bpy.data.objects["Other"]
+other.keyframe_insert("location", frame=1); other.keyframe_insert("location", frame=200)
+foreign = other.animation_data.action
+case("non_zeggs_style", lambda: setattr(s, "style_action", foreign), lambda: setattr(s, "style_action", style))
+def rng(): s.style_use_range, s.style_frame_start, s.style_frame_end = True, 100, 400
+case("range_outside", rng, lambda: setattr(s, "style_use_range", False))
+def short(): s.style_use_range, s.style_frame_start, s.style_frame_end = True, 1, 20
+case("range_too_short", short, lambda: setattr(s, "style_use_range", False))
+def nock(): os.environ["SPEECH_GESTURES_CHECKPOINT"] = PARAMS["ckpt"] + ".nothere.safetensors"
+case("missing_checkpoint", nock, lambda: os.environ.__setitem__("SPEECH_GESTURES_CHECKPOINT", PARAMS["ckpt"]))
+def label(): s.style_source = "LABEL"
+case("label_ok_check", label, lambda: setattr(s, "style_source", "ACTION"))
+emit(cases)
+"""
+    )
+    out = run_blender(body, tmp_path, **assets)
+    want = {
+        "wrong_armature": "Small",
+        "no_armature": "no armature",
+        "muted_strip": "muted",
+        "zero_strip": "zero length",
+        "missing_audio": "not found",
+        "unreadable_audio": "broken.wav",
+        "empty_style": "EmptyAction",
+        "non_zeggs_style": "none of the 75 ZeroEGGS bones",
+        "range_outside": "outside",
+        "range_too_short": "need at least 60",
+        "missing_checkpoint": "nothere",
+    }
+    for name, needle in want.items():
+        res, err, unchanged = out[name]
+        assert res == ["CANCELLED"] and err and needle in err, (name, err)
+        assert unchanged, name
+    assert "missing" in out["wrong_armature"][1] or "bones" in out["wrong_armature"][1]
+    assert out["label_ok_check"][0] == ["FINISHED"], out["label_ok_check"]  # the tiny checkpoint's first label
+
+
+@pytest.mark.slow
+def test_subprocess_backend_matches_in_process(assets, tmp_path):
+    body = (
+        SETUP
+        + """
+ob, style_ob, strip = build(fps=60)
+kw = properties.keywords(scene.gesture_settings)
+prep = operators.prepare_job(ctx, **kw)
+a = backend.Runner(prep.job, backend.choose_backend()).run_here()
+sub = backend.choose_backend(PARAMS["python"], prefer_subprocess=True)
+seen = []
+def prog(d, t): seen.append((d, t))
+motions = backend.run_subprocess(prep.job, PARAMS["python"], prog)
+bad = backend.choose_backend("/nonexistent/python", prefer_subprocess=True)
+os.environ["SPEECH_GESTURES_SUBPROCESS"] = "1"
+os.environ["SPEECH_GESTURES_PYTHON"] = PARAMS["python"]
+res, err = run_op()
+emit({"kind": sub.kind, "diff": float(np.abs(a.result[0].rotations - motions[0].rotations).max()),
+      "progress": [seen[0], seen[-1]] if seen else None, "bad": [bad.kind, bad.detail, bad.advice()], "op": [res, err]})
+"""
+    )
+    out = run_blender(body, tmp_path, python=sys.executable, **assets)
+    assert out["kind"] == "subprocess"
+    assert out["diff"] < 1e-6
+    assert out["progress"][-1][0] == out["progress"][-1][1]
+    assert out["bad"][0] is None and "no such file" in out["bad"][1] and "pip install torch" in out["bad"][2]
+    assert out["op"] == [["FINISHED"], None]
