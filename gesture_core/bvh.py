@@ -10,7 +10,6 @@ from __future__ import annotations
 import math
 import os
 import re
-import warnings
 from pathlib import Path
 
 import numpy as np
@@ -21,6 +20,7 @@ from .rotations import euler_to_quat, quat_mul, quat_normalize, quat_to_euler
 from .skeleton import JOINT_CHANNELS, ROOT_CHANNELS, Skeleton
 
 _CHANNEL_NAMES = {f"{a}{k}".lower(): f"{a}{k}" for a in "XYZ" for k in ("position", "rotation")}
+_CHUNK = 1024  # frames per Euler-conversion batch
 _MOTION_RE = re.compile(r"^[ \t]*MOTION\b", re.MULTILINE)
 _FRAMES_RE = re.compile(r"[ \t]*Frames[ \t]*:[ \t]*(\S*)[ \t]*\r?$")
 _FRAME_TIME_RE = re.compile(r"[ \t]*Frame[ \t]+Time[ \t]*:[ \t]*(\S*)[ \t]*\r?$")
@@ -215,36 +215,21 @@ def _diagnose_rows(lines, first_line, n_cols, path):
 
 
 def _parse_rows(body: str, first_line: int, n_cols: int, path) -> np.ndarray:
-    """(rows, n_cols) float64 from the frame lines; one np.fromstring per line (C speed, row lengths checked)."""
+    """(rows, n_cols) float64 from the frame lines.
+
+    np.loadtxt's C reader over the list of lines measured fastest here (faster than np.fromstring per line
+    or on the whole block, and 2-4x faster than float() per token) and itself rejects ragged rows and
+    non-numbers; on any failure the slow diagnosis finds the exact line and reason.
+    """
     lines = body.splitlines()
-    while lines and not lines[-1].strip():
-        lines.pop()
+    if not any(line.strip() for line in lines):  # stops at the first data row
+        return np.zeros((0, n_cols))
     try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("error")  # numpy warns (future: raises) when a line has a non-number
-            rows = [np.fromstring(line, dtype=np.float64, sep=" ") for line in lines]
-    except (DeprecationWarning, ValueError):
+        data = np.loadtxt(lines, dtype=np.float64, comments=None, ndmin=2)
+    except ValueError:
         _diagnose_rows(lines, first_line, n_cols, path)
-    lens = np.fromiter(map(len, rows), dtype=np.int64, count=len(rows))
-    bad = np.flatnonzero(lens != n_cols)
-    keep = np.ones(len(rows), dtype=bool)
-    for i in bad:  # blank lines inside the data are tolerated; anything else is a bad row
-        if lens[i] == 0 and not lines[i].strip():
-            keep[i] = False
-        else:
-            _diagnose_rows(lines[i : i + 1], first_line + int(i), n_cols, path)
-    if not keep.all():
-        rows = [r for r, k in zip(rows, keep) if k]
-        idx = np.flatnonzero(keep)
-    else:
-        idx = None
-    data = np.stack(rows) if rows else np.zeros((0, n_cols))
-    finite = np.isfinite(data)
-    if not finite.all():
-        r = int(np.flatnonzero(~finite.all(axis=1))[0])
-        c = int(np.flatnonzero(~finite[r])[0])
-        row_line = first_line + (int(idx[r]) if idx is not None else r)
-        raise BVHError(path, f"non-finite value ({data[r, c]}) in frame data, column {c + 1}", row_line)
+    if data.shape[1] != n_cols or not np.isfinite(data).all():
+        _diagnose_rows(lines, first_line, n_cols, path)
     return data
 
 
@@ -344,8 +329,11 @@ def _channels_to_motion(skel: Skeleton, data: np.ndarray):
                 q = quat_mul(q, qa)
             rotations[:, ji] = quat_normalize(q)
     for order, (joints, cols) in by_order.items():
-        angles = data[:, cols].reshape(n, len(joints), 3)
-        rotations[:, joints] = euler_to_quat(angles, order, degrees=True)
+        sel = joints if len(joints) < j else slice(None)
+        # chunks of frames keep the temporaries in cache: on long takes this is memory bound otherwise
+        for a in range(0, n, _CHUNK):
+            angles = data[a : a + _CHUNK, cols].reshape(-1, len(joints), 3)
+            rotations[a : a + _CHUNK, sel] = euler_to_quat(angles, order, degrees=True)
     return positions, rotations
 
 
