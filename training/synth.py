@@ -201,10 +201,12 @@ def synth_speech(rng: np.random.Generator, sentences: list[str], lo: float, hi: 
         s_pitch = int(np.clip(pitch + rng.integers(-6, 7), 0, 99))
         w = espeak(sentences[k], voice, s_rate, s_pitch, workdir)
         pause = rng.uniform(0.35, 1.2)
-        if used and total + len(w) / ESPEAK_SR + pause > hi:
+        dur = len(w) / ESPEAK_SR
+        if used and (total + pause + dur > hi or total + pause + dur / 2 > target):
             if total >= lo:
-                break
-            continue
+                break  # stop near the drawn length rather than overshooting it by a sentence
+            if total + pause + dur > hi:
+                continue
         if used:
             gap = np.zeros(int(pause * ESPEAK_SR), np.float32)
             b = _breath(rng, min(0.45, pause * 0.7), rng.uniform(0.004, 0.012))
