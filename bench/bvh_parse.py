@@ -32,12 +32,14 @@ def naive_parse(path: Path) -> np.ndarray:
 
 
 def best_of(fn, n=3):
-    times = []
+    """(best wall seconds, best CPU seconds, result); CPU time is the fairer number on a shared machine."""
+    wall, cpu = [], []
     for _ in range(n):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         out = fn()
-        times.append(time.perf_counter() - t)
-    return min(times), out
+        wall.append(time.perf_counter() - t)
+        cpu.append(time.process_time() - c)
+    return min(wall), min(cpu), out
 
 
 def main():
@@ -47,19 +49,20 @@ def main():
     motion = Motion.from_root(skel, 60.0, rng.normal(scale=30, size=(FRAMES, 3)), rot)
     with tempfile.TemporaryDirectory() as d:
         path = Path(d) / "ten_minutes.bvh"
-        t_write, _ = best_of(lambda: write_bvh(motion, path), n=1)
+        t_write, c_write, _ = best_of(lambda: write_bvh(motion, path), n=1)
         mb = path.stat().st_size / 1e6
-        t_parse, back = best_of(lambda: read_bvh(path))
-        t_naive, rows = best_of(lambda: naive_parse(path), n=1)
+        t_parse, c_parse, back = best_of(lambda: read_bvh(path))
+        t_naive, c_naive, rows = best_of(lambda: naive_parse(path), n=1)
     assert back.n_frames == FRAMES and rows.shape == (FRAMES, 6 + 3 * (skel.n_joints - 1))
+    hdr = ("frames", "joints", "file MB", "parse wall s", "parse cpu s", "write wall s", "write cpu s")
+    hdr += ("parse/2s (cpu)", "naive cpu s", "naive/parse (cpu)")
+    vals = (FRAMES, skel.n_joints, f"{mb:.1f}", f"{t_parse:.2f}", f"{c_parse:.2f}", f"{t_write:.2f}", f"{c_write:.2f}")
+    vals += (f"{c_parse / TARGET_S:.2f}", f"{c_naive:.2f}", f"{c_naive / c_parse:.1f}")
+    print(" | ".join(hdr))
+    print(" | ".join(str(v).rjust(len(h)) for v, h in zip(vals, hdr)))
     print(
-        f"{'frames':>8} {'joints':>6} {'file MB':>8} {'parse s':>8} {'write s':>8} {'parse/2s':>9} {'naive s':>8} {'naive/parse':>11}"
+        "parse = read_bvh (file -> Motion incl. Euler -> quaternions), best of 3; naive = split + float() rows only; cpu = process time"
     )
-    print(
-        f"{FRAMES:>8} {skel.n_joints:>6} {mb:>8.1f} {t_parse:>8.2f} {t_write:>8.2f} {t_parse / TARGET_S:>9.2f} "
-        f"{t_naive:>8.2f} {t_naive / t_parse:>11.1f}"
-    )
-    print("parse = read_bvh (file -> Motion incl. Euler -> quaternions), best of 3; naive = rows of floats only")
 
 
 if __name__ == "__main__":
