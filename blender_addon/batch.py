@@ -1,0 +1,354 @@
+"""Batch generation without the UI, in Blender or in Python with the bpy module.
+
+    blender -b scene.blend -P blender_addon/batch.py -- --audio A --style S.bvh --out OUT.blend [--seed N]
+    python -m blender_addon.batch [--scene IN.blend] --audio A --label L --out OUT.blend [--preview P.png]
+
+Style: --style S.bvh | --style-action NAME | --label L. Generation flags and defaults are those of
+`gesture generate` (--sampler --steps --guidance --temperature --style-range --blend --blend-weight
+--first-pose --device --checkpoint), and the job is run exactly as the CLI runs it, so the same job and
+seed give the same motion. --csv JOBS.csv adds one take per row (the CLI's columns; paths relative to the
+CSV; `out` is ignored, `action` names the take). Without a scene file a scene is built: our ZeroEGGS
+armature, a sound strip, the keyed action(s), the frame range set to the strip. --preview writes a
+contact sheet of stick figures (front view, from FK of the keyed action). Errors: one line, exit code 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import importlib
+import os
+import struct
+import sys
+import zlib
+from pathlib import Path
+
+EXIT_USAGE = 2
+
+if not __package__:  # run as a script (blender -P .../batch.py): import the add-on package by its folder name
+    _pkg = Path(__file__).resolve().parent
+    sys.path.insert(0, str(_pkg.parent))
+    __package__ = _pkg.name
+    importlib.import_module(_pkg.name)
+
+
+class UsageError(Exception):
+    pass
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):
+        raise UsageError(message)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="speech-gestures batch", description=__doc__.split("\n\n")[0])
+    p.add_argument("--scene", help="open this .blend first (python -m mode; with blender -b pass the file to blender)")
+    p.add_argument("--audio", help="speech audio file (a sound strip is added for it); default: the scene's strip")
+    p.add_argument("--strip", help="use this sound strip of the scene")
+    p.add_argument("--frame-start", type=int, help="scene frame where --audio starts (default: the scene start)")
+    p.add_argument("--fps", type=float, help="frame rate of a built scene (default 60)")
+    p.add_argument("--style", help="style example BVH (75-joint ZeroEGGS skeleton)")
+    p.add_argument("--style-action", help="style example: an action in the file")
+    p.add_argument("--label", help="style label stored in the checkpoint")
+    p.add_argument("--style-range", nargs=2, type=int, metavar=("START", "END"),
+                   help="BVH frames START..END-1 (as gesture generate); for --style-action scene frames START..END")
+    p.add_argument("--blend", help="second style: a BVH path, an action name or a label")
+    p.add_argument("--blend-weight", type=float, help="weight of --blend in [0, 1] (default 0.5)")
+    p.add_argument("--armature", help="armature object to animate (default: the active or only ZeroEGGS armature)")
+    p.add_argument("--out", help="output .blend")
+    p.add_argument("--csv", help="CSV of jobs, one take per row")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--takes", type=int, default=1, help="takes per job, seeds seed..seed+takes-1")
+    p.add_argument("--sampler", default="dpmpp", help="ddpm | ddim | dpmpp (default)")
+    p.add_argument("--steps", type=int, help="sampling steps (default: the sampler's)")
+    p.add_argument("--guidance", type=float, default=1.0)
+    p.add_argument("--temperature", type=float, default=1.0)
+    p.add_argument("--first-pose", help="BVH whose first frame is the starting pose")
+    p.add_argument("--device", default="cpu", help="cpu | cuda | mps")
+    p.add_argument("--checkpoint", help="model checkpoint (default: the bundled model)")
+    p.add_argument("--push-to-nla", action="store_true", help="put each take on its own NLA track")
+    p.add_argument("--preview", help="write a PNG contact sheet of the (last) take")
+    return p  # fmt: skip
+
+
+# ----------------------------------------------------------------------------------------------- jobs
+
+_CSV_KEYS = {"audio", "style", "style_action", "label", "style_range", "style_range_start", "style_range_end",
+             "blend", "blend_weight", "seed", "sampler", "steps", "guidance", "temperature", "first_pose", "out",
+             "action"}  # fmt: skip
+
+
+def _rows(args) -> list[dict]:
+    """One dict of job settings per take source: the command line, or each CSV row over it."""
+    base = {k: getattr(args, k) for k in ("audio", "style", "style_action", "label", "style_range", "blend",
+                                          "blend_weight", "seed", "sampler", "steps", "guidance", "temperature",
+                                          "first_pose")}  # fmt: skip
+    base["action"] = None
+    if not args.csv:
+        return [base]
+    path = Path(args.csv)
+    if not path.is_file():
+        raise UsageError(f"{args.csv}: CSV file does not exist")
+    with open(path, newline="", encoding="utf-8-sig") as fh:
+        rows = list(csv.DictReader(fh))
+    if not rows:
+        raise UsageError(f"{args.csv}: no jobs (a header row and at least one row are needed)")
+    unknown = sorted(k for k in rows[0] if k and k.strip() not in _CSV_KEYS)
+    if unknown:
+        raise UsageError(f"{args.csv}: unknown column(s) {', '.join(unknown)}; known: {', '.join(sorted(_CSV_KEYS))}")
+
+    def rel(v):
+        return str(v if Path(v).is_absolute() else path.parent / v)
+
+    out = []
+    for n, row in enumerate(rows, start=2):
+        cell = {k.strip(): (v or "").strip() for k, v in row.items() if k}
+        job = dict(base)
+        try:
+            for k in ("audio", "style", "first_pose"):
+                if cell.get(k):
+                    job[k] = rel(cell[k])
+            for k in ("style_action", "label", "sampler", "action"):
+                if cell.get(k):
+                    job[k] = cell[k]
+            if cell.get("style") or cell.get("style_action") or cell.get("label"):
+                job.update(style=job["style"] if cell.get("style") else None,
+                           style_action=cell.get("style_action") or None, label=cell.get("label") or None)
+            if cell.get("blend"):
+                b = cell["blend"]
+                job["blend"] = rel(b) if b.lower().endswith(".bvh") else b
+            rng = cell.get("style_range")
+            if rng:
+                parts = rng.replace(":", " ").split()
+                job["style_range"] = (int(parts[0]), int(parts[1]))
+            elif cell.get("style_range_start") or cell.get("style_range_end"):
+                job["style_range"] = (int(cell.get("style_range_start") or 0), int(cell.get("style_range_end") or -1))
+            for k, conv in (("seed", int), ("steps", int), ("guidance", float), ("temperature", float),
+                            ("blend_weight", float)):  # fmt: skip
+                if cell.get(k):
+                    job[k] = conv(cell[k])
+        except (ValueError, IndexError) as e:
+            raise UsageError(f"{args.csv}, line {n}: {e}") from None
+        job["where"] = f"{args.csv}, line {n}"
+        out.append(job)
+    return out
+
+
+def _style_dict(job: dict) -> dict:
+    given = [k for k in ("style", "style_action", "label") if job.get(k)]
+    if len(given) != 1:
+        raise UsageError("give exactly one of --style (a BVH), --style-action (an action) or --label")
+    if job.get("style"):
+        return {"kind": "BVH", "bvh": job["style"]}
+    if job.get("style_action"):
+        return {"kind": "ACTION", "action": job["style_action"]}
+    return {"kind": "LABEL", "label": job["label"]}
+
+
+def _blend_dict(value: str | None):
+    import bpy
+
+    if not value:
+        return None
+    if value.lower().endswith(".bvh") or os.sep in value or "/" in value:
+        return {"kind": "BVH", "bvh": value}
+    if value in bpy.data.actions:
+        return {"kind": "ACTION", "action": value}
+    return {"kind": "LABEL", "label": value}
+
+
+# ---------------------------------------------------------------------------------------------- scene
+
+
+def _sound_strip_for(scene, audio: str, frame_start: int):
+    """A sound strip playing `audio` (an existing one if the scene has it, else a new one on a free channel)."""
+    import bpy
+
+    from . import compat
+
+    want = os.path.normcase(os.path.abspath(audio))
+    strips = [s for s in compat.sequencer_strips(scene) if s.type == "SOUND"]
+    for s in strips:
+        if s.sound and os.path.normcase(os.path.abspath(bpy.path.abspath(s.sound.filepath))) == want:
+            return s
+    channel = 1 + max((s.channel for s in compat.sequencer_strips(scene)), default=0)
+    return compat.new_sound_strip(scene, Path(audio).stem, audio, channel, frame_start)
+
+
+def run(args) -> list:
+    """Do the whole batch (bpy already imported, scene open); returns the keying.KeyResults."""
+    import bpy
+
+    from gesture_core.errors import AudioError
+
+    from . import armature as arm
+    from . import backend, operators, preferences
+
+    built = False
+    if args.scene:
+        if not Path(args.scene).is_file():
+            raise UsageError(f"{args.scene}: scene file does not exist")
+        bpy.ops.wm.open_mainfile(filepath=str(Path(args.scene).resolve()))
+    elif not bpy.data.filepath:
+        built = True
+        bpy.ops.wm.read_factory_settings(use_empty=True)
+    if not args.out:
+        raise UsageError("--out is required (the output .blend)")
+    out = Path(args.out).resolve()
+    if out.suffix.lower() != ".blend":
+        raise UsageError(f"{args.out}: output must end in .blend")
+    if not out.parent.is_dir():
+        raise UsageError(f"{args.out}: output directory {str(out.parent)!r} does not exist")
+    if args.takes < 1:
+        raise UsageError(f"--takes must be at least 1, got {args.takes}")
+    rows = _rows(args)
+    ctx = bpy.context
+    scene = ctx.scene
+    if built:
+        fps = args.fps or 60.0
+        base = 1001.0 if abs(fps - round(fps)) > 1e-6 else 1.0
+        scene.render.fps, scene.render.fps_base = int(round(fps * base)), base
+        ob = arm.create_zeggs_armature(ctx)
+        ctx.view_layer.objects.active = ob
+        armature_name = ob.name
+    else:
+        armature_name = args.armature or operators.resolve_armature(ctx, None).name
+    ckpt = args.checkpoint or str(backend.default_checkpoint())
+    results = []
+    for job in rows:
+        where = job.get("where")
+        try:
+            strip_name = args.strip
+            if job.get("audio"):
+                if not Path(job["audio"]).is_file():
+                    raise AudioError(job["audio"], "audio file not found")
+                backend.check_audio_file(job["audio"])
+                start = args.frame_start if args.frame_start is not None else scene.frame_start
+                strip_name = _sound_strip_for(scene, str(Path(job["audio"]).resolve()), start).name
+            prepared = operators.prepare_job(
+                ctx,
+                armature=armature_name,
+                audio_strip=strip_name,
+                style=_style_dict(job),
+                style_range=job["style_range"],
+                blend=_blend_dict(job["blend"]),
+                blend_weight=0.5 if job["blend_weight"] is None else job["blend_weight"],
+                seed=job["seed"],
+                takes=args.takes,
+                sampler=job["sampler"],
+                steps=job["steps"],
+                guidance=job["guidance"],
+                temperature=job["temperature"],
+                push_to_nla=args.push_to_nla,
+                checkpoint=ckpt,
+                device=args.device,
+                first_pose=job["first_pose"],
+            )
+        except UsageError as e:
+            raise UsageError(f"{where}: {e}" if where else str(e)) from None
+        try:
+            runner = backend.Runner(prepared.job, preferences.backend_choice(ctx)).run_here()
+        finally:
+            prepared.job.cleanup()
+        if runner.state != "done":
+            raise UsageError((f"{where}: " if where else "") + (runner.error or f"generation {runner.state}"))
+        made = operators.apply_result(ctx, prepared, runner.result)
+        if job.get("action"):
+            made[-1].action.name = job["action"]
+        results.extend(made)
+    if built and results:
+        scene.frame_start = min(r.frame_start for r in results)
+        scene.frame_end = max(r.frame_end for r in results)
+    bpy.ops.wm.save_as_mainfile(filepath=str(out))
+    if args.preview and results:
+        ob = bpy.data.objects[armature_name]
+        write_preview(ob, results[-1].action, args.preview, scene)
+    print(f"speech-gestures batch: wrote {out} ({len(results)} take(s): {', '.join(r.action.name for r in results)})")
+    return results
+
+
+# -------------------------------------------------------------------------------------------- preview
+
+
+def write_png(path, rgb) -> None:
+    """Minimal PNG writer (8-bit RGB, no filtering): enough for a contact sheet, no extra dependency."""
+    import numpy as np
+
+    rgb = np.ascontiguousarray(rgb, dtype=np.uint8)
+    h, w, _ = rgb.shape
+    raw = b"".join(b"\x00" + rgb[y].tobytes() for y in range(h))
+
+    def chunk(tag, data):
+        return struct.pack(">I", len(data)) + tag + data + struct.pack(">I", zlib.crc32(tag + data) & 0xFFFFFFFF)
+
+    png = b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0))
+    png += chunk(b"IDAT", zlib.compress(raw, 6)) + chunk(b"IEND", b"")
+    Path(path).write_bytes(png)
+
+
+def contact_sheet(world_pos, parents, n_cells: int = 8, cols: int = 4, cell: int = 160):
+    """(H, W, 3) uint8 image: stick figures (front view, x right, y up) of n_cells poses evenly over time."""
+    import numpy as np
+
+    F = world_pos.shape[0]
+    idx = np.linspace(0, F - 1, min(n_cells, F)).round().astype(int)
+    rows = -(-len(idx) // cols)
+    img = np.full((rows * cell, cols * cell, 3), 255, np.uint8)
+    xy = world_pos[idx, :, :2] - world_pos[idx, :1, :2]  # each figure centred on its root: poses, not travel
+    lo, hi = xy.reshape(-1, 2).min(0), xy.reshape(-1, 2).max(0)
+    scale = 0.9 * cell / max(float((hi - lo).max()), 1e-6)
+    centre = (lo + hi) / 2
+    for c in range(len(idx)):
+        oy, ox = (c // cols) * cell, (c % cols) * cell
+        pts = (xy[c] - centre) * scale
+        px = ox + cell / 2 + pts[:, 0]
+        py = oy + cell / 2 - pts[:, 1]
+        img[oy : oy + cell, ox] = img[oy, ox : ox + cell] = 200  # cell borders
+        for j, p in enumerate(parents):
+            if p < 0:
+                continue
+            n = int(max(abs(px[j] - px[p]), abs(py[j] - py[p]))) + 2
+            xs = np.clip(np.linspace(px[p], px[j], n).round().astype(int), ox, ox + cell - 1)
+            ys = np.clip(np.linspace(py[p], py[j], n).round().astype(int), oy, oy + cell - 1)
+            img[ys, xs] = (30, 60, 160)
+    return img
+
+
+def write_preview(ob, action, path, scene=None) -> None:
+    """Contact sheet of the keyed action on `ob`, read back through the rig (what Blender will play)."""
+    from . import reading
+
+    motion = reading.action_to_motion(ob, action, scene=scene)
+    _, wp = motion.world()
+    write_png(path, contact_sheet(wp, motion.skeleton.parents))
+
+
+# ----------------------------------------------------------------------------------------------- main
+
+
+def main(argv=None) -> int:
+    from gesture_core.errors import GestureError
+
+    if argv is None:
+        argv = sys.argv[sys.argv.index("--") + 1 :] if "--" in sys.argv else sys.argv[1:]
+    try:
+        args = build_parser().parse_args(argv)
+        import bpy  # noqa: F401  (inside Blender already loaded; in python -m mode the bpy module)
+
+        run(args)
+    except (UsageError, GestureError) as e:
+        print(f"speech-gestures batch: error: {' '.join(str(e).split())}", file=sys.stderr)
+        return EXIT_USAGE
+    except Exception as e:  # internal failure: still one line
+        print(f"speech-gestures batch: internal error: {type(e).__name__}: {' '.join(str(e).split())}", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    code = main()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    if code:
+        sys.exit(code)
