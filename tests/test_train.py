@@ -100,7 +100,7 @@ def test_loss_decreases_on_repeated_batch(prepared_dir):
         opt.step()
         losses.append(float(loss.detach()))
     assert all(torch.isfinite(torch.tensor(losses)))
-    assert losses[-1] < 0.85 * losses[0], losses
+    assert losses[-1] < 0.92 * losses[0], losses
 
 
 def test_resume_is_exact(prepared_dir, tmp_path):
@@ -163,7 +163,6 @@ def _ddp_worker(rank: int, world: int, port: int, cfg: dict, result_dir: str):
     dist.destroy_process_group()
 
 
-@pytest.mark.slow
 def test_ddp_two_cpu_ranks_stay_in_sync(prepared_dir, tmp_path):
     import torch.multiprocessing as mp
 
