@@ -347,8 +347,18 @@ def active_runner() -> backend.Runner | None:
 
 
 def is_busy() -> bool:
-    r = _Active.runner
-    return r is not None and r.busy
+    """True from invoke until modal() has handled the result (so a second job cannot start in between)."""
+    return _Active.runner is not None
+
+
+@bpy.app.handlers.persistent
+def _drop_job_on_load(*_args):
+    """A new file invalidates the job's target: stop it and forget it (the modal handler dies with the file)."""
+    if _Active.runner is not None:
+        _Active.runner.cancel()
+        if _Active.prepared is not None:
+            _Active.prepared.job.cleanup()
+    _Active.runner = _Active.prepared = None
 
 
 # ------------------------------------------------------------------------------------ operators
@@ -439,7 +449,8 @@ class GESTURE_OT_cancel(bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        return is_busy()
+        r = _Active.runner
+        return r is not None and r.busy
 
     def execute(self, context):
         _Active.runner.cancel()
@@ -477,10 +488,13 @@ def _menu_add(self, context):
 
 def register_extra():
     bpy.types.VIEW3D_MT_armature_add.append(_menu_add)
+    bpy.app.handlers.load_pre.append(_drop_job_on_load)
 
 
 def unregister_extra():
     bpy.types.VIEW3D_MT_armature_add.remove(_menu_add)
+    if _drop_job_on_load in bpy.app.handlers.load_pre:
+        bpy.app.handlers.load_pre.remove(_drop_job_on_load)
 
 
 classes = (GESTURE_OT_generate, GESTURE_OT_cancel, GESTURE_OT_add_armature)

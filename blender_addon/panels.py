@@ -96,7 +96,7 @@ class GESTURE_PT_main(bpy.types.Panel):
             _wrapped(box, choice.advice())
 
         runner = operators.active_runner()
-        if runner is not None and runner.busy:
+        if runner is not None:
             text = f"Generating {100 * runner.fraction:.0f}%"
             if hasattr(layout, "progress"):  # UILayout.progress: Blender 4.0+
                 layout.progress(factor=runner.fraction, text=text)

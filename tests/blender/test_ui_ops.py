@@ -349,3 +349,29 @@ emit({"kind": sub.kind, "diff": float(np.abs(a.result[0].rotations - motions[0].
     assert out["progress"][-1][0] == out["progress"][-1][1]
     assert out["bad"][0] is None and "no such file" in out["bad"][1] and "pip install torch" in out["bad"][2]
     assert out["op"] == [["FINISHED"], None]
+
+
+def test_backend_constants_match_gesture_core():
+    """backend repeats two gesture_core values so the panel works without torch; they must agree."""
+    from blender_addon import backend  # no bpy needed
+    from gesture_core.checkpoint import DEFAULT_CHECKPOINT
+    from gesture_core.generate import MIN_STYLE_FRAMES, SAMPLERS
+
+    assert backend.default_checkpoint() == DEFAULT_CHECKPOINT
+    assert backend.STYLE_MIN_FRAMES == MIN_STYLE_FRAMES and backend.SAMPLERS == SAMPLERS
+
+
+def test_job_files_round_trip(tmp_path):
+    """What the subprocess backend writes is what it reads: motions, ranges, labels, numbers."""
+    from test_generate import gesture_motion
+
+    from blender_addon import backend
+
+    job = backend.Job(audio_path="a.wav", style=backend.StyleSource(motion=gesture_motion(70), name="take"),
+                      blend=backend.StyleSource(label="calm", name="calm"), seeds=[4, 5], audio_offset=0.25,
+                      audio_duration=1.5, steps=7, guidance=2.0, checkpoint="c.safetensors")  # fmt: skip
+    back = backend.job_from_file(backend.job_to_files(job, tmp_path))
+    assert back.seeds == [4, 5] and back.audio_offset == 0.25 and back.audio_duration == 1.5 and back.steps == 7
+    assert back.blend.label == "calm" and back.style.name == "take"
+    assert np.array_equal(back.style.motion.rotations, job.style.motion.rotations)
+    assert back.style.motion.skeleton.names == job.style.motion.skeleton.names
