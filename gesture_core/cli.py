@@ -330,6 +330,7 @@ def read_jobs(csv_path: str, out_dir: str) -> list[Job]:
 
 
 def cmd_generate(args) -> int:
+    from .errors import GestureError
     from .generate import resolve_checkpoint, resolve_device
 
     if args.csv:
@@ -369,8 +370,10 @@ def cmd_generate(args) -> int:
     for n, job in enumerate(jobs):
         try:
             prepared.append(prepare(job, loaded))
-        except UsageError as e:
-            raise UsageError(f"{args.csv}, job {n + 1}: {e}" if args.csv else str(e)) from None
+        except (UsageError, GestureError) as e:
+            if not args.csv:
+                raise
+            raise UsageError(f"{args.csv}, job {n + 1}: {_one_line(e)}") from None
     for p in prepared:
         run_job(p, loaded, device, args.quiet)
         if args.csv:

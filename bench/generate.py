@@ -1,0 +1,131 @@
+"""Generation speed: preset x sampler x steps -> seconds per 60 s of audio, real-time factor, peak memory.
+
+Run: .venv/bin/python bench/generate.py [--quick]
+
+Random-weight models (speed does not depend on training), style from a stored label embedding, CPU.
+Every row runs in a fresh process: one warm-up window first (imports, allocator, mel basis), then the timed
+clip. Peak memory = increase of the process's peak RSS (resource.getrusage ru_maxrss, after minus before the
+timed run), i.e. what the timed generation needed beyond the warm-up. Rows marked "scaled" were timed on a
+shorter clip and scaled by the number of windows a 60 s clip needs (cost is linear in windows: each window
+is encoded and sampled on its own); DDPM with all 1000 steps is measured that way, and so is the paper
+preset.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import resource
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+SECONDS = 60.0
+# (preset, sampler, steps, guidance, seconds actually generated; < 60 = scaled by windows)
+ROWS = [
+    ("fast", "dpmpp", 8, 1.0, 60.0),
+    ("fast", "dpmpp", 12, 1.0, 60.0),
+    ("fast", "dpmpp", 20, 1.0, 60.0),
+    ("fast", "dpmpp", 12, 2.0, 60.0),
+    ("fast", "ddim", 50, 1.0, 60.0),
+    ("fast", "ddpm", 1000, 1.0, 5.0),
+    ("paper", "dpmpp", 12, 1.0, 10.0),
+    ("paper", "dpmpp", 20, 1.0, 10.0),
+]
+QUICK_ROWS = [("fast", "dpmpp", 12, 1.0, 60.0), ("fast", "ddpm", 1000, 1.0, 3.0)]
+
+
+def child(preset: str, sampler: str, steps: int, guidance: float, seconds: float) -> dict:
+    import numpy as np
+    import torch
+
+    from gesture_core.checkpoint import LoadedModel
+    from gesture_core.features import FeatureStats
+    from gesture_core.generate import StyleSpec, generate_result, window_starts
+    from gesture_core.models.gesture_model import GestureModel, ModelConfig
+    from gesture_core.skeleton import zeggs
+
+    torch.manual_seed(0)
+    cfg = ModelConfig.preset(preset)
+    model = GestureModel(cfg)
+    with torch.no_grad():  # adaLN-Zero starts at zero; perturb so the network does real work
+        for p in model.parameters():
+            p.add_(0.02 * torch.randn_like(p))
+    model.eval()
+    loaded = LoadedModel(
+        model, cfg, FeatureStats(np.zeros(cfg.pose_dim), np.ones(cfg.pose_dim)), zeggs(), ["Neutral"],
+        torch.randn(1, cfg.d_style), training_info={"preset": preset},
+    )  # fmt: skip
+    rng = np.random.default_rng(0)
+    style = StyleSpec(label="Neutral")
+
+    def wave(sec):
+        return (0.1 * rng.standard_normal(int(sec * 16000))).astype(np.float32)
+
+    generate_result(wave(cfg.window / 60), style, checkpoint=loaded, sampler=sampler, steps=min(steps, 20),
+                    guidance=guidance)  # fmt: skip
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    w = wave(seconds)
+    t0 = time.perf_counter()
+    r = generate_result(w, style, checkpoint=loaded, sampler=sampler, steps=steps, guidance=guidance)
+    dt = time.perf_counter() - t0
+    after = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    n_win = len(r.windows)
+    n_win_60 = len(window_starts(round(SECONDS * 60), cfg.window, cfg.seed_frames))
+    per60 = dt / n_win * n_win_60 if seconds < SECONDS else dt * SECONDS / seconds
+    return {
+        "preset": preset, "sampler": sampler, "steps": steps, "guidance": guidance, "seconds": seconds,
+        "windows": n_win, "windows_60": n_win_60, "time": dt, "per60": per60, "rss_mib": (after - before) / 1024,
+        "params": sum(p.numel() for p in model.parameters()), "threads": torch.get_num_threads(),
+    }  # fmt: skip
+
+
+def main() -> int:
+    if len(sys.argv) > 1 and sys.argv[1] == "--child":
+        p, s, k, g, sec = sys.argv[2:7]
+        print("RESULT " + json.dumps(child(p, s, int(k), float(g), float(sec))))
+        return 0
+    rows = QUICK_ROWS if "--quick" in sys.argv else ROWS
+    results = []
+    for preset, sampler, steps, guidance, seconds in rows:
+        cmd = [sys.executable, __file__, "--child", preset, sampler, str(steps), str(guidance), str(seconds)]
+        out = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, "PYTHONPATH": str(REPO)})
+        line = next((x for x in out.stdout.splitlines() if x.startswith("RESULT ")), None)
+        if line is None:
+            print(f"row {preset}/{sampler}/{steps} failed:\n{out.stderr[-2000:]}", file=sys.stderr)
+            return 1
+        results.append(json.loads(line[7:]))
+        print(f"  done {preset} {sampler} {steps}: {results[-1]['per60']:.2f} s / 60 s", file=sys.stderr)
+    ref = {r["preset"]: r["per60"] for r in results if r["sampler"] == "ddpm" and r["steps"] == 1000}
+    fast_ddpm = ref.get("fast")
+    print(f"\nGeneration speed on this machine ({os.cpu_count()} CPUs visible, torch threads {results[0]['threads']}),")
+    print("random-weight models, one label style, seconds per 60 s of audio (RTF = generation time / audio time)")
+    print("peak mem = ru_maxrss increase during the timed run (fresh process, after one warm-up window)\n")
+    hdr = f"{'preset':<6} {'params':>7} {'sampler':<7} {'steps':>5} {'cfg':>4} {'s/60s audio':>11} {'RTF':>6} " \
+          f"{'peak mem':>9} {'vs DDPM-1000':>12}  note"  # fmt: skip
+    print(hdr)
+    print("-" * len(hdr))
+    for r in results:
+        base = ref.get(r["preset"], fast_ddpm)
+        speed = base / r["per60"] if base else math.nan
+        note = ""
+        if r["seconds"] < SECONDS:
+            note = f"scaled: {r['seconds']:g} s = {r['windows']} windows timed, x {r['windows_60']}/{r['windows']}"
+        if r["preset"] not in ref and base:
+            note += (", " if note else "") + "speed-up vs fast DDPM-1000"
+        print(f"{r['preset']:<6} {r['params'] / 1e6:>6.1f}M {r['sampler']:<7} {r['steps']:>5} {r['guidance']:>4g} "
+              f"{r['per60']:>11.2f} {r['per60'] / SECONDS:>6.3f} {r['rss_mib']:>7.0f}Mi {speed:>11.0f}x  {note}")  # fmt: skip
+    fast_few = [r for r in results if r["preset"] == "fast" and r["sampler"] == "dpmpp" and r["steps"] == 12 and r["guidance"] == 1]
+    if fast_few:
+        ok = fast_few[0]["per60"] <= 6.0
+        print(f"\nfloor (fast + dpmpp-12, 60 s of audio in <= 6 s): {'PASS' if ok else 'FAIL'} ({fast_few[0]['per60']:.2f} s)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,212 @@
+"""The `gesture` CLI: outputs, batch CSV, info, and one-line exit-2 errors that leave no file behind."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import soundfile as sf
+import torch
+from test_checkpoint import make_tiny
+from test_generate import gesture_motion, speech_like
+
+from gesture_core.bvh import read_bvh, write_bvh
+from gesture_core.checkpoint import DEFAULT_CHECKPOINT
+from gesture_core.cli import main
+from gesture_core.motion import Motion
+from gesture_core.skeleton import Skeleton
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def files(tmp_path_factory):
+    d = tmp_path_factory.mktemp("cli")
+    ckpt, *_ = make_tiny(d / "tiny.safetensors")
+    sf.write(d / "speech.wav", speech_like(1.3), 16000)
+    write_bvh(gesture_motion(150), d / "style.bvh")
+    write_bvh(gesture_motion(100, 2.0, "LeftArm"), d / "style2.bvh")
+    (d / "broken.bvh").write_text("HIERARCHY\nROOT Hips\n{\n  OFFSET 0 0\n")
+    (d / "notaudio.wav").write_text("this is not audio")
+    small = Skeleton(["Hips", "Spine"], [-1, 0], [[0, 90, 0], [0, 10, 0]])
+    write_bvh(Motion(small, 60, np.zeros((80, 2, 3)) + [0, 90, 0], np.tile([1.0, 0, 0, 0], (80, 2, 1))), d / "small.bvh")
+    return {"dir": d, "ckpt": str(ckpt), "wav": str(d / "speech.wav"), "style": str(d / "style.bvh"),
+            "style2": str(d / "style2.bvh")}  # fmt: skip
+
+
+def run(capsys, *argv):
+    rc = main([str(a) for a in argv])
+    cap = capsys.readouterr()
+    return rc, cap.out, cap.err
+
+
+def gen_args(f, out, *extra):
+    return ["generate", "--audio", f["wav"], "--style", f["style"], "--out", out, "--checkpoint", f["ckpt"],
+            "--steps", "2", "--quiet", *extra]  # fmt: skip
+
+
+def test_generate_bvh_and_npz(files, capsys, tmp_path):
+    out = tmp_path / "a.bvh"
+    rc, _, err = run(capsys, *gen_args(files, out, "--seed", "3"))
+    assert rc == 0, err
+    m = read_bvh(out)
+    assert m.skeleton.n_joints == 75 and abs(m.fps - 60) < 1e-6 and m.n_frames == round(1.3 * 60)
+    out2 = tmp_path / "b.npz"
+    rc, _, err = run(capsys, *gen_args(files, out2, "--seed", "3", "--sampler", "ddim", "--guidance", "2",
+                                       "--temperature", "0", "--first-pose", files["style2"],
+                                       "--blend", files["style2"], "--blend-weight", "0.3"))  # fmt: skip
+    assert rc == 0, err
+    z = np.load(out2)
+    for key in ("positions", "rotations", "fps", "joint_names", "parents", "offsets", "features"):
+        assert key in z.files, key
+    assert z["positions"].shape == (78, 75, 3) and z["rotations"].shape == (78, 75, 4)
+    assert z["features"].shape == (78, 1131) and float(z["fps"]) == 60.0 and len(z["joint_names"]) == 75
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.bvh", "b.npz"]  # no temp files left
+
+
+def test_label_and_range(files, capsys, tmp_path):
+    out = tmp_path / "l.bvh"
+    rc, _, err = run(capsys, "generate", "--audio", files["wav"], "--label", "Agreement", "--blend", "Sad",
+                     "--blend-weight", "1", "--out", out, "--checkpoint", files["ckpt"], "--steps", "2", "--quiet")  # fmt: skip
+    assert rc == 0, err
+    assert out.is_file()
+    out2 = tmp_path / "r.bvh"
+    rc, _, err = run(capsys, *gen_args(files, out2, "--style-range", "10", "90"))
+    assert rc == 0, err
+    assert out2.is_file()
+
+
+BAD = {
+    "missing audio": (lambda f, d: ["--audio", d / "none.wav"], "does not exist"),
+    "unreadable audio": (lambda f, d: ["--audio", f["dir"] / "notaudio.wav"], "notaudio.wav"),
+    "broken bvh": (lambda f, d: ["--style", f["dir"] / "broken.bvh"], "broken.bvh"),
+    "wrong skeleton": (lambda f, d: ["--style", f["dir"] / "small.bvh"], "missing: Spine1"),
+    "range outside": (lambda f, d: ["--style-range", "100", "400"], "outside"),
+    "range too short": (lambda f, d: ["--style-range", "0", "10"], "too short"),
+    "unknown label": (lambda f, d: ["--style", None, "--label", "Nope"], "known labels: Laughing, Agreement"),
+    "blend weight": (lambda f, d: ["--blend", f["style2"], "--blend-weight", "1.5"], "[0, 1]"),
+    "missing checkpoint": (lambda f, d: ["--checkpoint", d / "none.safetensors"], "not found"),
+    "steps zero": (lambda f, d: ["--steps", "0"], "steps"),
+    "steps text": (lambda f, d: ["--steps", "many"], "integer"),
+    "steps too many": (lambda f, d: ["--steps", "5000"], "steps"),
+    "unknown sampler": (lambda f, d: ["--sampler", "euler"], "unknown sampler"),
+    "bad extension": (lambda f, d: ["--out", d / "x.txt"], ".bvh or .npz"),
+    "missing out dir": (lambda f, d: ["--out", d / "nodir" / "x.bvh"], "does not exist"),
+    "style and label": (lambda f, d: ["--label", "Agreement"], "mutually exclusive"),
+    "neither style nor label": (lambda f, d: ["--style", None], "required"),
+    "bad first pose": (lambda f, d: ["--first-pose", f["dir"] / "small.bvh"], "missing"),
+    "negative temperature": (lambda f, d: ["--temperature", "-1"], "temperature"),
+}
+
+
+def _apply(base: list, extra: list) -> list:
+    """Replace (or, with None, drop) flags of the base command line."""
+    args = list(base)
+    it = iter(range(0, len(extra), 2))
+    for i in it:
+        flag, val = extra[i], extra[i + 1] if i + 1 < len(extra) else None
+        if flag == "--style-range":
+            args += [flag, extra[i + 1], extra[i + 2]]
+            next(it, None)
+            break
+        if flag in args:
+            k = args.index(flag)
+            if val is None:
+                del args[k : k + 2]
+            else:
+                args[k + 1] = val
+        elif val is not None:
+            args += [flag, val]
+    return args
+
+
+@pytest.mark.parametrize("case", list(BAD))
+def test_bad_input_one_line_exit_2_no_output(files, capsys, tmp_path, case):
+    make, needle = BAD[case]
+    out = tmp_path / "out.bvh"
+    args = _apply(gen_args(files, out), [str(x) if x is not None else None for x in make(files, tmp_path)])
+    rc, _, err = run(capsys, *args)
+    assert rc == 2, (case, err)
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in err, err
+    assert needle in lines[0], (needle, lines[0])
+    assert list(tmp_path.iterdir()) == [], f"{case}: wrote {list(tmp_path.iterdir())}"
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="CUDA is available here")
+def test_cuda_unavailable(files, capsys, tmp_path):
+    rc, _, err = run(capsys, *gen_args(files, tmp_path / "c.bvh", "--device", "cuda"))
+    assert rc == 2 and "CUDA" in err and len(err.strip().splitlines()) == 1
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_default_checkpoint_absent(files, capsys, tmp_path):
+    if DEFAULT_CHECKPOINT.is_file():
+        pytest.skip("the bundled model exists")
+    args = gen_args(files, tmp_path / "d.bvh")
+    k = args.index("--checkpoint")
+    del args[k : k + 2]
+    rc, _, err = run(capsys, *args)
+    assert rc == 2 and "bundled model has not been trained yet" in err and len(err.strip().splitlines()) == 1
+    rc, _, err = run(capsys, "info")
+    assert rc == 2 and "bundled model has not been trained yet" in err
+
+
+def test_batch_csv(files, capsys, tmp_path):
+    d = files["dir"]
+    out_dir = tmp_path / "outs"
+    out_dir.mkdir()
+    csv = d / "jobs.csv"
+    csv.write_text(
+        "audio,style,style_range,label,blend,blend_weight,out,seed,sampler,steps,guidance,temperature,first_pose\n"
+        "speech.wav,style.bvh,10 120,,,,one.bvh,1,dpmpp,2,,,\n"
+        "speech.wav,,,Agreement,style2.bvh,0.5,two.npz,2,ddim,3,1.5,0,style2.bvh\n"
+    )
+    rc, out, err = run(capsys, "generate", "--csv", csv, "--out-dir", out_dir, "--checkpoint", files["ckpt"], "--quiet")
+    assert rc == 0, err
+    assert sorted(p.name for p in out_dir.iterdir()) == ["one.bvh", "two.npz"]
+    assert read_bvh(out_dir / "one.bvh").n_frames == 78
+    # a bad row stops the batch before anything is written, naming the row
+    for p in out_dir.iterdir():
+        p.unlink()
+    csv.write_text("audio,label,out,steps\nspeech.wav,Agreement,ok.bvh,2\nspeech.wav,Nope,bad.bvh,2\n")
+    rc, _, err = run(capsys, "generate", "--csv", csv, "--out-dir", out_dir, "--checkpoint", files["ckpt"], "--quiet")
+    assert rc == 2 and "job 2" in err and "Nope" in err and len(err.strip().splitlines()) == 1
+    assert list(out_dir.iterdir()) == []
+    csv.write_text("audio,colour,out\nspeech.wav,red,x.bvh\n")
+    rc, _, err = run(capsys, "generate", "--csv", csv, "--out-dir", out_dir, "--checkpoint", files["ckpt"])
+    assert rc == 2 and "unknown column" in err
+    rc, _, err = run(capsys, "generate", "--csv", csv, "--out-dir", tmp_path / "nodir", "--checkpoint", files["ckpt"])
+    assert rc == 2 and "does not exist" in err
+
+
+def test_help_documents_csv_columns(capsys):
+    with pytest.raises(SystemExit) as ei:
+        main(["generate", "--help"])
+    assert ei.value.code == 0
+    text = capsys.readouterr().out
+    for col in ("audio", "style_range_start", "style_range_end", "blend_weight", "first_pose", "temperature"):
+        assert col in text
+
+
+def test_info(files, capsys):
+    rc, out, err = run(capsys, "info", "--checkpoint", files["ckpt"])
+    assert rc == 0, err
+    assert "preset:         tiny" in out and "Agreement" in out and "parameters:" in out and "training:" in out
+    assert "window:         32 frames" in out and "hidden: 64" in out
+
+
+def test_python_m_entry_point(files, tmp_path):
+    """Real process: `python -m gesture_core` exits 2 with one line and no traceback on bad input."""
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    p = subprocess.run([sys.executable, "-m", "gesture_core", "generate", "--audio", str(tmp_path / "no.wav"), "--label",
+                        "Agreement", "--out", str(tmp_path / "o.bvh"), "--checkpoint", files["ckpt"]],
+                       capture_output=True, text=True, env=env, timeout=120)  # fmt: skip
+    assert p.returncode == 2 and len(p.stderr.strip().splitlines()) == 1 and "Traceback" not in p.stderr
+    p = subprocess.run([sys.executable, "-m", "gesture_core", "info", "--checkpoint", files["ckpt"]],
+                       capture_output=True, text=True, env=env, timeout=120)  # fmt: skip
+    assert p.returncode == 0 and "parameters" in p.stdout
