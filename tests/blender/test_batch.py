@@ -66,6 +66,7 @@ def test_batch_builds_a_scene_equal_to_the_cli(assets, tmp_path):  # noqa: F811
     assert np.abs(keyed["root"] - ref.root_positions).max() < 1e-3
 
 
+@pytest.mark.slow
 def test_blender_P_form_on_an_existing_scene_with_csv(assets, tmp_path):  # noqa: F811
     """Emulates `blender -b scene.blend -P blender_addon/batch.py -- ...`: the file open, the script run as __main__."""
     jobs = tmp_path / "jobs.csv"
