@@ -226,8 +226,13 @@ def job_to_files(job: Job, folder) -> Path:
     def style(src: StyleSource | None, key: str):
         if src is None:
             return None
-        d = {"bvh": src.bvh, "label": src.label, "name": src.name,
-             "frame_range": list(src.frame_range) if src.frame_range else None, "motion": None}
+        d = {
+            "bvh": src.bvh,
+            "label": src.label,
+            "name": src.name,
+            "frame_range": list(src.frame_range) if src.frame_range else None,
+            "motion": None,
+        }
         if src.motion is not None:
             arrays.update(_motion_arrays(f"{key}_", src.motion))
             d["motion"] = key
@@ -284,7 +289,9 @@ def check_checkpoint(path) -> Path:
     p = Path(path) if path else default_checkpoint()
     if not p.is_file():
         if p.resolve() == default_checkpoint():
-            raise CheckpointError(p, "the bundled model is not installed (file absent): set a checkpoint in the add-on preferences")
+            raise CheckpointError(
+                p, "the bundled model is not installed (file absent): set a checkpoint in the add-on preferences"
+            )
         raise CheckpointError(p, "checkpoint file not found")
     sidecar = p.with_suffix(".json")
     if not sidecar.is_file():
@@ -493,7 +500,10 @@ class Runner:
             self.error, self.error_type = " ".join(str(e).split()), type(e).__name__
             self.state = "failed"
         except Exception as e:  # an internal failure: still reported as one line, never a traceback in the UI
-            self.error, self.error_type = f"internal error: {type(e).__name__}: {' '.join(str(e).split())}", type(e).__name__
+            self.error, self.error_type = (
+                f"internal error: {type(e).__name__}: {' '.join(str(e).split())}",
+                type(e).__name__,
+            )
             self.state = "failed"
         else:
             self.result = motions

@@ -91,7 +91,9 @@ def python_path(context=None) -> str:
 def backend_choice(context=None):
     from . import backend
 
-    return backend.choose_backend(python_path(context), prefer_subprocess=bool(os.environ.get("SPEECH_GESTURES_SUBPROCESS")))
+    return backend.choose_backend(
+        python_path(context), prefer_subprocess=bool(os.environ.get("SPEECH_GESTURES_SUBPROCESS"))
+    )
 
 
 classes = (GESTURE_AP_preferences,)

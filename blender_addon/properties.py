@@ -57,11 +57,16 @@ class GESTURE_PG_settings(bpy.types.PropertyGroup):
     )
     audio_source: EnumProperty(
         name="Audio",
-        items=[("STRIP", "Sound Strip", "A sound strip of the scene's Video Sequencer"), ("FILE", "File", "An audio file")],
+        items=[
+            ("STRIP", "Sound Strip", "A sound strip of the scene's Video Sequencer"),
+            ("FILE", "File", "An audio file"),
+        ],
         default="STRIP",
     )
     audio_strip: EnumProperty(name="Strip", items=_sound_strip_items, description="Sound strip with the speech")
-    audio_file: StringProperty(name="Audio File", subtype="FILE_PATH", description="Speech audio (// = relative to the .blend)")
+    audio_file: StringProperty(
+        name="Audio File", subtype="FILE_PATH", description="Speech audio (// = relative to the .blend)"
+    )
     audio_start: IntProperty(name="Start Frame", default=1, description="Scene frame where an audio file starts")
 
     style_source: EnumProperty(name="Style", items=STYLE_SOURCES, default="ACTION")
@@ -82,7 +87,9 @@ class GESTURE_PG_settings(bpy.types.PropertyGroup):
     sampler: EnumProperty(name="Sampler", items=SAMPLER_ITEMS, default="dpmpp")
     steps: IntProperty(name="Steps", default=0, min=0, description="Sampling steps (0: the sampler's default)")
     guidance: FloatProperty(name="Guidance", default=1.0, min=0.0, soft_max=5.0, description="Style guidance (1: off)")
-    temperature: FloatProperty(name="Temperature", default=1.0, min=0.0, soft_max=2.0, description="Style spread (0: mean)")
+    temperature: FloatProperty(
+        name="Temperature", default=1.0, min=0.0, soft_max=2.0, description="Style spread (0: mean)"
+    )
     push_to_nla: BoolProperty(name="Push to NLA", default=False, description="Put each take on its own NLA track")
 
 
@@ -115,7 +122,9 @@ def keywords(settings) -> dict:
         "audio_start": settings.audio_start,
         "style": style(settings.style_source, settings.style_action, settings.style_label),
         "style_range": (settings.style_frame_start, settings.style_frame_end) if settings.style_use_range else None,
-        "blend": style(settings.blend_source, settings.blend_action, settings.blend_label) if settings.use_blend else None,
+        "blend": style(settings.blend_source, settings.blend_action, settings.blend_label)
+        if settings.use_blend
+        else None,
         "blend_weight": settings.blend_weight,
         "seed": settings.seed,
         "takes": settings.takes,
