@@ -67,7 +67,7 @@ class Skeleton:
         have = set(self.names)
         return [n for n in required if n not in have]
 
-    def same_topology(self, other: "Skeleton") -> bool:
+    def same_topology(self, other: Skeleton) -> bool:
         return self.names == other.names and np.array_equal(self.parents, other.parents)
 
     def to_dict(self) -> dict:
@@ -79,7 +79,7 @@ class Skeleton:
         }
 
     @classmethod
-    def from_dict(cls, d: dict) -> "Skeleton":
+    def from_dict(cls, d: dict) -> Skeleton:
         ends = {int(k): np.asarray(v, dtype=np.float64) for k, v in d.get("end_sites", {}).items()}
         return cls(d["names"], d["parents"], d["offsets"], ends)
 

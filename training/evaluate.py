@@ -232,8 +232,9 @@ def _write(report: dict, per_clip: list, labels: list, out: Path, hand_ids: list
               f"- Style accuracy of the model relative to ground truth: {ratio:.2f}x" if ratio is not None else
               "- Style accuracy of ground truth is 0: ratio undefined",
               f"- Diversity across seeds (model, cm per joint per frame): {report['rows']['model']['diversity']}",
-              f"- Beat alignment: mean over audio onsets of exp(-d^2 / 2 sigma^2), sigma = {report['beat_sigma_s']} s, "
-              "d = distance to the nearest local minimum of mean hand/forearm speed.",
+              f"- Beat alignment: mean over kinematic beats (local minima of mean hand/forearm speed) of "
+              f"exp(-d^2 / 2 sigma^2), sigma = {report['beat_sigma_s']} s, d = distance to the nearest audio onset "
+              "(spectral-flux peaks of the log-mel).",
               "- Style accuracy (example): a classifier trained on training-split ground truth labels each clip; "
               "the target is the style of the example given. (take): target is the style of the take whose audio is used.",
               f"- Took {report['seconds']:.0f} s.", "", "![per-style accuracy](per_style_accuracy.png)",

@@ -48,20 +48,31 @@ def kinematic_beats(positions: np.ndarray, joint_ids: list[int], fps: float = FP
     return mins / fps
 
 
-def onset_times_from_mel(log_mel: np.ndarray, fps: float = FPS) -> np.ndarray:
-    """Audio onsets (s) from a per-frame log-mel spectrogram (F, n_mels) by spectral flux peak picking."""
+def onset_times_from_mel(log_mel: np.ndarray, fps: float = FPS, delta: float = 0.07, wait_s: float = 0.1) -> np.ndarray:
+    """Audio onsets (s) from a per-frame log-mel spectrogram (F, n_mels): peaks of half-wave-rectified spectral flux."""
     import librosa
 
-    env = librosa.onset.onset_strength(S=np.asarray(log_mel, dtype=np.float32).T, sr=int(fps), hop_length=1)
-    frames = librosa.onset.onset_detect(onset_envelope=env, sr=int(fps), hop_length=1, units="frames")
+    mel = np.asarray(log_mel, dtype=np.float64)
+    if len(mel) < 3:
+        return np.zeros(0)
+    flux = np.concatenate([[0.0], np.maximum(np.diff(mel, axis=0), 0.0).mean(axis=1)])
+    if flux.max() <= 0:
+        return np.zeros(0)
+    flux /= flux.max()
+    w = max(1, int(round(wait_s * fps)))
+    frames = librosa.util.peak_pick(flux, pre_max=2, post_max=2, pre_avg=w, post_avg=w, delta=delta, wait=w)
     return np.asarray(frames, dtype=np.float64) / fps
 
 
 def beat_alignment(audio_onsets: np.ndarray, motion_beats: np.ndarray, sigma: float = BEAT_SIGMA_S) -> float:
-    """Mean over audio onsets of exp(-d^2 / 2 sigma^2), d = distance to the nearest kinematic beat."""
+    """Mean over kinematic beats of exp(-d^2 / 2 sigma^2), d = distance to the nearest audio onset.
+
+    The outer loop is over motion beats (as AIST++'s beat-align score): speech has onsets on most
+    syllables, and a gesture is not expected to mark every one, but each beat it makes should land on one.
+    """
     if len(audio_onsets) == 0 or len(motion_beats) == 0:
         return 0.0
-    d = np.abs(audio_onsets[:, None] - motion_beats[None, :]).min(axis=1)
+    d = np.abs(np.asarray(motion_beats)[:, None] - np.asarray(audio_onsets)[None, :]).min(axis=1)
     return float(np.mean(np.exp(-(d**2) / (2 * sigma**2))))
 
 
