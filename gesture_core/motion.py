@@ -33,7 +33,7 @@ class Motion:
             raise ValueError(f"rotations must be (F, {j}, 4), got {self.rotations.shape}")
 
     @classmethod
-    def from_root(cls, skeleton: Skeleton, fps: float, root_positions, rotations) -> "Motion":
+    def from_root(cls, skeleton: Skeleton, fps: float, root_positions, rotations) -> Motion:
         """Build from root positions (F, 3) and rotations (F, J, 4); other joints keep rest offsets."""
         root_positions = np.asarray(root_positions, dtype=np.float64)
         pos = np.broadcast_to(skeleton.offsets, (len(root_positions),) + skeleton.offsets.shape).copy()
@@ -58,8 +58,8 @@ class Motion:
 
         return forward_kinematics(self.rotations, self.positions, self.skeleton.parents)
 
-    def slice(self, start: int, stop: int) -> "Motion":
+    def slice(self, start: int, stop: int) -> Motion:
         return Motion(self.skeleton, self.fps, self.positions[start:stop].copy(), self.rotations[start:stop].copy())
 
-    def copy(self) -> "Motion":
+    def copy(self) -> Motion:
         return self.slice(0, self.n_frames)
