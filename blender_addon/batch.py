@@ -56,6 +56,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--blend", help="second style: a BVH path, an action name or a label")
     p.add_argument("--blend-weight", type=float, help="weight of --blend in [0, 1] (default 0.5)")
     p.add_argument("--armature", help="armature object to animate (default: the active or only ZeroEGGS armature)")
+    p.add_argument("--character", help="FBX of a ZeroEGGS-named character (e.g. LaForgeFemale.fbx) to animate in a "
+                   "built scene instead of our own armature")
     p.add_argument("--out", help="output .blend")
     p.add_argument("--csv", help="CSV of jobs, one take per row")
     p.add_argument("--seed", type=int, default=0)
@@ -176,6 +178,23 @@ def _sound_strip_for(scene, audio: str, frame_start: int):
     return compat.new_sound_strip(scene, Path(audio).stem, audio, channel, frame_start)
 
 
+def _import_character(path: str):
+    """Import an FBX character with Blender's importer; returns its (checked) 75-joint armature."""
+    import bpy
+
+    from . import armature as arm
+
+    if not Path(path).is_file():
+        raise UsageError(f"{path}: character file does not exist")
+    before = set(bpy.data.objects)
+    bpy.ops.import_scene.fbx(filepath=str(Path(path).resolve()))
+    rigs = [o for o in bpy.data.objects if o not in before and o.type == "ARMATURE"]
+    if len(rigs) != 1:
+        raise UsageError(f"{path}: expected one armature in the character file, found {len(rigs)}")
+    arm.check_armature(rigs[0])
+    return rigs[0]
+
+
 def run(args) -> list:
     """Do the whole batch (bpy already imported, scene open); returns the keying.KeyResults."""
     import bpy
@@ -206,10 +225,11 @@ def run(args) -> list:
     ctx = bpy.context
     scene = ctx.scene
     if built:
+        # the FBX importer sets the scene rate from the file, so the rig comes first, the rate after
+        ob = _import_character(args.character) if args.character else arm.create_zeggs_armature(ctx)
         fps = args.fps or 60.0
         base = 1001.0 if abs(fps - round(fps)) > 1e-6 else 1.0
         scene.render.fps, scene.render.fps_base = int(round(fps * base)), base
-        ob = arm.create_zeggs_armature(ctx)
         ctx.view_layer.objects.active = ob
         armature_name = ob.name
     else:

@@ -138,3 +138,29 @@ def test_contact_sheet_png_roundtrip(tmp_path):
     batch.write_png(tmp_path / "s.png", img)
     back = (plt.imread(tmp_path / "s.png")[..., :3] * 255).round().astype(np.uint8)
     assert np.array_equal(back, img)
+
+
+def test_batch_animates_an_imported_fbx_character(assets, tmp_path, zeggs_dir):  # noqa: F811
+    """--character: the LaForge FBX rig (T-pose rest, 0.01 scale) gets the same motion as the CLI's BVH."""
+    from gesture_core.bvh import read_bvh
+    from gesture_core.cli import main as cli_main
+
+    common = ["--audio", assets["wav"], "--style", assets["bvh"], "--checkpoint", assets["ckpt"], "--seed", "4"]
+    assert cli_main(["generate", *common, "--out", str(tmp_path / "cli.bvh"), "--quiet"]) == 0
+    out = tmp_path / "laforge.blend"
+    proc = _batch([*common, "--character", str(zeggs_dir / "LaForgeFemale.fbx"), "--out", str(out)], tmp_path)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    body = READ_BACK.replace('PARAMS.get("armature", "ZeroEGGS")',
+                             '[o.name for o in bpy.data.objects if o.type == "ARMATURE"][0]')
+    info = run_blender(body, tmp_path, blend=str(out), npz=str(tmp_path / "keys.npz"))
+    assert any(o != info["objects"][0] for o in info["objects"])  # the mesh came along with the rig
+    keyed, ref = np.load(tmp_path / "keys.npz"), read_bvh(tmp_path / "cli.bvh")
+    assert info["fps"] == 60.0 and info["range"] == [1, 120]
+    assert _quat_err(keyed["rot"], ref.rotations) < 1e-5
+
+
+def test_batch_character_errors(assets, tmp_path):  # noqa: F811
+    proc = _batch(["--audio", assets["wav"], "--label", "Neutral", "--checkpoint", assets["ckpt"],
+                   "--character", str(tmp_path / "missing.fbx"), "--out", str(tmp_path / "o.blend")], tmp_path)
+    assert proc.returncode == 2 and "missing.fbx: character file does not exist" in proc.stderr
+    assert not (tmp_path / "o.blend").exists()
