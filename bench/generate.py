@@ -103,7 +103,9 @@ def main() -> int:
         print(f"  done {preset} {sampler} {steps}: {results[-1]['per60']:.2f} s / 60 s", file=sys.stderr)
     ref = {r["preset"]: r["per60"] for r in results if r["sampler"] == "ddpm" and r["steps"] == 1000}
     fast_ddpm = ref.get("fast")
-    print(f"\nGeneration speed on this machine ({os.cpu_count()} CPUs visible, torch threads {results[0]['threads']}),")
+    load = ", ".join(f"{v:.1f}" for v in os.getloadavg())
+    print(f"\nGeneration speed on this machine ({os.cpu_count()} CPUs, torch threads {results[0]['threads']}, "
+          f"load average now {load}: other processes share these cores, so times are upper bounds),")
     print("random-weight models, one label style, seconds per 60 s of audio (RTF = generation time / audio time)")
     print("peak mem = ru_maxrss increase during the timed run (fresh process, after one warm-up window)\n")
     hdr = f"{'preset':<6} {'params':>7} {'sampler':<7} {'steps':>5} {'cfg':>4} {'s/60s audio':>11} {'RTF':>6} " \
