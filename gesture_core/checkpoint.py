@@ -59,7 +59,7 @@ class LoadedModel:
 
     @property
     def preset(self) -> str | None:
-        return self.training_info.get("preset") or getattr(self.config, "preset", None)
+        return self.training_info.get("preset") or getattr(self.config, "preset_name", None)
 
     def to(self, device) -> LoadedModel:
         self.model.to(device)
