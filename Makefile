@@ -4,6 +4,8 @@ VENV := .venv
 VENV5 := .venv-blender5
 PY := $(VENV)/bin/python
 PY5 := $(VENV5)/bin/python
+# The ZeroEGGS character, when ../shared is beside the checkout (the demo falls back to our own rig).
+CHARACTER ?= $(wildcard ../shared/zeggs/LaForgeFemale.fbx)
 # CPU wheel that lies on this machine's disk; elsewhere any torch>=2.2 works.
 TORCH_PIN ?= torch==2.13.0
 
@@ -30,8 +32,11 @@ venv: $(VENV)/.stamp
 venv5: $(VENV5)/.stamp
 
 demo: system-deps venv
-	$(PY) -m gesture_core.cli generate --audio examples/speech.wav --style examples/style_oration.bvh --out out/demo.bvh --seed 0
-	$(PY) -m blender_addon.batch --audio examples/speech.wav --style examples/style_oration.bvh --seed 0 --out out/demo.blend --preview out/demo.png
+	mkdir -p out
+	$(VENV)/bin/gesture generate --audio examples/speech.wav --style examples/style_oration.bvh --out out/demo.bvh --seed 0
+	$(PY) -m blender_addon.batch --audio examples/speech.wav --style examples/style_oration.bvh --seed 0 \
+	  $(if $(CHARACTER),--character $(CHARACTER)) --out out/demo.blend --preview out/demo.png
+	@echo "demo: out/demo.bvh, out/demo.blend and its preview out/demo.png"
 
 test: system-deps venv venv5
 	$(VENV)/bin/ruff check .

@@ -374,8 +374,8 @@ def test_overfit_two_clips(tmp_path):
         xb, cb = x0.repeat(reps, 1, 1), c.repeat(reps, 1, 1)
         t = diff.sample_t(xb.shape[0])
         noise = torch.randn_like(xb)
-        eps = model.denoise(diff.q_sample(xb, t, noise), t, cb)
-        loss = torch.mean((eps - noise) ** 2)
+        _, x0_hat = model.predict(diff.q_sample(xb, t, noise), t, cb)  # the tiny preset predicts x0
+        loss = torch.mean((x0_hat - xb) ** 2)
         opt.zero_grad()
         loss.backward()
         opt.step()

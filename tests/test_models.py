@@ -113,8 +113,8 @@ def test_adaln_zero_blocks_identity_at_init(tiny):
         x, c = torch.randn(2, 5, tiny.cfg.hidden), torch.randn(2, 5, tiny.cfg.hidden)
         assert torch.equal(blk(x, c), x)
     c = torch.randn(1, 12, tiny.cfg.d_cond)
-    eps = tiny.denoise(torch.randn(1, 12, tiny.cfg.pose_dim), torch.tensor([10]), c)
-    assert torch.equal(eps, torch.zeros_like(eps))  # zero final layer
+    out = tiny.dit(torch.randn(1, 12, tiny.cfg.pose_dim), torch.tensor([10]), c)
+    assert torch.equal(out, torch.zeros_like(out))  # zero final layer (x0 or eps, whichever the DiT predicts)
 
 
 def test_gradients_reach_every_parameter(tiny):
@@ -235,3 +235,26 @@ def test_paper_preset_builds_and_runs():
         out = m.forward_train(batch)
     assert out["eps_hat"].shape == (1, t, cfg.pose_dim) and torch.isfinite(out["x0_hat"]).all()
     assert m.dit.hidden == 1024 and m.audio_encoder.freq_stream.n_freq * m.audio_encoder.freq_stream.n_time == 1212
+
+
+@pytest.mark.parametrize("prediction", ["x0", "eps"])
+def test_predict_returns_a_consistent_eps_and_x0_pair(prediction):
+    torch.manual_seed(0)
+    m = GestureModel(ModelConfig.preset("tiny", prediction=prediction)).eval()
+    with torch.no_grad():
+        for p in m.parameters():
+            p.add_(0.05 * torch.randn_like(p))
+    x_t, t = torch.randn(2, 16, m.cfg.pose_dim), torch.tensor([50, 400])
+    c = torch.randn(2, 16, m.cfg.d_cond)
+    eps, x0 = m.predict(x_t, t, c)
+    raw = m.dit(x_t, t, c, None, None)
+    assert torch.equal(x0 if prediction == "x0" else eps, raw)  # what the DiT outputs, untouched
+    assert torch.allclose(m.diffusion.q_sample(x0, t, eps), x_t, atol=1e-4)  # the pair explains x_t
+    assert torch.equal(m.denoise(x_t, t, c), eps)
+
+
+def test_presets_choose_their_prediction():
+    assert ModelConfig.preset("paper").prediction == "eps"  # the paper's eq. (3)-(4)
+    assert ModelConfig.preset("fast").prediction == "x0"
+    with pytest.raises(ConfigError, match="prediction"):
+        ModelConfig.preset("tiny", prediction="v")

@@ -127,7 +127,9 @@ def total_loss(eps_hat, eps, x0_hat, x0, alpha_bar_t, score_mask, recon: ReconLo
                step: int = 0) -> tuple[torch.Tensor, dict[str, float]]:
     """(L, float logs) for one batch.
 
-    eps_hat, eps, x0_hat, x0: (B, T, D) normalised; alpha_bar_t (B,) of each sample's timestep;
+    eps_hat, eps, x0_hat, x0: (B, T, D) normalised; alpha_bar_t (B,) of each sample's timestep. For an
+    x0-predicting model (ModelConfig.prediction = "x0") the caller passes (x0_hat, x0) as the first pair, so
+    the "noise" term is the MSE of the clean sample, and alpha_bar_t = 1;
     score_mask (B, T) 1 on frames the model generates (0 on seed frames); mu/logvar of the style VAE.
     """
     w = recon.w

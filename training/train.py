@@ -43,6 +43,7 @@ DEFAULTS: dict = {
     "lr_final_ratio": 0.1,  # exponential decay: lr(step) = lr * ratio ** (step / steps)
     "warmup_steps": 0,  # linear LR warm-up before the decay
     "weight_decay": 0.0,
+    "betas": [0.9, 0.999],  # RAdam's; its variance rectification warms up over ~2 / (1 - beta2) steps
     "grad_clip": 1.0,
     "ema_decay": 0.999,
     "style_min": 256,
@@ -152,12 +153,18 @@ class TrainStep(nn.Module):
         if self.style_dropout > 0 and self.training:
             e = self.model.drop_style(e, torch.rand(b, device=x0.device) < self.style_dropout)
         c = self.model.condition(a_emb, e)
-        eps_hat = self.model.denoise(x_t, t, c, seed=x0 * seed_mask, seed_mask=seed_mask)
+        eps_hat, x0_hat = self.model.predict(x_t, t, c, seed=x0 * seed_mask, seed_mask=seed_mask)
+        abar = self.diffusion.alphas_cumprod.to(x0.device)[t].float()
+        if self.model.cfg.prediction == "x0":
+            # the DiT outputs x0: the diffusion term is MSE on x0 (eps-MSE would weight it by the SNR, up to 1e4),
+            # and x0_hat is bounded at every t, so the reconstruction terms apply at full weight everywhere
+            return {"eps_hat": x0_hat, "eps": x0, "x0_hat": x0_hat, "abar": torch.ones_like(abar), "mu": mu,
+                    "logvar": logvar}
         return {
             "eps_hat": eps_hat,
             "eps": noise,
-            "x0_hat": self.diffusion.predict_x0(x_t, t, eps_hat),
-            "abar": self.diffusion.alphas_cumprod.to(x0.device)[t].float(),
+            "x0_hat": x0_hat,
+            "abar": abar,
             "mu": mu,
             "logvar": logvar,
         }
@@ -355,7 +362,7 @@ def train(cfg: dict, resume: bool = False, command: list[str] | None = None) -> 
     step_module = TrainStep(model, cfg["audio_context"], kinds)
     runner = nn.parallel.DistributedDataParallel(step_module, device_ids=[local_rank] if dev_type == "cuda" else None) if ddp else step_module
 
-    opt = torch.optim.RAdam(model.parameters(), lr=cfg["lr"], weight_decay=cfg["weight_decay"])
+    opt = torch.optim.RAdam(model.parameters(), lr=cfg["lr"], betas=tuple(cfg["betas"]), weight_decay=cfg["weight_decay"])
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lr_lambda_for(cfg))
     ema = EMA(model, cfg["ema_decay"])
 

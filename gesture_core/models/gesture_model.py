@@ -29,7 +29,7 @@ AUDIO_INPUTS = ("raw", "mel_energy")
 class ModelConfig:
     """Every size and switch of the model; to_dict()/from_dict() round-trip it through checkpoint JSON."""
 
-    pose_dim: int = 1131  # 6 + 18 * 75 ZeroEGGS features
+    pose_dim: int = 1131  # 6 + 15 * 75 ZeroEGGS features
     # audio encoder
     audio_input: str = "mel_energy"  # time stream input: "raw" (267 samples / frame) or "mel_energy" (1 + n_mels)
     n_mels: int = 80
@@ -77,6 +77,11 @@ class ModelConfig:
     beta_start: float = 1e-4
     beta_end: float = 0.1
     schedule: str = "linear"
+    # what the DiT outputs: "eps" (the paper's eq. 3-4) or "x0" (the clean sample; eps is derived from it).
+    # A token of `patch` frames squeezed through `hidden` units cannot carry white noise of patch * pose_dim
+    # values, so an eps-predicting DiT with temporal patches plateaus near noise MSE 1 (measured: 0.98 after
+    # 30 steps on one repeated batch); motion itself is low-dimensional and passes the bottleneck.
+    prediction: str = "x0"
     preset_name: str = field(default="custom", compare=False)
 
     def __post_init__(self):
@@ -107,6 +112,7 @@ class ModelConfig:
             ("schedule", self.schedule in ("linear", "cosine"), "must be 'linear' or 'cosine'"),
             ("beta_end", 0 < self.beta_start <= self.beta_end < 1, "need 0 < beta_start <= beta_end < 1"),
             ("diffusion_steps", self.diffusion_steps >= 1, "must be >= 1"),
+            ("prediction", self.prediction in ("eps", "x0"), "must be 'eps' or 'x0'"),
         ]
         for name, ok, why in checks:
             if not ok:
@@ -143,7 +149,7 @@ PRESETS: dict[str, dict] = {
         ast_hidden=768, ast_depth=12, ast_heads=12, d_audio=256, d_style=128, style_hidden=512, style_depth=4,
         style_heads=8, d_cond=512, fusion_hidden=512, fusion_self_layers=4, fusion_cross_layers=2, fusion_heads=8,
         style_tokens=8, hidden=1024, mlp_ratio=4.0, depth=8, heads=16, patch=2, frame_dim=512, max_frames=2048, window=240,
-        seed_frames=30,
+        seed_frames=30, prediction="eps",
     ),  # fmt: skip
     # CPU-sized: see the class defaults (the fast preset is the default configuration).
     "fast": dict(),
@@ -205,7 +211,14 @@ class GestureModel(nn.Module):
 
     def denoise(self, x_t, t, c, seed=None, seed_mask=None) -> torch.Tensor:
         """eps_theta(x_t (B,T,P), t (B,), c (B,T,Dc), seed (B,T,P), seed_mask (B,T,1)) -> eps_hat (B,T,P)."""
-        return self.dit(x_t, t, c, seed, seed_mask)
+        return self.predict(x_t, t, c, seed, seed_mask)[0]
+
+    def predict(self, x_t, t, c, seed=None, seed_mask=None) -> tuple[torch.Tensor, torch.Tensor]:
+        """(eps_hat, x0_hat), whichever of the two the DiT outputs (cfg.prediction), the other derived exactly."""
+        out = self.dit(x_t, t, c, seed, seed_mask)
+        if self.cfg.prediction == "x0":
+            return self.diffusion.predict_eps(x_t, t, out), out
+        return out, self.diffusion.predict_x0(x_t, t, out)
 
     # -- training -----------------------------------------------------------------------------------------------
     def default_seed_mask(self, batch: int, n_frames: int, device, generator=None) -> torch.Tensor:
@@ -240,13 +253,13 @@ class GestureModel(nn.Module):
         if noise is None:
             noise = torch.randn_like(x0)
         x_t = self.diffusion.q_sample(x0, t, noise)
-        eps_hat = self.denoise(x_t, t, c, x0, seed_mask)
+        eps_hat, x0_hat = self.predict(x_t, t, c, x0, seed_mask)
         return {
             "eps_hat": eps_hat,
             "eps": noise,
             "x_t": x_t,
             "t": t,
-            "x0_hat": self.diffusion.predict_x0(x_t, t, eps_hat),
+            "x0_hat": x0_hat,
             "x0": x0,
             "mu": mu,
             "logvar": logvar,
