@@ -336,7 +336,7 @@ def test_pretrained_ast_layout_reads_fbank(tmp_path):
 # ------------------------------------------------------------------------------------------ overfit
 
 
-OVERFIT_STEPS = 800
+OVERFIT_STEPS = 300
 
 
 @pytest.mark.slow

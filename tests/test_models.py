@@ -63,8 +63,8 @@ def test_forward_train_outputs(tiny):
         assert out[k].shape == (b, t, p), k
     assert out["t"].shape == (b,) and out["mu"].shape == (b, tiny.cfg.d_style)
     assert out["recon_weight"].shape == (b,) and (out["recon_weight"] <= 1).all()
-    expect_x0 = tiny.diffusion.predict_x0(out["x_t"], out["t"], out["eps_hat"])
-    assert torch.allclose(out["x0_hat"], expect_x0)
+    # the (eps_hat, x0_hat) pair explains x_t (the well-conditioned direction of the conversion)
+    assert torch.allclose(tiny.diffusion.q_sample(out["x0_hat"], out["t"], out["eps_hat"]), out["x_t"], atol=1e-4)
 
 
 def test_time_stream_window_is_exact():
@@ -237,24 +237,29 @@ def test_paper_preset_builds_and_runs():
     assert m.dit.hidden == 1024 and m.audio_encoder.freq_stream.n_freq * m.audio_encoder.freq_stream.n_time == 1212
 
 
-@pytest.mark.parametrize("prediction", ["x0", "eps"])
+@pytest.mark.parametrize("prediction", ["x0", "eps", "x0_skip"])
 def test_predict_returns_a_consistent_eps_and_x0_pair(prediction):
     torch.manual_seed(0)
     m = GestureModel(ModelConfig.preset("tiny", prediction=prediction)).eval()
     with torch.no_grad():
         for p in m.parameters():
             p.add_(0.05 * torch.randn_like(p))
-    x_t, t = torch.randn(2, 16, m.cfg.pose_dim), torch.tensor([50, 400])
+    x_t, t = torch.randn(2, 16, m.cfg.pose_dim), torch.tensor([5, 400])
     c = torch.randn(2, 16, m.cfg.d_cond)
     eps, x0 = m.predict(x_t, t, c)
     raw = m.dit(x_t, t, c, None, None)
-    assert torch.equal(x0 if prediction == "x0" else eps, raw)  # what the DiT outputs, untouched
+    if prediction == "x0_skip":  # x0 = c_skip * x_t / sqrt(ab) + c_out * F (EDM preconditioning)
+        c_skip, c_out, scale = m.preconditioning(t, x_t)
+        assert torch.allclose(x0, c_skip * x_t * scale + c_out * raw, atol=1e-6)
+        assert c_skip[0].item() > 0.8 > c_skip[1].item()  # light noise passes through, heavy noise does not
+    else:
+        assert torch.equal(x0 if prediction == "x0" else eps, raw)  # what the DiT outputs, untouched
     assert torch.allclose(m.diffusion.q_sample(x0, t, eps), x_t, atol=1e-4)  # the pair explains x_t
     assert torch.equal(m.denoise(x_t, t, c), eps)
 
 
 def test_presets_choose_their_prediction():
     assert ModelConfig.preset("paper").prediction == "eps"  # the paper's eq. (3)-(4)
-    assert ModelConfig.preset("fast").prediction == "x0"
+    assert ModelConfig.preset("fast").prediction == "x0_skip"
     with pytest.raises(ConfigError, match="prediction"):
         ModelConfig.preset("tiny", prediction="v")

@@ -36,15 +36,18 @@ def joint_speed(positions: np.ndarray, fps: float = FPS) -> np.ndarray:
 # ---------------------------------------------------------------- beats
 
 
-def kinematic_beats(positions: np.ndarray, joint_ids: list[int], fps: float = FPS, smooth: int = 5) -> np.ndarray:
-    """Times (s) of local minima of mean hand/arm speed: the stroke ends that read as beats."""
+def kinematic_beats(positions: np.ndarray, joint_ids: list[int], fps: float = FPS, smooth: int = 5,
+                    min_drop: float = 5.0) -> np.ndarray:
+    """Times (s) of local minima of mean hand/arm speed that end a stroke: the speed must have dropped by at
+    least ``min_drop`` cm/s (or a quarter of the clip's speed spread) from the peak before it, so the
+    jitter of a nearly still pose does not count as beats."""
+    from scipy.signal import find_peaks
+
     speed = joint_speed(positions, fps)[:, joint_ids].mean(axis=1)
     if smooth > 1 and len(speed) > smooth:
         speed = np.convolve(speed, np.ones(smooth) / smooth, mode="same")
-    inner = (speed[1:-1] < speed[:-2]) & (speed[1:-1] <= speed[2:])
-    # ignore minima in near-still stretches: a beat needs motion around it
-    active = speed[1:-1] < 0.9 * np.maximum(speed[:-2], speed[2:])
-    mins = np.flatnonzero(inner & active) + 1
+    prominence = max(min_drop, 0.25 * float(speed.std()))
+    mins, _ = find_peaks(-speed, prominence=prominence)
     return mins / fps
 
 

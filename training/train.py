@@ -155,11 +155,15 @@ class TrainStep(nn.Module):
         c = self.model.condition(a_emb, e)
         eps_hat, x0_hat = self.model.predict(x_t, t, c, seed=x0 * seed_mask, seed_mask=seed_mask)
         abar = self.diffusion.alphas_cumprod.to(x0.device)[t].float()
-        if self.model.cfg.prediction == "x0":
-            # the DiT outputs x0: the diffusion term is MSE on x0 (eps-MSE would weight it by the SNR, up to 1e4),
-            # and x0_hat is bounded at every t, so the reconstruction terms apply at full weight everywhere
-            return {"eps_hat": x0_hat, "eps": x0, "x0_hat": x0_hat, "abar": torch.ones_like(abar), "mu": mu,
-                    "logvar": logvar}
+        if self.model.cfg.prediction != "eps":
+            # the DiT outputs x0: the diffusion term is MSE on x0 (eps-MSE would weight it by the SNR, up to 1e4;
+            # with the x0_skip preconditioning it is divided by c_out^2, i.e. MSE of what the DiT itself must
+            # output, as EDM does), and x0_hat is bounded at every t, so the reconstruction terms apply everywhere
+            scale = 1.0
+            if self.model.cfg.prediction == "x0_skip":
+                scale = 1.0 / self.model.preconditioning(t, x0)[1]
+            return {"eps_hat": x0_hat * scale, "eps": x0 * scale, "x0_hat": x0_hat, "abar": torch.ones_like(abar),
+                    "mu": mu, "logvar": logvar}
         return {
             "eps_hat": eps_hat,
             "eps": noise,

@@ -77,11 +77,14 @@ class ModelConfig:
     beta_start: float = 1e-4
     beta_end: float = 0.1
     schedule: str = "linear"
-    # what the DiT outputs: "eps" (the paper's eq. 3-4) or "x0" (the clean sample; eps is derived from it).
+    # what the DiT outputs: "eps" (the paper's eq. 3-4), "x0" (the clean sample; eps is derived from it) or
+    # "x0_skip": x0 = c_skip(t) * x_t / sqrt(ab) + c_out(t) * F, the preconditioning of Karras et al. (EDM), so
+    # the details of a lightly noised pose pass straight through and the DiT only adds what the noise hides.
     # A token of `patch` frames squeezed through `hidden` units cannot carry white noise of patch * pose_dim
     # values, so an eps-predicting DiT with temporal patches plateaus near noise MSE 1 (measured: 0.98 after
     # 30 steps on one repeated batch); motion itself is low-dimensional and passes the bottleneck.
-    prediction: str = "x0"
+    prediction: str = "x0_skip"
+    sigma_data: float = 0.5  # typical std of normalised motion, for the "x0_skip" preconditioning
     preset_name: str = field(default="custom", compare=False)
 
     def __post_init__(self):
@@ -112,7 +115,7 @@ class ModelConfig:
             ("schedule", self.schedule in ("linear", "cosine"), "must be 'linear' or 'cosine'"),
             ("beta_end", 0 < self.beta_start <= self.beta_end < 1, "need 0 < beta_start <= beta_end < 1"),
             ("diffusion_steps", self.diffusion_steps >= 1, "must be >= 1"),
-            ("prediction", self.prediction in ("eps", "x0"), "must be 'eps' or 'x0'"),
+            ("prediction", self.prediction in ("eps", "x0", "x0_skip"), "must be 'eps', 'x0' or 'x0_skip'"),
         ]
         for name, ok, why in checks:
             if not ok:
@@ -216,9 +219,22 @@ class GestureModel(nn.Module):
     def predict(self, x_t, t, c, seed=None, seed_mask=None) -> tuple[torch.Tensor, torch.Tensor]:
         """(eps_hat, x0_hat), whichever of the two the DiT outputs (cfg.prediction), the other derived exactly."""
         out = self.dit(x_t, t, c, seed, seed_mask)
-        if self.cfg.prediction == "x0":
-            return self.diffusion.predict_eps(x_t, t, out), out
-        return out, self.diffusion.predict_x0(x_t, t, out)
+        if self.cfg.prediction == "eps":
+            return out, self.diffusion.predict_x0(x_t, t, out)
+        if self.cfg.prediction == "x0_skip":
+            c_skip, c_out, scale = self.preconditioning(t, x_t)
+            out = c_skip * x_t * scale + c_out * out
+        return self.diffusion.predict_eps(x_t, t, out), out
+
+    def preconditioning(self, t, like) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(c_skip, c_out, 1/sqrt(ab)) per sample, shaped to broadcast over `like` (B, T, P)."""
+        ab = self.diffusion.alphas_cumprod.to(like.device)[t.long()].to(like.dtype)
+        sigma2 = (1 - ab) / ab  # x_t / sqrt(ab) = x0 + sigma * eps
+        sd2 = self.cfg.sigma_data**2
+        c_skip = sd2 / (sigma2 + sd2)
+        c_out = (sigma2 * sd2 / (sigma2 + sd2)).sqrt()
+        shape = (-1,) + (1,) * (like.dim() - 1)
+        return c_skip.reshape(shape), c_out.reshape(shape), ab.rsqrt().reshape(shape)
 
     # -- training -----------------------------------------------------------------------------------------------
     def default_seed_mask(self, batch: int, n_frames: int, device, generator=None) -> torch.Tensor:
