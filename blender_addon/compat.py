@@ -67,14 +67,17 @@ def find_channelbag(action, slot):
     """The existing channelbag of `slot` or None (never creates anything)."""
     if slot is None:
         return action
+    return next(_channelbags(action, slot), None)
+
+
+def _channelbags(action, slot):
+    """The channelbags of `slot` in every keyframe strip of every layer."""
     for layer in action.layers:
         for strip in layer.strips:
-            if strip.type != "KEYFRAME":
-                continue
-            bag = strip.channelbag(slot)
-            if bag is not None:
-                return bag
-    return None
+            if strip.type == "KEYFRAME":
+                bag = strip.channelbag(slot)
+                if bag is not None:
+                    yield bag
 
 
 def new_fcurve(channelbag, data_path: str, index: int, group_name: str | None = None, _takes_group=None):
@@ -112,15 +115,7 @@ def action_fcurves(action, slot=None, ob=None) -> list:
         slot = action_slot_for(action, ob)
     if slot is None:
         return []
-    out = []
-    for layer in action.layers:
-        for strip in layer.strips:
-            if strip.type != "KEYFRAME":
-                continue
-            bag = strip.channelbag(slot)
-            if bag is not None:
-                out.extend(bag.fcurves)
-    return out
+    return [fc for bag in _channelbags(action, slot) for fc in bag.fcurves]
 
 
 def assign_action(ob, action, slot) -> None:
