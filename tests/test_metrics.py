@@ -60,7 +60,7 @@ def test_fgd_autoencoder_tells_distributions_apart(rng):
     train = [_clip(rng) for _ in range(6)]
     same = [_clip(rng) for _ in range(3)]
     other = [_clip(rng, amp=15.0, freq=4.0) for _ in range(3)]
-    fgd = metrics.train_fgd_autoencoder(train, steps=300)
+    fgd = metrics.train_fgd_autoencoder(train, steps=120)
     ref = fgd.latents(train)
     assert metrics.frechet_distance(ref, fgd.latents(same)) < metrics.frechet_distance(ref, fgd.latents(other))
 
