@@ -1,6 +1,7 @@
 """Generation speed: preset x sampler x steps -> seconds per 60 s of audio, real-time factor, peak memory.
 
-Run: .venv/bin/python bench/generate.py [--quick]
+Run: .venv/bin/python bench/generate.py [--quick] [--threads N]   (N torch threads per row, default 1: on a
+2-core machine shared with anything else, 2 OpenMP threads spin at barriers and run several times slower)
 
 Random-weight models (speed does not depend on training), style from a stored label embedding, CPU.
 Every row runs in a fresh process: one warm-up window first (imports, allocator, mel basis), then the timed
@@ -50,6 +51,7 @@ def child(preset: str, sampler: str, steps: int, guidance: float, seconds: float
     from gesture_core.models.gesture_model import GestureModel, ModelConfig
     from gesture_core.skeleton import zeggs
 
+    torch.set_num_threads(int(os.environ.get("BENCH_THREADS", "1")))
     torch.manual_seed(0)
     cfg = ModelConfig.preset(preset)
     model = GestureModel(cfg)
@@ -91,10 +93,11 @@ def main() -> int:
         print("RESULT " + json.dumps(child(p, s, int(k), float(g), float(sec))))
         return 0
     rows = QUICK_ROWS if "--quick" in sys.argv else ROWS
+    threads = sys.argv[sys.argv.index("--threads") + 1] if "--threads" in sys.argv else "1"
     results = []
     for preset, sampler, steps, guidance, seconds in rows:
         cmd = [sys.executable, __file__, "--child", preset, sampler, str(steps), str(guidance), str(seconds)]
-        out = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, "PYTHONPATH": str(REPO)})
+        out = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, "PYTHONPATH": str(REPO), "BENCH_THREADS": threads})
         line = next((x for x in out.stdout.splitlines() if x.startswith("RESULT ")), None)
         if line is None:
             print(f"row {preset}/{sampler}/{steps} failed:\n{out.stderr[-2000:]}", file=sys.stderr)

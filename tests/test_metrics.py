@@ -17,7 +17,7 @@ def test_beat_alignment_rewards_matching_beats():
     assert metrics.beat_alignment(onsets, onsets) == 1.0
     near = metrics.beat_alignment(onsets, onsets + 0.05)
     far = metrics.beat_alignment(onsets, onsets + 0.25)
-    assert 1.0 > near > far > 0.0
+    assert far < near < 1.0 and far > 0.0
     assert metrics.beat_alignment(onsets, np.array([])) == 0.0
 
 
