@@ -131,7 +131,7 @@ def current_action(ob):
     ad = ob.animation_data
     if ad is None or ad.action is None:
         return None, None
-    return ad.action, ad.action_slot
+    return ad.action, getattr(ad, "action_slot", None)  # 4.2/4.3 have no slots
 
 
 def push_to_nla(ob, action, slot, start: float, track_name: str):
