@@ -10,6 +10,8 @@ seed give the same motion. --csv JOBS.csv adds one take per row (the CLI's colum
 CSV; `out` is ignored, `action` names the take). Without a scene file a scene is built: our ZeroEGGS
 armature, a sound strip, the keyed action(s), the frame range set to the strip. --preview writes a
 contact sheet of stick figures (front view, from FK of the keyed action). Errors: one line, exit code 2.
+A Blender without Audaspace (the PyPI bpy 4.2 module) cannot add sound strips: --audio is then keyed
+straight from the file, from --frame-start on, and no strip is added.
 """
 
 from __future__ import annotations
@@ -202,7 +204,7 @@ def run(args) -> list:
     from gesture_core.errors import AudioError
 
     from . import armature as arm
-    from . import backend, operators, preferences
+    from . import backend, compat, operators, preferences
 
     built = False
     if args.scene:
@@ -235,21 +237,28 @@ def run(args) -> list:
     else:
         armature_name = args.armature or operators.resolve_armature(ctx, None).name
     ckpt = args.checkpoint or str(backend.default_checkpoint())
+    can_strip = compat.sound_strips_supported()
     results = []
     for job in rows:
         where = job.get("where")
         try:
-            strip_name = args.strip
+            strip_name, audio_file, start = args.strip, None, 1
             if job.get("audio"):
                 if not Path(job["audio"]).is_file():
                     raise AudioError(job["audio"], "audio file not found")
                 backend.check_audio_file(job["audio"])
                 start = args.frame_start if args.frame_start is not None else scene.frame_start
-                strip_name = _sound_strip_for(scene, str(Path(job["audio"]).resolve()), start).name
+                audio = str(Path(job["audio"]).resolve())
+                if can_strip:
+                    strip_name = _sound_strip_for(scene, audio, start).name
+                else:  # no Audaspace in this build (the PyPI bpy 4.2 module): key from the file, add no strip
+                    audio_file = audio
             prepared = operators.prepare_job(
                 ctx,
                 armature=armature_name,
                 audio_strip=strip_name,
+                audio_file=audio_file,
+                audio_start=start,
                 style=_style_dict(job),
                 style_range=job["style_range"],
                 blend=_blend_dict(job["blend"]),
@@ -285,6 +294,9 @@ def run(args) -> list:
         ob = bpy.data.objects[armature_name]
         write_preview(ob, results[-1].action, args.preview, scene)
     print(f"speech-gestures batch: wrote {out} ({len(results)} take(s): {', '.join(r.action.name for r in results)})")
+    if not can_strip and any(job.get("audio") for job in rows):
+        print("speech-gestures batch: note: this Blender build has no Audaspace, so no sound strip was added "
+              "(the keys start at the audio's start frame)")
     return results
 
 

@@ -1,4 +1,5 @@
-"""The one place that knows how Blender 4.2-4.5 and 5.0 differ in the animation and sequencer APIs.
+"""The one place that knows how Blender 4.2-4.5 and 5.0 differ in the animation and sequencer APIs,
+and which builds cannot add sound strips (no Audaspace: the PyPI bpy 4.2 module).
 
 Everything goes through the layered-action path (slots, layers, keyframe strips, channelbags),
 which exists in 4.4+ and is the only path in 5.0 (`Action.fcurves` / `Action.groups` are gone);
@@ -140,7 +141,7 @@ def push_to_nla(ob, action, slot, start: float, track_name: str):
     track = ad.nla_tracks.new()
     track.name = track_name
     strip = track.strips.new(track_name, int(round(start)), action)
-    if hasattr(strip, "action_slot") and slot is not None:
+    if hasattr(strip, "action_slot") and slot is not None:  # NLA strips have slots from 4.4 on
         strip.action_slot = slot
     return strip
 
@@ -155,6 +156,16 @@ def sequencer_strips(scene, recursive: bool = True) -> list:
         if coll is not None:
             return list(coll)
     return []
+
+
+def sound_strips_supported() -> bool:
+    """Whether this Blender can add sound strips: False for builds without Audaspace.
+
+    The PyPI `bpy` 4.2 module (4.2.23) is one: `new_sound` raises "Blender compiled without
+    Audaspace support" (Blender 4.2 itself has Audaspace). Audio files still work there.
+    `bpy.app.build_options.audaspace` exists in 4.2, 4.5 and 5.0.
+    """
+    return bool(getattr(bpy.app.build_options, "audaspace", True))
 
 
 def new_sound_strip(scene, name: str, filepath: str, channel: int, frame_start: int):

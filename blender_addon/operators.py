@@ -155,7 +155,9 @@ def prepare_job(
     if int(takes) < 1:
         raise ConfigError(f"takes must be at least 1, got {takes}")
     temp_dir = None
-    if audio_file:
+    if audio_file is not None:  # "File" chosen: an empty path is an error, never a silent fall back to a strip
+        if not audio_file.strip():
+            raise AudioError(None, "no audio file given: choose the speech file, or use a sound strip")
         path = os.path.normpath(bpy.path.abspath(audio_file))
         backend.check_audio_file(path)
         offset, duration, start, n_frames, audio_name = 0.0, None, int(audio_start), None, path
@@ -247,10 +249,11 @@ def apply_result(context, prepared: Prepared, motions) -> list:
         motions = [fit_to_scene_frames(m, prepared.n_frames, fps) for m in motions]
 
     ad = ob.animation_data
+    action, slot = compat.current_action(ob)
     before = {
         "had_ad": ad is not None,
-        "action": ad.action if ad is not None else None,
-        "slot": ad.action_slot if ad is not None else None,
+        "action": action,
+        "slot": slot,
         "tracks": len(ad.nla_tracks) if ad is not None else 0,
         "fake": {a.name: a.use_fake_user for a in bpy.data.actions},
         "modes": {pb.name: pb.rotation_mode for pb in ob.pose.bones},
@@ -267,6 +270,8 @@ def apply_result(context, prepared: Prepared, motions) -> list:
 
 
 def _roll_back(ob, before: dict, made: list) -> None:
+    from . import compat
+
     ad = ob.animation_data
     if ad is not None:
         while len(ad.nla_tracks) > before["tracks"]:
@@ -276,9 +281,7 @@ def _roll_back(ob, before: dict, made: list) -> None:
             bpy.data.actions.remove(r.action)
     if ad is not None:
         if before["had_ad"]:
-            ad.action = before["action"]
-            if before["action"] is not None and before["slot"] is not None:
-                ad.action_slot = before["slot"]
+            compat.assign_action(ob, before["action"], before["slot"] if before["action"] is not None else None)
         else:
             ob.animation_data_clear()
     for a in bpy.data.actions:

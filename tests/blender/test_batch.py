@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from .runner import REPO, require_bpy, run_blender
+from .runner import REPO, audio_mode, require_bpy, run_blender
 from .test_ui_ops import assets  # noqa: F401  (fixture)
 
 pytestmark = pytest.mark.blender
@@ -36,7 +36,8 @@ m = reading.action_to_motion(ob, act)
 np.savez(PARAMS["npz"], rot=m.rotations, root=m.root_positions)
 strips = [[s.name, s.frame_final_start, s.frame_final_end] for s in compat.sequencer_strips(scene) if s.type == "SOUND"]
 emit({"action": act.name, "actions": sorted(a.name for a in bpy.data.actions), "range": [scene.frame_start, scene.frame_end],
-      "strips": strips, "fps": compat.scene_fps(scene), "objects": sorted(o.name for o in bpy.data.objects)})
+      "strips": strips, "fps": compat.scene_fps(scene), "objects": sorted(o.name for o in bpy.data.objects),
+      "keys_from": reading.action_frame_range(act)[0]})
 """
 
 
@@ -58,7 +59,9 @@ def test_batch_builds_a_scene_equal_to_the_cli(assets, tmp_path):  # noqa: F811
     assert out.is_file() and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     info = run_blender(READ_BACK, tmp_path, blend=str(out), npz=str(tmp_path / "keys.npz"))
     assert info["action"] == "speech_style_s3" and info["fps"] == 60.0
-    assert info["strips"] == [["speech", 1, 121]] and info["range"] == [1, 120]  # 2 s at 60 fps
+    strip = audio_mode() == "STRIP"  # else a bpy without Audaspace: keyed from the file, no strip, a note says so
+    assert info["strips"] == ([["speech", 1, 121]] if strip else []) and info["range"] == [1, 120]  # 2 s at 60 fps
+    assert ("no sound strip was added" in proc.stdout) != strip and info["keys_from"] == 1
     keyed = np.load(tmp_path / "keys.npz")
     ref = read_bvh(cli_bvh)
     assert keyed["rot"].shape == ref.rotations.shape
@@ -82,12 +85,16 @@ style.animation_data.action.name = "StyleTake"
 ob = armature.create_zeggs_armature(bpy.context)
 ob.name = "Rig"
 bpy.context.view_layer.objects.active = ob
-compat.new_sound_strip(bpy.context.scene, "Speech", PARAMS["wav"], 1, 11)
+audio = []
+if PARAMS["audio"] == "STRIP":
+    compat.new_sound_strip(bpy.context.scene, "Speech", PARAMS["wav"], 1, 11)
+else:  # no Audaspace: the scene cannot hold a strip, so the audio comes from the command line
+    audio = ["--audio", PARAMS["wav"], "--frame-start", "11"]
 bpy.context.scene.frame_start, bpy.context.scene.frame_end = 3, 90
 bpy.ops.wm.save_as_mainfile(filepath=PARAMS["scene"])
 bpy.ops.wm.open_mainfile(filepath=PARAMS["scene"])
 sys.argv = ["blender", "-b", PARAMS["scene"], "-P", PARAMS["script"], "--", "--style-action", "StyleTake",
-            "--armature", "Rig", "--csv", PARAMS["csv"], "--out", PARAMS["out"], "--checkpoint", PARAMS["ckpt"]]
+            "--armature", "Rig", "--csv", PARAMS["csv"], "--out", PARAMS["out"], "--checkpoint", PARAMS["ckpt"], *audio]
 try:
     runpy.run_path(PARAMS["script"], run_name="__main__")
     code = 0
@@ -95,12 +102,16 @@ except SystemExit as e:
     code = e.code
 emit({"code": code})
 """
-    res = run_blender(body, tmp_path, scene=str(scene), out=str(out), csv=str(jobs),
+    res = run_blender(body, tmp_path, scene=str(scene), out=str(out), csv=str(jobs), audio=audio_mode(),
                       script=str(REPO / "blender_addon" / "batch.py"), **assets)  # fmt: skip
     assert res["code"] == 0
     info = run_blender(READ_BACK, tmp_path, blend=str(out), npz=str(tmp_path / "k.npz"), armature="Rig")
     assert info["action"] == "take_b" and {"take_a", "take_b", "StyleTake"} <= set(info["actions"])
-    assert info["strips"] == [["Speech", 11, 11 + 120]]  # the scene's own strip was used, no new one added
+    if audio_mode() == "STRIP":
+        assert info["strips"] == [["Speech", 11, 11 + 120]]  # the scene's own strip was used, no new one added
+    else:
+        assert info["strips"] == []  # no Audaspace: keyed from --audio at --frame-start
+    assert info["keys_from"] == 11
     assert info["range"] == [3, 90]  # an existing scene keeps its frame range
     assert np.load(tmp_path / "k.npz")["rot"].shape[0] == 120
 

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import pytest
 
-from .runner import REPO, require_bpy
+from .runner import REPO, audio_mode, require_bpy
 from .test_ui_ops import assets  # noqa: F401  (fixture)
 
 pytestmark = pytest.mark.blender
@@ -43,15 +43,17 @@ compat = importlib.import_module(modname + ".compat")
 ctx = bpy.context
 bpy.ops.gesture.add_zeggs_armature()
 ob = ctx.active_object
-compat.new_sound_strip(ctx.scene, "Speech", PARAMS["wav"], 1, 1)
 s = ctx.scene.gesture_settings
+if PARAMS["audio"] == "STRIP":
+    compat.new_sound_strip(ctx.scene, "Speech", PARAMS["wav"], 1, 1)
+else:  # a bpy without Audaspace (the PyPI 4.2 module): the audio file itself
+    s.audio_source, s.audio_file, s.audio_start = "FILE", PARAMS["wav"], 1
 s.style_source = "LABEL"
 s.style_label = PARAMS["label"]
 res = sorted(bpy.ops.gesture.generate())
 act = ob.animation_data.action
 fcs = compat.action_fcurves(act, ob=ob)
-emit({"res": res, "n_fc": len(fcs), "n_keys": len(fcs[0].keyframe_points), "strip_len": ctx.scene.sequence_editor.strips_all[0].frame_final_duration
-      if hasattr(ctx.scene.sequence_editor, "strips_all") else None,
+emit({"res": res, "n_fc": len(fcs), "n_keys": len(fcs[0].keyframe_points), "strip_lens": [st.frame_final_duration for st in compat.sequencer_strips(ctx.scene)],
       "addon_file": mod.__file__, "core_file": gesture_core.__file__, "user": os.environ["BLENDER_USER_RESOURCES"],
       "panel": hasattr(bpy.types, "GESTURE_PT_main"), "prefs": ctx.preferences.addons.get(modname) is not None})
 if PARAMS["kind"] == "addon":
@@ -112,13 +114,15 @@ def test_install_enable_generate(built, assets, tmp_path, kind):  # noqa: F811
     script.write_text(textwrap.dedent(INSTALL))
     env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
     env.update(BLENDER_USER_RESOURCES=str(user), SPEECH_GESTURES_CHECKPOINT=assets["ckpt"],
-               SG_PARAMS=json.dumps({"kind": kind, "zip": str(built[kind]), "wav": assets["wav"], "label": label}))  # fmt: skip
+               SG_PARAMS=json.dumps({"kind": kind, "zip": str(built[kind]), "wav": assets["wav"], "label": label,
+                                   "audio": audio_mode()}))  # fmt: skip
     proc = subprocess.run([sys.executable, str(script)], cwd=str(tmp_path), env=env, capture_output=True, text=True, timeout=300)
     lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")]
     assert proc.returncode == 0 and lines, (proc.stdout + proc.stderr)[-3000:]
     out = json.loads(lines[-1][7:])
     assert out["res"] == ["FINISHED"]
     assert out["n_fc"] == 75 * 4 + 3 and out["n_keys"] == 48  # 2 s of speech at the factory 24 fps
+    assert out["strip_lens"] == ([48] if audio_mode() == "STRIP" else [])
     assert out["addon_file"].startswith(str(user)) and out["core_file"].startswith(str(user))
     assert Path(out["core_file"]).parent.parent.name == "vendor"
     assert out["panel"] and out["prefs"]

@@ -63,7 +63,8 @@ for fps, base in PARAMS["rates"]:
         "rate": rate, "K": K, "n_fcurves": len(fcs), "n_paths": len(paths), "frames_ok": bool(frames_ok),
         "groups_ok": bool(groups_ok), "end": res.frame_end, "qerr": qerr, "locerr": float(np.abs(got_loc - want_loc).max()),
         "continuity": cont, "interp": sorted(interp), "live": live, "name": res.action.name,
-        "active": ob.animation_data.action.name, "slot_ok": ob.animation_data.action_slot == res.slot,
+        "active": ob.animation_data.action.name, "slot_ok": compat.current_action(ob) == (res.action, res.slot)
+        and (res.slot is not None) == compat.has_layered_actions(),  # no slots before 4.4
         "modes": sorted({p.rotation_mode for p in ob.pose.bones}),
     })
 nla = keying.key_motion(ob, motion, "nla_take", 100, scene=scene, push_to_nla=True)

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from .runner import run_blender
+from .runner import audio_mode, require_sound_strips, run_blender
 
 pytestmark = pytest.mark.blender
 
@@ -56,7 +56,8 @@ os.environ["SPEECH_GESTURES_CHECKPOINT"] = PARAMS["ckpt"]
 ctx = bpy.context
 scene = ctx.scene
 
-def build(fps=30, fps_base=1.0, strip_at=10, trim=0):
+def build(fps=30, fps_base=1.0, strip_at=10, trim=0, audio="STRIP"):
+    # audio "STRIP": a sound strip at strip_at (returned); "FILE": the audio file keyed from strip_at (None returned)
     scene.render.fps, scene.render.fps_base = fps, fps_base
     scene.frame_start, scene.frame_end = 5, 77
     bpy.ops.import_anim.bvh(filepath=PARAMS["bvh"], update_scene_fps=False)
@@ -68,11 +69,14 @@ def build(fps=30, fps_base=1.0, strip_at=10, trim=0):
     bpy.data.objects.new("Other", None)
     scene.collection.objects.link(bpy.data.objects["Other"])
     ctx.view_layer.objects.active = ob
+    s = scene.gesture_settings
+    s.style_action = style_ob.animation_data.action
+    if audio == "FILE":
+        s.audio_source, s.audio_file, s.audio_start = "FILE", PARAMS["wav"], strip_at
+        return ob, style_ob, None
     strip = compat.new_sound_strip(scene, "Speech", PARAMS["wav"], 1, strip_at)
     if trim:
         strip.frame_offset_start = trim
-    s = scene.gesture_settings
-    s.style_action = style_ob.animation_data.action
     return ob, style_ob, strip
 
 def snapshot():
@@ -107,6 +111,7 @@ def run_op():
 
 
 def test_generate_operator_keys_the_strip(assets, tmp_path):
+    require_sound_strips()
     body = (
         SETUP
         + """
@@ -147,12 +152,55 @@ emit({"res": res, "err": err, "new": new, "n_fc": len(keys), "frames": [float(fr
     assert out["range"] == [5, 77]
 
 
+def test_generate_operator_keys_an_audio_file(assets, tmp_path):
+    """Audio source "File" (no sound strip: runs on every bpy, Audaspace or not): keys from audio_start on."""
+    body = (
+        SETUP
+        + """
+ob, style_ob, _ = build(fps=30, strip_at=10, audio="FILE")
+before = snapshot()
+res, err = run_op()
+after = snapshot()
+new = [n for n in after["actions"] if n not in before["actions"]]
+act = ob.animation_data.action
+keys = keys_of(act, ob)
+prep = operators.prepare_job(ctx, **properties.keywords(scene.gesture_settings))
+m = backend.run_job(prep.job)[0]  # the same job run directly: keyed as is (no strip length to fit), resampled to 30 fps
+r, p = keying.resample(m.rotations, m.root_positions, m.fps, 30.0)
+basis, loc = armature.rig_conversion(ob).to_pose(r, p)
+err_rot = max(float(np.abs(keys[(keying.ROT_PATH.format(n), i)][:, 1] - basis[:, j, i]).max())
+              for j, n in enumerate(armature.zeggs().names) for i in range(4))
+err_loc = max(float(np.abs(keys[(keying.LOC_PATH.format("Hips"), i)][:, 1] - loc[:, i]).max()) for i in range(3))
+frames = sorted({tuple(v[:, 0]) for v in keys.values()})
+# a '//' path relative to the saved .blend resolves to the same file
+bpy.ops.wm.save_as_mainfile(filepath=os.path.join(PARAMS["tmp"], "scene.blend"))
+scene.gesture_settings.audio_file = bpy.path.relpath(PARAMS["wav"])
+rel = [scene.gesture_settings.audio_file.startswith("//"),
+       operators.prepare_job(ctx, **properties.keywords(scene.gesture_settings)).job.audio_path == os.path.normpath(PARAMS["wav"])]
+emit({"res": res, "err": err, "new": new, "n_fc": len(keys), "frames": [float(frames[0][0]), float(frames[0][-1]), len(frames[0])],
+      "n_frame_sets": len(frames), "err_rot": err_rot, "err_loc": err_loc, "n_strips": len(compat.sequencer_strips(scene)),
+      "user_kept": before["actions"]["UserAction"] == after["actions"]["UserAction"],
+      "other": before["objects"]["Other"] == after["objects"]["Other"], "range": after["range"], "rel": rel,
+      "job": [prep.job.audio_offset, prep.job.audio_duration, prep.n_frames], "action_name": act.name})
+"""
+    )
+    out = run_blender(body, tmp_path, tmp=str(tmp_path), **assets)
+    assert out["res"] == ["FINISHED"], out["err"]
+    assert out["new"] == [out["action_name"]] and out["action_name"].startswith("speech_style_s0")
+    assert out["n_strips"] == 0 and out["job"] == [0.0, None, None]  # the whole file, nothing from a strip
+    assert out["n_fc"] == 75 * 4 + 3 and out["n_frame_sets"] == 1
+    assert out["frames"] == [10, 10 + 60 - 1, 60]  # 2 s of audio at 30 fps from the start frame
+    assert out["err_rot"] < 1e-5 and out["err_loc"] < 1e-3
+    assert out["user_kept"] and out["other"] and out["range"] == [5, 77]
+    assert out["rel"] == [True, True]
+
+
 def test_thread_runner_cancel_and_takes(assets, tmp_path):
     body = (
         SETUP
         + """
 import time
-ob, style_ob, strip = build(fps=24)
+ob, style_ob, strip = build(fps=24, audio=PARAMS["audio"])
 s = scene.gesture_settings
 s.takes, s.seed, s.push_to_nla = 2, 7, True
 kw = properties.keywords(s)
@@ -184,7 +232,7 @@ emit({"cancel": [sorted(res_cancel), runner.state], "fail": [sorted(res_fail), r
       "frac": r2.fraction, "user_in_file": "UserAction" in bpy.data.actions, "range": after["range"]})
 """
     )
-    out = run_blender(body, tmp_path, **assets)
+    out = run_blender(body, tmp_path, audio=audio_mode(), **assets)
     assert out["cancel"] == [["CANCELLED"], "cancelled"]
     assert out["fail"] == [["CANCELLED"], "failed"] and "broken.wav" in out["msgs"][1]
     assert out["same_after_cancel"] and out["same_after_fail"]
@@ -195,6 +243,7 @@ emit({"cancel": [sorted(res_cancel), runner.state], "fail": [sorted(res_fail), r
 
 @pytest.mark.slow
 def test_frame_rates_relative_and_packed_sounds(assets, tmp_path):
+    require_sound_strips()
     body = (
         SETUP
         + """
@@ -236,11 +285,14 @@ emit({"rates": res, "rel": rel, "packed": packed})
     assert out["packed"] == ["done", True]
 
 
-def test_bad_input_reports_and_changes_nothing(assets, tmp_path):
+@pytest.mark.parametrize("audio", ["STRIP", "FILE"])
+def test_bad_input_reports_and_changes_nothing(assets, tmp_path, audio):
+    if audio == "STRIP":
+        require_sound_strips()
     body = (
         SETUP
         + """
-ob, style_ob, strip = build()
+ob, style_ob, strip = build(audio=PARAMS["audio"])
 s = scene.gesture_settings
 cases = {}
 def case(name, setup, undo):
@@ -273,14 +325,20 @@ def unnoarm():
     scene.collection.objects.link(ob); scene.collection.objects.link(style_ob); ctx.view_layer.objects.active = ob
 case("no_armature", noarm, unnoarm)
 
-case("muted_strip", lambda: setattr(strip, "mute", True), lambda: setattr(strip, "mute", False))
-def zero(): strip.frame_offset_end = strip.frame_duration
-case("zero_strip", zero, lambda: setattr(strip, "frame_offset_end", 0))
-path = strip.sound.filepath
-def missing(): strip.sound.filepath = PARAMS["wav"] + ".gone.wav"
-case("missing_audio", missing, lambda: setattr(strip.sound, "filepath", path))
-def broken(): strip.sound.filepath = PARAMS["broken"]
-case("unreadable_audio", broken, lambda: setattr(strip.sound, "filepath", path))
+if strip is not None:
+    case("muted_strip", lambda: setattr(strip, "mute", True), lambda: setattr(strip, "mute", False))
+    def zero(): strip.frame_offset_end = strip.frame_duration
+    case("zero_strip", zero, lambda: setattr(strip, "frame_offset_end", 0))
+    path = strip.sound.filepath
+    def missing(): strip.sound.filepath = PARAMS["wav"] + ".gone.wav"
+    case("missing_audio", missing, lambda: setattr(strip.sound, "filepath", path))
+    def broken(): strip.sound.filepath = PARAMS["broken"]
+    case("unreadable_audio", broken, lambda: setattr(strip.sound, "filepath", path))
+else:
+    restore = lambda: setattr(s, "audio_file", PARAMS["wav"])
+    case("missing_audio", lambda: setattr(s, "audio_file", PARAMS["wav"] + ".gone.wav"), restore)
+    case("unreadable_audio", lambda: setattr(s, "audio_file", PARAMS["broken"]), restore)
+    case("no_audio_file", lambda: setattr(s, "audio_file", ""), restore)
 
 style = s.style_action
 empty = bpy.data.actions.new("EmptyAction")
@@ -300,12 +358,13 @@ case("label_ok_check", label, lambda: setattr(s, "style_source", "ACTION"))
 emit(cases)
 """
     )
-    out = run_blender(body, tmp_path, **assets)
+    out = run_blender(body, tmp_path, audio=audio, **assets)
+    strip_cases = {"muted_strip": "muted", "zero_strip": "zero length"}
+    file_cases = {"no_audio_file": "no audio file given"}
     want = {
+        **(strip_cases if audio == "STRIP" else file_cases),
         "wrong_armature": "Small",
         "no_armature": "no armature",
-        "muted_strip": "muted",
-        "zero_strip": "zero length",
         "missing_audio": "not found",
         "unreadable_audio": "broken.wav",
         "empty_style": "EmptyAction",
@@ -314,6 +373,7 @@ emit(cases)
         "range_too_short": "need at least 60",
         "missing_checkpoint": "nothere",
     }
+    assert set(out) == set(want) | {"label_ok_check"}
     for name, needle in want.items():
         res, err, unchanged = out[name]
         assert res == ["CANCELLED"] and err and needle in err, (name, err)
@@ -327,7 +387,7 @@ def test_subprocess_backend_matches_in_process(assets, tmp_path):
     body = (
         SETUP
         + """
-ob, style_ob, strip = build(fps=60)
+ob, style_ob, strip = build(fps=60, audio=PARAMS["audio"])
 kw = properties.keywords(scene.gesture_settings)
 prep = operators.prepare_job(ctx, **kw)
 a = backend.Runner(prep.job, backend.choose_backend()).run_here()
@@ -343,7 +403,7 @@ emit({"kind": sub.kind, "diff": float(np.abs(a.result[0].rotations - motions[0].
       "progress": [seen[0], seen[-1]] if seen else None, "bad": [bad.kind, bad.detail, bad.advice()], "op": [res, err]})
 """
     )
-    out = run_blender(body, tmp_path, python=sys.executable, **assets)
+    out = run_blender(body, tmp_path, python=sys.executable, audio=audio_mode(), **assets)
     assert out["kind"] == "subprocess"
     assert out["diff"] < 1e-6
     assert out["progress"][-1][0] == out["progress"][-1][1]
