@@ -75,6 +75,9 @@ class LoadedModel:
         return self.label_embeddings[self.labels.index(name)]
 
 
+_WEIGHT_DTYPES = {"float32": torch.float32, "float16": torch.float16}
+
+
 def _config_to_dict(config) -> dict:
     return config.to_dict() if hasattr(config, "to_dict") else dict(config)
 
@@ -89,11 +92,14 @@ def save_checkpoint(
     label_embeddings=None,
     audio_stats: dict | None = None,
     training_info: dict | None = None,
+    weights_dtype: str = "float32",
 ) -> Path:
     """Write PATH (.safetensors) and its .json sidecar; returns the .safetensors path.
 
     stats: FeatureStats of the pose features; label_embeddings: (L, D_s) aligned with labels;
     audio_stats: optional {kind: FeatureStats} when the model's audio inputs were normalised.
+    weights_dtype "float16" stores the model's floating tensors at half size (the bundled model, to stay
+    under 30 MB); loading always returns a float32 model. Stats and embeddings stay float32.
     """
     from safetensors.torch import save_file
 
@@ -101,9 +107,13 @@ def save_checkpoint(
     if path.suffix != ".safetensors":
         path = path.with_suffix(".safetensors")
     labels = list(labels or [])
+    if weights_dtype not in _WEIGHT_DTYPES:
+        raise ValueError(f"weights_dtype must be one of {sorted(_WEIGHT_DTYPES)}, got {weights_dtype!r}")
+    store = _WEIGHT_DTYPES[weights_dtype]
     tensors: dict[str, torch.Tensor] = {}
     for k, v in model.state_dict().items():
-        tensors[_MODEL + k] = v.detach().to("cpu").contiguous().clone()
+        v = v.detach().to("cpu")
+        tensors[_MODEL + k] = (v.to(store) if v.is_floating_point() else v).contiguous().clone()
     tensors[_STATS_MEAN] = torch.as_tensor(np.asarray(stats.mean, dtype=np.float32))
     tensors[_STATS_STD] = torch.as_tensor(np.asarray(stats.std, dtype=np.float32))
     if label_embeddings is not None:
@@ -118,6 +128,7 @@ def save_checkpoint(
         tensors[f"{_AUDIO}{kind}.std"] = torch.as_tensor(np.asarray(st.std, dtype=np.float32))
     meta = {
         "format_version": FORMAT_VERSION,
+        "weights_dtype": weights_dtype,
         "config": _config_to_dict(config),
         "skeleton": (skeleton or zeggs()).to_dict(),
         "labels": labels,
@@ -197,7 +208,7 @@ def load_checkpoint(path=None, device="cpu") -> LoadedModel:
     for k, ref in expected.items():
         if tuple(got[k].shape) != tuple(ref.shape):
             raise CheckpointError(path, f"tensor {k!r} has shape {tuple(got[k].shape)}, the config needs {tuple(ref.shape)}")
-    model.load_state_dict(got, strict=True)
+    model.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in got.items()}, strict=True)
     model.eval()
 
     for key in (_STATS_MEAN, _STATS_STD):

@@ -64,6 +64,24 @@ def test_round_trip(tmp_path):
     assert meta["format_version"] == FORMAT_VERSION
 
 
+def test_half_precision_weights_load_as_float32(tmp_path):
+    """weights_dtype=float16 halves the file; the loaded model is float32 and equal to the rounded weights."""
+    path, model, stats, emb = make_tiny(tmp_path / "full.safetensors")
+    half = save_checkpoint(tmp_path / "half.safetensors", model, model.cfg, stats, zeggs(), zeggs_labels()[:N_LABELS],
+                           emb, weights_dtype="float16")
+    assert half.stat().st_size < 0.6 * path.stat().st_size
+    loaded = load_checkpoint(half)
+    assert json.loads(json_path_for(half).read_text())["weights_dtype"] == "float16"
+    for k, ref in model.state_dict().items():
+        got = loaded.model.state_dict()[k]
+        assert got.dtype == ref.dtype, k
+        assert torch.equal(got, ref.half().to(ref.dtype)), k
+    assert torch.equal(loaded.label_embeddings, emb)  # embeddings and stats are kept at full precision
+    np.testing.assert_array_equal(loaded.stats.std, stats.std)
+    with pytest.raises(ValueError, match="weights_dtype"):
+        save_checkpoint(tmp_path / "bad.safetensors", model, model.cfg, stats, weights_dtype="bfloat8")
+
+
 def test_loading_never_unpickles(tmp_path, monkeypatch):
     path, *_ = make_tiny(tmp_path / "m.safetensors")
 

@@ -115,6 +115,7 @@ def test_adaln_zero_blocks_identity_at_init(tiny):
     c = torch.randn(1, 12, tiny.cfg.d_cond)
     out = tiny.dit(torch.randn(1, 12, tiny.cfg.pose_dim), torch.tensor([10]), c)
     assert torch.equal(out, torch.zeros_like(out))  # zero final layer (x0 or eps, whichever the DiT predicts)
+    assert tiny.dit.c_embedder[-1].weight.abs().max() == 0  # the condition enters from zero as well
 
 
 def test_gradients_reach_every_parameter(tiny):
@@ -237,10 +238,13 @@ def test_paper_preset_builds_and_runs():
     assert m.dit.hidden == 1024 and m.audio_encoder.freq_stream.n_freq * m.audio_encoder.freq_stream.n_time == 1212
 
 
-@pytest.mark.parametrize("prediction", ["x0", "eps", "x0_skip"])
+@pytest.mark.parametrize("prediction", ["x0", "eps", "x0_skip", "x0_wiener"])
 def test_predict_returns_a_consistent_eps_and_x0_pair(prediction):
     torch.manual_seed(0)
-    m = GestureModel(ModelConfig.preset("tiny", prediction=prediction)).eval()
+    latent = 8 if prediction == "x0_wiener" else 0
+    m = GestureModel(ModelConfig.preset("tiny", prediction=prediction, latent_dim=latent)).eval()
+    if latent:
+        m.dit.fit_basis(torch.randn(500, 8) @ torch.randn(8, m.cfg.pose_dim))
     with torch.no_grad():
         for p in m.parameters():
             p.add_(0.05 * torch.randn_like(p))
@@ -252,6 +256,9 @@ def test_predict_returns_a_consistent_eps_and_x0_pair(prediction):
         c_skip, c_out, scale = m.preconditioning(t, x_t)
         assert torch.allclose(x0, c_skip * x_t * scale + c_out * raw, atol=1e-6)
         assert c_skip[0].item() > 0.8 > c_skip[1].item()  # light noise passes through, heavy noise does not
+    elif prediction == "x0_wiener":  # x0 = F + B (g * z_t)
+        z = m.dit.to_latent(x_t)
+        assert torch.allclose(x0, raw + m.dit.from_latent(m.wiener_gain(t, x_t) * z), atol=1e-5)
     else:
         assert torch.equal(x0 if prediction == "x0" else eps, raw)  # what the DiT outputs, untouched
     assert torch.allclose(m.diffusion.q_sample(x0, t, eps), x_t, atol=1e-4)  # the pair explains x_t
@@ -260,6 +267,77 @@ def test_predict_returns_a_consistent_eps_and_x0_pair(prediction):
 
 def test_presets_choose_their_prediction():
     assert ModelConfig.preset("paper").prediction == "eps"  # the paper's eq. (3)-(4)
-    assert ModelConfig.preset("fast").prediction == "x0_skip"
+    fast = ModelConfig.preset("fast")
+    assert fast.prediction == "x0_wiener" and fast.latent_dim == 160
+    with pytest.raises(ConfigError, match="x0_wiener"):
+        ModelConfig.preset("tiny", prediction="x0_wiener")  # needs a pose basis
     with pytest.raises(ConfigError, match="prediction"):
         ModelConfig.preset("tiny", prediction="v")
+
+
+def test_pose_basis_projects_through_the_data_subspace():
+    """latent_dim: fit_basis finds the data's principal subspace; the DiT reads and writes only within it."""
+    torch.manual_seed(0)
+    cfg = ModelConfig.preset("tiny", latent_dim=12, prediction="x0")
+    m = GestureModel(cfg).eval()
+    mix = torch.linalg.qr(torch.randn(cfg.pose_dim, 12))[0]  # a 12-dim subspace of the pose features
+    data = torch.randn(3000, 12) @ mix.T
+    kept = m.dit.fit_basis(data + 1e-3 * torch.randn_like(data))
+    assert kept > 0.99
+    b = m.dit.basis
+    assert torch.allclose(b.T @ b, torch.eye(12), atol=1e-5)
+    assert torch.allclose(b @ (b.T @ mix), mix, atol=1e-2)  # the span is the data's
+    x = data[:32].reshape(2, 16, -1)
+    assert torch.allclose(m.dit.from_latent(m.dit.to_latent(x)), x, atol=1e-2)
+    with torch.no_grad():
+        for p in m.parameters():
+            p.add_(0.05 * torch.randn_like(p))
+        c = torch.randn(2, 16, cfg.d_cond)
+        _, x0 = m.predict(torch.randn(2, 16, cfg.pose_dim), torch.tensor([5, 400]), c)
+    assert torch.allclose(m.dit.from_latent(m.dit.to_latent(x0)), x0, atol=1e-4)  # x0_hat lies in the span
+    with pytest.raises(ConfigError, match="latent_dim"):
+        ModelConfig.preset("tiny", latent_dim=12, prediction="eps")
+    with pytest.raises(ConfigError, match="latent_dim"):
+        ModelConfig.preset("tiny", latent_dim=cfg.pose_dim + 1, prediction="x0")
+
+
+def test_pose_basis_ignores_noise_outside_the_span():
+    """Components of x_t orthogonal to the basis cannot change the prediction (they are projected away)."""
+    torch.manual_seed(1)
+    cfg = ModelConfig.preset("tiny", latent_dim=8, prediction="x0")
+    m = GestureModel(cfg).eval()
+    m.dit.fit_basis(torch.randn(2000, 8) @ torch.randn(8, cfg.pose_dim))
+    with torch.no_grad():
+        for p in m.parameters():
+            p.add_(0.05 * torch.randn_like(p))
+        x_t, t, c = torch.randn(1, 16, cfg.pose_dim), torch.tensor([300]), torch.randn(1, 16, cfg.d_cond)
+        n = torch.randn_like(x_t)
+        n_out = n - m.dit.from_latent(m.dit.to_latent(n))
+        assert torch.allclose(m.predict(x_t, t, c)[1], m.predict(x_t + n_out, t, c)[1], atol=1e-5)
+        assert not torch.allclose(m.predict(x_t, t, c)[1], m.predict(x_t + n, t, c)[1], atol=1e-3)
+
+
+def test_wiener_gain_is_the_linear_least_squares_denoiser():
+    """With the network silent (adaLN-Zero init), x0_wiener is the per-coordinate Wiener filter: for Gaussian
+    coordinates of the fitted variances it beats both 'x_t / sqrt(ab)' and 'zero' at every noise level, and it
+    passes light noise through while shrinking heavy noise to the mean."""
+    torch.manual_seed(0)
+    cfg = ModelConfig.preset("tiny", prediction="x0_wiener", latent_dim=8, beta_end=0.02)
+    m = GestureModel(cfg).eval()
+    mix = torch.linalg.qr(torch.randn(cfg.pose_dim, 8))[0]
+    scales = torch.logspace(0, -2, 8)  # coordinate stds 1 .. 0.01
+    x0 = (torch.randn(4000, 8) * scales) @ mix.T
+    m.dit.fit_basis(x0)
+    x0 = x0.reshape(40, 100, -1)
+    c = torch.zeros(40, 100, cfg.d_cond)
+    for t_ in (5, 200, 500, 900):
+        t = torch.full((40,), t_)
+        x_t = m.diffusion.q_sample(x0, t, torch.randn_like(x0))
+        with torch.no_grad():
+            x0_hat = m.predict(x_t, t, c)[1]
+        ab = float(m.diffusion.alphas_cumprod[t_])
+        err = ((x0_hat - x0) ** 2).mean()
+        assert err < ((x_t / ab**0.5 - x0) ** 2).mean() and err < (x0**2).mean(), t_
+    g = m.wiener_gain(torch.tensor([0, 999]), x0)[:, 0]
+    assert g[0, 0] > 0.99 and g[1, 0] < 0.05  # light noise passes, heavy noise is shrunk
+    assert g[0, -1] < g[0, 0]  # low-variance coordinates are trusted less

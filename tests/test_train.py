@@ -71,6 +71,24 @@ def test_generation_from_checkpoint(prepared_dir, tmp_path):
     assert m.n_frames == 60 and m.skeleton.n_joints == 75
 
 
+def test_pose_basis_is_fitted_saved_and_resumed(prepared_dir, tmp_path):
+    """latent_dim > 0: training fits the basis on the train split; the checkpoint carries it (half-precision
+    weights included) and --resume continues with the same basis, not a refit."""
+    from gesture_core.checkpoint import load_checkpoint
+    from training.train import train
+
+    ov = ("model.latent_dim=8", 'model.prediction="x0"', 'checkpoint_dtype="float16"')
+    train(_cfg(prepared_dir, tmp_path / "run", *ov, "stop_after=3"))
+    first = load_checkpoint(tmp_path / "run" / "final.safetensors").model.dit
+    assert torch.allclose(first.basis.T @ first.basis, torch.eye(8), atol=1e-2)  # float16-rounded, orthonormal
+    assert first.basis.dtype == torch.float32 and first.basis_scale.item() > 0
+    train(_cfg(prepared_dir, tmp_path / "run", *ov), resume=True)
+    resumed = load_checkpoint(tmp_path / "run" / "final.safetensors")
+    assert resumed.training_info["steps"] == 6
+    assert torch.equal(resumed.model.dit.basis, first.basis)
+    assert json.loads((tmp_path / "run" / "final.json").read_text())["weights_dtype"] == "float16"
+
+
 def test_loss_decreases_on_repeated_batch(prepared_dir):
     from gesture_core.models.gesture_model import GestureModel, ModelConfig
     from gesture_core.skeleton import zeggs

@@ -34,6 +34,7 @@ from dataclasses import asdict, dataclass, fields
 import torch
 
 from gesture_core.errors import ConfigError
+from gesture_core.models.style_encoder import kl_divergence
 
 
 @dataclass
@@ -46,7 +47,10 @@ class LossWeights:
     fd_pos: float = 1.0
     fd_rot: float = 1.0
     facing: float = 1.0
-    kl: float = 1e-3
+    # KL is summed over the latent dims while every other term is a per-dimension mean, so its weight is
+    # small: at 1e-3 the KL of an informative posterior outweighed what style taught the denoiser and the
+    # posterior collapsed to the prior (std 0.98 after 760 steps)
+    kl: float = 1e-5
     kl_warmup: int = 1000
     world_scale: float = 0.05  # cm -> loss units (a 20 cm world error counts like 1 std of a feature)
     recon_min_abar: float = 1e-3
@@ -67,11 +71,6 @@ class LossWeights:
         if self.kl_warmup <= 0:
             return self.kl
         return self.kl * min(1.0, step / self.kl_warmup)
-
-
-def kl_divergence(mu: torch.Tensor, logvar: torch.Tensor) -> torch.Tensor:
-    """KL(N(mu, exp(logvar)) || N(0, I)), summed over the latent dims, mean over the batch."""
-    return (-0.5 * (1 + logvar - mu.pow(2) - logvar.exp())).sum(-1).mean()
 
 
 def _wmae(a: torch.Tensor, b: torch.Tensor, w: torch.Tensor) -> torch.Tensor:

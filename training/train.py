@@ -62,6 +62,7 @@ DEFAULTS: dict = {
     "ckpt_every": 500,
     "keep_checkpoints": 3,
     "label_windows": 16,  # style windows per label for the stored mean label embeddings
+    "checkpoint_dtype": "float32",  # generation checkpoints' weights: float32 | float16 (training state stays float32)
     "max_minutes": 0,  # stop (and checkpoint) after this many minutes; 0 = no limit
     "stop_after": 0,  # stop (and checkpoint) at this step without changing the schedule; 0 = run to `steps`
     "progress": True,
@@ -305,6 +306,20 @@ def label_embeddings(model, ds, n_per_label: int, device, seed: int = 0) -> tupl
     return names, torch.stack(embs)
 
 
+# ---------------------------------------------------------------------------------- pose basis
+
+
+def fit_pose_basis(model, ds, max_frames: int = 60000, seed: int = 0) -> float | None:
+    """Fit the DiT's principal pose basis (ModelConfig.latent_dim > 0) on training frames; returns the share
+    of variance kept. A pure function of (data, seed), so every DDP rank fits the same basis."""
+    if not model.cfg.latent_dim:
+        return None
+    rows = np.concatenate([np.arange(t["start"], t["end"]) for t in ds.takes])
+    if len(rows) > max_frames:
+        rows = np.sort(np.random.default_rng([seed, 7]).choice(rows, max_frames, replace=False))
+    return model.dit.fit_basis(ds._norm(ds.motion[rows]))
+
+
 # ------------------------------------------------------------------------------------------- main
 
 
@@ -362,6 +377,9 @@ def train(cfg: dict, resume: bool = False, command: list[str] | None = None) -> 
         val_ds = GestureWindows(cfg["data"], "valid", **ds_args)
     except GestureError:
         val_ds = None
+    kept = fit_pose_basis(model, ds, seed=cfg["seed"])  # before EMA / DDP copy the buffers (resume reloads it)
+    if master and kept is not None:
+        print(f"pose basis: {mcfg.latent_dim} directions keep {100 * kept:.2f}% of the variance")
     recon = ReconLoss(stats, skeleton, weights)
     step_module = TrainStep(model, cfg["audio_context"], kinds)
     runner = nn.parallel.DistributedDataParallel(step_module, device_ids=[local_rank] if dev_type == "cuda" else None) if ddp else step_module
@@ -417,7 +435,8 @@ def train(cfg: dict, resume: bool = False, command: list[str] | None = None) -> 
                 "data": str(cfg["data"]), "data_source": ds.index.get("source"), "ema_decay": cfg["ema_decay"],
                 "elapsed_s": round(elapsed + time.time() - t_start, 1), "last_losses": last_logs}
         save_checkpoint(out / f"{name}.safetensors", ema_model, mcfg, stats, skeleton=skeleton, labels=labels,
-                        label_embeddings=embs, audio_stats=audio_stats, training_info=info)
+                        label_embeddings=embs, audio_stats=audio_stats, training_info=info,
+                        weights_dtype=cfg["checkpoint_dtype"])
         _atomic_write_text(out / f"{name}.config.json", json.dumps(cfg, indent=1))
         save_train_state(out / name, step, model, ema, opt, sched, cfg, {"elapsed_s": info["elapsed_s"]})
         _atomic_write_text(out / "latest.json", json.dumps({"prefix": name, "step": step}))

@@ -152,11 +152,17 @@ class FinalLayer(nn.Module):
 
 
 class GestureDiT(nn.Module):
-    """Noise predictor eps_theta(x_t, t, c) over (B, T, pose_dim) with seed-frame channels.
+    """Denoiser over (B, T, pose_dim) with seed-frame channels; outputs eps or x0 (see ModelConfig.prediction).
 
     Input per frame: [x_t, seed * mask, mask] (2 P + 1). A per-frame linear (`frame_dim`, a bottleneck that keeps
     the 1131-wide pose features cheap) is followed by patchify of `patch` frames into one token; the output
     mirrors it. T is padded to a multiple of `patch` and cropped back.
+
+    With `latent_dim` k > 0 the frames are first projected onto a fixed basis (P, k) of the data's principal
+    directions (`fit_basis`, stored as buffers in the checkpoint) and the output is mapped back through it, so
+    the network reads and writes k coordinates that carry the motion instead of 1131 features of which most
+    hardly vary (synthetic corpus: 160 of them hold 99% of the variance, 650 features vary by < 3% of their
+    std); noise outside the subspace is dropped on the way in, and an x0 estimate always lies in the subspace.
     """
 
     def __init__(
@@ -172,11 +178,18 @@ class GestureDiT(nn.Module):
         dropout: float = 0.0,
         pos_embed: str = "sin",
         max_frames: int = 1024,
+        latent_dim: int = 0,
     ):
         super().__init__()
         self.pose_dim, self.patch, self.hidden, self.pos_kind = pose_dim, patch, hidden, pos_embed
         self.max_tokens = math.ceil(max_frames / patch)
-        self.frame_in = nn.Linear(2 * pose_dim + 1, frame_dim)
+        self.latent_dim = latent_dim
+        if latent_dim:
+            self.register_buffer("basis", torch.zeros(pose_dim, latent_dim))  # orthonormal columns once fitted
+            self.register_buffer("basis_scale", torch.ones(()))  # coordinates / basis_scale ~ unit variance
+            self.register_buffer("basis_var", torch.ones(latent_dim))  # data variance along each direction
+        d_in = latent_dim or pose_dim
+        self.frame_in = nn.Linear(2 * d_in + 1, frame_dim)
         self.x_embedder = nn.Linear(patch * frame_dim, hidden)
         self.t_embedder = TimestepEmbedder(hidden)
         self.c_embedder = nn.Sequential(nn.Linear(cond_dim, hidden), nn.SiLU(), nn.Linear(hidden, hidden))
@@ -186,11 +199,40 @@ class GestureDiT(nn.Module):
             raise ValueError(f"pos_embed must be 'sin' or 'learned', got {pos_embed!r}")
         self.blocks = nn.ModuleList([DiTBlock(hidden, heads, mlp_ratio, dropout) for _ in range(depth)])
         self.final_layer = FinalLayer(hidden, patch * frame_dim)
-        self.frame_out = nn.Linear(frame_dim, pose_dim)
+        self.frame_out = nn.Linear(frame_dim, d_in)
         self.initialize_weights()
 
+    @torch.no_grad()
+    def fit_basis(self, frames: torch.Tensor) -> float:
+        """Set the basis to the top latent_dim principal directions of normalised frames (N, P); returns the
+        share of their variance it keeps. Directions are uncentred (the data are zero-mean by normalisation),
+        and the sign of each is fixed so the fit is deterministic."""
+        if not self.latent_dim:
+            raise ValueError("fit_basis needs latent_dim > 0")
+        x = frames.double().reshape(-1, self.pose_dim)
+        cov = x.T @ x / x.shape[0]
+        evals, evecs = torch.linalg.eigh(cov)  # ascending
+        top = evecs[:, -self.latent_dim :].flip(-1)
+        top = top * torch.sign(top[top.abs().argmax(0), torch.arange(self.latent_dim)])
+        kept = evals[-self.latent_dim :].flip(0).clamp_min(0)
+        self.basis.copy_(top.to(self.basis.dtype))
+        self.basis_scale.fill_(float(kept.mean().sqrt().clamp_min(1e-6)))
+        self.basis_var.copy_(kept.to(self.basis_var.dtype))
+        return float(kept.sum() / evals.clamp_min(0).sum().clamp_min(1e-12))
+
+    def to_latent(self, x: torch.Tensor) -> torch.Tensor:
+        """(…, P) normalised features -> (…, k) coordinates (identity without a basis)."""
+        return x @ self.basis / self.basis_scale if self.latent_dim else x
+
+    def from_latent(self, z: torch.Tensor) -> torch.Tensor:
+        """(…, k) coordinates -> (…, P) features in the basis' span (identity without a basis)."""
+        return (z * self.basis_scale) @ self.basis.T if self.latent_dim else z
+
     def initialize_weights(self):
-        """Xavier linears; sincos learned pos; zero adaLN modulation and final layer (adaLN-Zero)."""
+        """Xavier linears; sincos learned pos; zero adaLN modulation and final layer (adaLN-Zero); the condition
+        embedder's last layer is zero too, so c enters from nothing instead of as random modulation that
+        training first has to suppress (measured with it random: the spread of c over samples fell 12x in
+        250 steps while the timestep embedding grew 8x)."""
 
         def _basic(m):
             if isinstance(m, nn.Linear):
@@ -209,6 +251,7 @@ class GestureDiT(nn.Module):
         nn.init.zeros_(self.final_layer.adaLN_modulation[-1].bias)
         nn.init.zeros_(self.final_layer.linear.weight)
         nn.init.zeros_(self.final_layer.linear.bias)
+        nn.init.zeros_(self.c_embedder[-1].weight)
 
     def forward(
         self,
@@ -218,13 +261,13 @@ class GestureDiT(nn.Module):
         seed: torch.Tensor | None = None,
         seed_mask: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        """x_t (B,T,P), t (B,), c (B,T,Dc), seed (B,T,P), seed_mask (B,T,1) -> eps_hat (B,T,P)."""
+        """x_t (B,T,P), t (B,), c (B,T,Dc), seed (B,T,P), seed_mask (B,T,1) -> eps_hat or x0_hat (B,T,P)."""
         b, n_frames, _ = x_t.shape
         p = self.patch
         if seed is None or seed_mask is None:
             seed, seed_mask = torch.zeros_like(x_t), x_t.new_zeros(b, n_frames, 1)
         seed_mask = seed_mask.to(x_t.dtype)
-        h = torch.cat([x_t, seed * seed_mask, seed_mask], dim=-1)  # (B, T, 2P+1)
+        h = torch.cat([self.to_latent(x_t), self.to_latent(seed * seed_mask), seed_mask], dim=-1)  # (B, T, 2k+1)
         pad = (-n_frames) % p
         h = F.pad(self.frame_in(h), (0, 0, 0, pad))  # (B, T', F)
         c = F.pad(c, (0, 0, 0, pad), mode="replicate") if pad else c
@@ -237,4 +280,4 @@ class GestureDiT(nn.Module):
         for blk in self.blocks:
             x = blk(x, cond)
         x = self.final_layer(x, cond).reshape(b, n * p, -1)  # (B, T', F)
-        return self.frame_out(x)[:, :n_frames]
+        return self.from_latent(self.frame_out(x)[:, :n_frames])

@@ -23,6 +23,7 @@ from gesture_core.models.fusion import CrossAttentionFusion
 from gesture_core.models.style_encoder import StyleEncoder
 
 AUDIO_INPUTS = ("raw", "mel_energy")
+PREDICTIONS = ("eps", "x0", "x0_skip", "x0_wiener")
 
 
 @dataclass
@@ -63,6 +64,7 @@ class ModelConfig:
     mlp_ratio: float = 2.0
     patch: int = 4  # frames per token
     frame_dim: int = 96  # per-frame bottleneck before patchify / after unpatchify
+    latent_dim: int = 160  # > 0: the DiT works on this many principal coordinates of the pose (GestureDiT)
     pos_embed: str = "sin"  # "sin" (any length) or "learned" (up to max_frames)
     max_frames: int = 1024
     # generation windows
@@ -83,7 +85,12 @@ class ModelConfig:
     # A token of `patch` frames squeezed through `hidden` units cannot carry white noise of patch * pose_dim
     # values, so an eps-predicting DiT with temporal patches plateaus near noise MSE 1 (measured: 0.98 after
     # 30 steps on one repeated batch); motion itself is low-dimensional and passes the bottleneck.
-    prediction: str = "x0_skip"
+    # "x0_wiener" (needs latent_dim): x0 = F + B (g(t) * z_t), z_t = x_t's basis coordinates and g the per-coordinate
+    # linear least-squares (Wiener) gain sqrt(ab) v / (ab v + 1 - ab) for coordinate variance v: the best linear
+    # denoiser of each coordinate is built in (x0 ~ x_t at light noise, ~0 at heavy noise, in low-variance
+    # coordinates ~0 always), so the network F only learns what a linear filter cannot, and its loss is plain
+    # x0 MSE (not EDM's F-target weighting, which asked F to predict white noise at light noise levels).
+    prediction: str = "x0_wiener"
     sigma_data: float = 0.5  # typical std of normalised motion, for the "x0_skip" preconditioning
     preset_name: str = field(default="custom", compare=False)
 
@@ -107,6 +114,9 @@ class ModelConfig:
             ("fusion_heads", self.fusion_hidden % self.fusion_heads == 0, "fusion_hidden must divide by heads"),
             ("heads", self.hidden % self.heads == 0, "hidden must divide by heads"),
             ("patch", self.patch >= 1, "must be >= 1"),
+            ("latent_dim", 0 <= self.latent_dim <= self.pose_dim, "must be in [0, pose_dim]"),
+            ("latent_dim", not (self.latent_dim and self.prediction == "eps"),
+             "a pose basis needs x0 prediction: noise does not lie in the basis' span"),
             ("pos_embed", self.pos_embed in ("sin", "learned"), "must be 'sin' or 'learned'"),
             ("window", self.window >= self.patch and self.window <= self.max_frames, "must be in [patch, max_frames]"),
             ("seed_frames", 0 <= self.seed_frames < self.window, "must be in [0, window)"),
@@ -115,7 +125,8 @@ class ModelConfig:
             ("schedule", self.schedule in ("linear", "cosine"), "must be 'linear' or 'cosine'"),
             ("beta_end", 0 < self.beta_start <= self.beta_end < 1, "need 0 < beta_start <= beta_end < 1"),
             ("diffusion_steps", self.diffusion_steps >= 1, "must be >= 1"),
-            ("prediction", self.prediction in ("eps", "x0", "x0_skip"), "must be 'eps', 'x0' or 'x0_skip'"),
+            ("prediction", self.prediction in PREDICTIONS, f"must be one of {PREDICTIONS}"),
+            ("prediction", self.prediction != "x0_wiener" or self.latent_dim > 0, "'x0_wiener' needs latent_dim > 0"),
         ]
         for name, ok, why in checks:
             if not ok:
@@ -152,7 +163,7 @@ PRESETS: dict[str, dict] = {
         ast_hidden=768, ast_depth=12, ast_heads=12, d_audio=256, d_style=128, style_hidden=512, style_depth=4,
         style_heads=8, d_cond=512, fusion_hidden=512, fusion_self_layers=4, fusion_cross_layers=2, fusion_heads=8,
         style_tokens=8, hidden=1024, mlp_ratio=4.0, depth=8, heads=16, patch=2, frame_dim=512, max_frames=2048, window=240,
-        seed_frames=30, prediction="eps",
+        seed_frames=30, prediction="eps", latent_dim=0,
     ),  # fmt: skip
     # CPU-sized: see the class defaults (the fast preset is the default configuration).
     "fast": dict(),
@@ -160,7 +171,7 @@ PRESETS: dict[str, dict] = {
         audio_channels=(8, 16, 16, 32), audio_window=9, ast_frames=16, ast_hidden=32, ast_depth=1, ast_heads=2,
         d_audio=32, d_style=16, style_hidden=32, style_depth=1, style_heads=2, d_cond=32, fusion_hidden=32,
         fusion_self_layers=1, fusion_cross_layers=1, fusion_heads=2, style_tokens=2, hidden=64, depth=2, heads=2,
-        frame_dim=32, max_frames=256, window=32, seed_frames=8,
+        frame_dim=32, max_frames=256, window=32, seed_frames=8, latent_dim=0, prediction="x0_skip",
     ),  # fmt: skip
 }
 
@@ -181,7 +192,7 @@ class GestureModel(nn.Module):
         )  # fmt: skip
         self.dit = GestureDiT(
             cfg.pose_dim, cfg.d_cond, cfg.hidden, cfg.depth, cfg.heads, cfg.patch, cfg.frame_dim, cfg.mlp_ratio,
-            cfg.dropout, cfg.pos_embed, cfg.max_frames,
+            cfg.dropout, cfg.pos_embed, cfg.max_frames, cfg.latent_dim,
         )  # fmt: skip
         self.null_style = nn.Parameter(torch.zeros(cfg.d_style))
         self.diffusion = GaussianDiffusion(cfg.diffusion_steps, cfg.beta_start, cfg.beta_end, cfg.schedule)
@@ -224,7 +235,18 @@ class GestureModel(nn.Module):
         if self.cfg.prediction == "x0_skip":
             c_skip, c_out, scale = self.preconditioning(t, x_t)
             out = c_skip * x_t * scale + c_out * out
+        elif self.cfg.prediction == "x0_wiener":
+            out = out + self.dit.from_latent(self.wiener_gain(t, x_t) * self.dit.to_latent(x_t))
         return self.diffusion.predict_eps(x_t, t, out), out
+
+    def wiener_gain(self, t, like) -> torch.Tensor:
+        """Per-coordinate gain (B, 1, k) of the linear least-squares estimate of x0's basis coordinates from x_t's.
+
+        Signal and noise are both in feature units along each (orthonormal) direction: x_t = sqrt(ab) x0 + sqrt(1-ab)
+        eps puts variance ab v + (1 - ab) on a direction whose data variance is v (basis_var)."""
+        ab = self.diffusion.alphas_cumprod.to(like.device)[t.long()].to(like.dtype)[:, None, None]
+        v = self.dit.basis_var.to(like.dtype)
+        return ab.sqrt() * v / (ab * v + 1 - ab)
 
     def preconditioning(self, t, like) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """(c_skip, c_out, 1/sqrt(ab)) per sample, shaped to broadcast over `like` (B, T, P)."""

@@ -12,6 +12,8 @@ import torch.nn as nn
 
 from gesture_core.models.dit import TransformerBlock, blocked, sincos_1d
 
+INIT_LOGVAR = -4.0  # posterior std e^-2 = 0.14 at initialisation
+
 
 def kl_divergence(mu: torch.Tensor, logvar: torch.Tensor) -> torch.Tensor:
     """KL(N(mu, exp(logvar)) || N(0, I)), summed over latent dims and averaged over the batch (scalar)."""
@@ -46,12 +48,18 @@ class StyleEncoder(nn.Module):
         self.initialize_weights()
 
     def initialize_weights(self):
-        """Xavier everywhere; small posterior head so initial mu ~ 0 and logvar ~ 0 (prior-like)."""
+        """Xavier everywhere; small posterior head with logvar starting at INIT_LOGVAR.
+
+        A prior-like start (std 1) drowns the clip's information in sampling noise, so the denoiser learns to
+        ignore e before the encoder can learn anything (posterior collapse, measured: std 0.98 after 760
+        steps); a narrow start lets e carry the clip from step 0 and the annealed KL widens it where useful.
+        """
         for m in self.modules():
             if isinstance(m, nn.Linear | nn.Conv1d):
                 nn.init.xavier_uniform_(m.weight)
                 nn.init.zeros_(m.bias)
         nn.init.normal_(self.to_stats.weight, std=0.01)
+        nn.init.constant_(self.to_stats.bias[self.to_stats.out_features // 2 :], INIT_LOGVAR)
 
     def forward(self, style: torch.Tensor, sample: bool = True, temperature: float = 1.0, generator=None):
         """style (B, Ts, P) normalised features; sample=False returns e = mu."""
