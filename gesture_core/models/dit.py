@@ -154,7 +154,7 @@ class FinalLayer(nn.Module):
 class GestureDiT(nn.Module):
     """Denoiser over (B, T, pose_dim) with seed-frame channels; outputs eps or x0 (see ModelConfig.prediction).
 
-    Input per frame: [x_t, seed * mask, mask] (2 P + 1). A per-frame linear (`frame_dim`, a bottleneck that keeps
+    Input per frame: [x_t, seed * mask, mask] (2 P + 1), plus c_t through its own linear. A per-frame linear (`frame_dim`, a bottleneck that keeps
     the 1131-wide pose features cheap) is followed by patchify of `patch` frames into one token; the output
     mirrors it. T is padded to a multiple of `patch` and cropped back.
 
@@ -190,6 +190,7 @@ class GestureDiT(nn.Module):
             self.register_buffer("basis_var", torch.ones(latent_dim))  # data variance along each direction
         d_in = latent_dim or pose_dim
         self.frame_in = nn.Linear(2 * d_in + 1, frame_dim)
+        self.cond_in = nn.Linear(cond_dim, frame_dim)  # c_t also enters each frame's token (see forward)
         self.x_embedder = nn.Linear(patch * frame_dim, hidden)
         self.t_embedder = TimestepEmbedder(hidden)
         self.c_embedder = nn.Sequential(nn.Linear(cond_dim, hidden), nn.SiLU(), nn.Linear(hidden, hidden))
@@ -269,7 +270,10 @@ class GestureDiT(nn.Module):
         seed_mask = seed_mask.to(x_t.dtype)
         h = torch.cat([self.to_latent(x_t), self.to_latent(seed * seed_mask), seed_mask], dim=-1)  # (B, T, 2k+1)
         pad = (-n_frames) % p
-        h = F.pad(self.frame_in(h), (0, 0, 0, pad))  # (B, T', F)
+        # c_t is added to the frame's input as well as modulating every block (adaLN-Zero): through modulation
+        # alone its gradient is a product of zero-initialised layers and, measured, the conditioning had no
+        # effect at all after 250 CPU steps; in the token it reaches the output at first order from the start.
+        h = F.pad(self.frame_in(h) + self.cond_in(c), (0, 0, 0, pad))  # (B, T', F)
         c = F.pad(c, (0, 0, 0, pad), mode="replicate") if pad else c
         n = h.shape[1] // p
         if self.pos_kind == "learned" and n > self.max_tokens:
