@@ -200,7 +200,9 @@ class GaussianDiffusion:
                 if t_prev < 0:
                     x_new = x0  # last step to sigma = 0 returns the denoised sample (first order, as usual)
                 else:
-                    lam_t, lam_p = log_snr[t], log_snr[t_prev]
+                    # DPM-Solver's lambda is log(alpha / sigma) = half the log SNR; using the log SNR itself
+                    # (as this code once did) doubles h and diverges as soon as the model is not an oracle
+                    lam_t, lam_p = 0.5 * log_snr[t], 0.5 * log_snr[t_prev]
                     h = lam_p - lam_t
                     d = x0
                     if prev_x0 is not None and prev_h is not None:

@@ -143,3 +143,28 @@ def test_guidance_formula():
     assert torch.allclose(guidance(u, c, 1.0), c)
     assert torch.allclose(guidance(u, c, 0.0), u)
     assert torch.allclose(guidance(u, c, 3.0), u + 3 * (c - u))
+
+
+@pytest.mark.parametrize("beta_end", [0.02, 0.1])
+def test_fast_samplers_solve_the_probability_flow_ode(beta_end):
+    """For Gaussian data N(0, s^2) the exact noise predictor is known in closed form, so every deterministic
+    sampler must reach (nearly) the same sample from the same x_T as a 1000-step DDIM. An oracle that returns the
+    true noise of one fixed x0 cannot catch a wrong step size; this does (DPM-Solver++ once used the log SNR as
+    its lambda, twice the right value, and diverged on any real model)."""
+    d = GaussianDiffusion(1000, 1e-4, beta_end)
+    ab = d.alphas_cumprod.float()
+    s2 = torch.linspace(0.05, 4.0, 64)  # per-dimension data variances
+
+    def eps_exact(x, t):
+        a = ab[t].view(-1, 1)
+        return (1 - a).sqrt() * x / (a * s2 + 1 - a)
+
+    x_T = torch.randn(256, 64, generator=torch.Generator().manual_seed(0))
+    ref = d.sample(eps_exact, x_T.shape, "ddim", None, x_T=x_T)
+    err = {}
+    for sampler, k in (("ddim", 12), ("dpmpp", 8), ("dpmpp", 12), ("dpmpp", 25)):
+        x = d.sample(eps_exact, x_T.shape, sampler, k, x_T=x_T)
+        err[sampler, k] = float((x - ref).pow(2).mean() / ref.pow(2).mean())
+    assert max(err["dpmpp", 8], err["dpmpp", 12]) < 0.01 and err["dpmpp", 25] < err["dpmpp", 12], err
+    assert err["dpmpp", 12] < err["ddim", 12], err  # the second-order solver beats first order at equal steps
+    assert abs(float(ref.var(0).mean() / s2.mean()) - 1) < 0.15  # and the ODE's samples have the data's spread

@@ -256,9 +256,8 @@ def test_predict_returns_a_consistent_eps_and_x0_pair(prediction):
         c_skip, c_out, scale = m.preconditioning(t, x_t)
         assert torch.allclose(x0, c_skip * x_t * scale + c_out * raw, atol=1e-6)
         assert c_skip[0].item() > 0.8 > c_skip[1].item()  # light noise passes through, heavy noise does not
-    elif prediction == "x0_wiener":  # x0 = F + B (g * z_t)
-        z = m.dit.to_latent(x_t)
-        assert torch.allclose(x0, raw + m.dit.from_latent(m.wiener_gain(t, x_t) * z), atol=1e-5)
+    elif prediction == "x0_wiener":  # x0 = F + W_t(x_t)
+        assert torch.allclose(x0, raw + m.dit.wiener(x_t, m.diffusion.alphas_cumprod[t]), atol=1e-5)
     else:
         assert torch.equal(x0 if prediction == "x0" else eps, raw)  # what the DiT outputs, untouched
     assert torch.allclose(m.diffusion.q_sample(x0, t, eps), x_t, atol=1e-4)  # the pair explains x_t
@@ -317,27 +316,35 @@ def test_pose_basis_ignores_noise_outside_the_span():
         assert not torch.allclose(m.predict(x_t, t, c)[1], m.predict(x_t + n, t, c)[1], atol=1e-3)
 
 
-def test_wiener_gain_is_the_linear_least_squares_denoiser():
-    """With the network silent (adaLN-Zero init), x0_wiener is the per-coordinate Wiener filter: for Gaussian
-    coordinates of the fitted variances it beats both 'x_t / sqrt(ab)' and 'zero' at every noise level, and it
-    passes light noise through while shrinking heavy noise to the mean."""
+def test_built_in_wiener_filter_is_the_linear_least_squares_denoiser():
+    """With the network silent (adaLN-Zero init), x0_wiener is the linear least-squares denoiser in the pose basis:
+    on smooth motion-like data it beats 'x_t / sqrt(ab)' and 'zero' at every noise level, the temporal spectra
+    fitted from windows beat a per-frame filter, light noise passes and heavy noise shrinks to the mean."""
     torch.manual_seed(0)
     cfg = ModelConfig.preset("tiny", prediction="x0_wiener", latent_dim=8, beta_end=0.02)
     m = GestureModel(cfg).eval()
+    w = cfg.window
     mix = torch.linalg.qr(torch.randn(cfg.pose_dim, 8))[0]
-    scales = torch.logspace(0, -2, 8)  # coordinate stds 1 .. 0.01
-    x0 = (torch.randn(4000, 8) * scales) @ mix.T
-    m.dit.fit_basis(x0)
-    x0 = x0.reshape(40, 100, -1)
-    c = torch.zeros(40, 100, cfg.d_cond)
+    kernel = torch.exp(-0.5 * (torch.arange(-12, 13.0) / 4) ** 2)  # smooth in time, like motion
+    z = torch.nn.functional.conv1d(torch.randn(8 * 600, 1, w + 24), kernel.view(1, 1, -1)).view(600, 8, w)
+    x0 = (z.transpose(1, 2) * torch.logspace(0, -2, 8)) @ mix.T  # (600, W, P), direction stds 1 .. 0.01
+    per_frame = GestureModel(cfg).eval()
+    per_frame.dit.fit_basis(x0[:500].reshape(-1, cfg.pose_dim))  # frames only: flat spectra
+    m.dit.fit_basis(x0[:500])  # windows: temporal spectra too
+    test = x0[500:]
+    c = torch.zeros(100, w, cfg.d_cond)
     for t_ in (5, 200, 500, 900):
-        t = torch.full((40,), t_)
-        x_t = m.diffusion.q_sample(x0, t, torch.randn_like(x0))
+        t = torch.full((100,), t_)
+        x_t = m.diffusion.q_sample(test, t, torch.randn_like(test))
         with torch.no_grad():
-            x0_hat = m.predict(x_t, t, c)[1]
+            err = ((m.predict(x_t, t, c)[1] - test) ** 2).mean()
+            err_frame = ((per_frame.predict(x_t, t, c)[1] - test) ** 2).mean()
         ab = float(m.diffusion.alphas_cumprod[t_])
-        err = ((x0_hat - x0) ** 2).mean()
-        assert err < ((x_t / ab**0.5 - x0) ** 2).mean() and err < (x0**2).mean(), t_
-    g = m.wiener_gain(torch.tensor([0, 999]), x0)[:, 0]
-    assert g[0, 0] > 0.99 and g[1, 0] < 0.05  # light noise passes, heavy noise is shrunk
-    assert g[0, -1] < g[0, 0]  # low-variance coordinates are trusted less
+        assert err < err_frame < min(((x_t / ab**0.5 - test) ** 2).mean(), (test**2).mean()), t_
+    one = test[:1]
+    light = m.dit.wiener(m.diffusion.q_sample(one, torch.tensor([0]), torch.zeros_like(one)), m.diffusion.alphas_cumprod[:1])
+    assert torch.allclose(light, one, atol=0.05 * float(one.abs().max()))  # no noise, no shrinkage
+    heavy = m.dit.wiener(torch.randn_like(one), m.diffusion.alphas_cumprod[-1:])
+    assert heavy.abs().max() < 0.05 * one.abs().max()  # pure noise -> the mean (0)
+    short = m.dit.wiener(torch.randn(2, w // 2 + 3, cfg.pose_dim), m.diffusion.alphas_cumprod[[10, 500]])
+    assert short.shape == (2, w // 2 + 3, cfg.pose_dim)  # any window length (spectra resampled)

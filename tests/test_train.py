@@ -82,6 +82,8 @@ def test_pose_basis_is_fitted_saved_and_resumed(prepared_dir, tmp_path):
     first = load_checkpoint(tmp_path / "run" / "final.safetensors").model.dit
     assert torch.allclose(first.basis.T @ first.basis, torch.eye(8), atol=1e-2)  # float16-rounded, orthonormal
     assert first.basis.dtype == torch.float32 and first.basis_scale.item() > 0
+    psd = first.basis_psd  # temporal spectra fitted from windows of the model's length: not flat
+    assert psd.shape == (8, first.basis_psd.shape[1]) and bool((psd[:, 0] > psd[:, -1]).all())
     train(_cfg(prepared_dir, tmp_path / "run", *ov), resume=True)
     resumed = load_checkpoint(tmp_path / "run" / "final.safetensors")
     assert resumed.training_info["steps"] == 6

@@ -309,15 +309,17 @@ def label_embeddings(model, ds, n_per_label: int, device, seed: int = 0) -> tupl
 # ---------------------------------------------------------------------------------- pose basis
 
 
-def fit_pose_basis(model, ds, max_frames: int = 60000, seed: int = 0) -> float | None:
-    """Fit the DiT's principal pose basis (ModelConfig.latent_dim > 0) on training frames; returns the share
-    of variance kept. A pure function of (data, seed), so every DDP rank fits the same basis."""
+def fit_pose_basis(model, ds, max_windows: int = 400, seed: int = 0) -> float | None:
+    """Fit the DiT's pose basis and its temporal spectra (ModelConfig.latent_dim > 0) on training windows of
+    the model's window length; returns the share of variance kept. A pure function of (data, seed), so every
+    DDP rank fits the same basis."""
     if not model.cfg.latent_dim:
         return None
-    rows = np.concatenate([np.arange(t["start"], t["end"]) for t in ds.takes])
-    if len(rows) > max_frames:
-        rows = np.sort(np.random.default_rng([seed, 7]).choice(rows, max_frames, replace=False))
-    return model.dit.fit_basis(ds._norm(ds.motion[rows]))
+    w = model.cfg.window
+    starts = np.concatenate([np.arange(t["start"], t["end"] - w + 1, w // 2) for t in ds.takes])
+    if len(starts) > max_windows:
+        starts = np.sort(np.random.default_rng([seed, 7]).choice(starts, max_windows, replace=False))
+    return model.dit.fit_basis(torch.stack([ds._norm(ds.motion[s : s + w]) for s in starts]))
 
 
 # ------------------------------------------------------------------------------------------- main

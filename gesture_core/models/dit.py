@@ -107,6 +107,22 @@ def blocked(x: torch.Tensor, block: int) -> tuple[torch.Tensor, torch.Tensor, in
     return xb, valid.reshape(1, nb, block).expand(b, nb, block).reshape(b * nb, block), nb
 
 
+_DCT_CACHE: dict = {}
+
+
+def dct_matrix(n: int, dtype=torch.float32, device=None) -> torch.Tensor:
+    """Orthonormal DCT-II matrix (n, n): coef = D @ x along time, x = D.T @ coef."""
+    key = (n, dtype, str(device))
+    if key not in _DCT_CACHE:
+        t = torch.arange(n, dtype=torch.float64)
+        d = torch.cos(math.pi * (t[None] + 0.5) * t[:, None] / n) * math.sqrt(2.0 / n)
+        d[0] /= math.sqrt(2.0)
+        if len(_DCT_CACHE) > 16:
+            _DCT_CACHE.clear()
+        _DCT_CACHE[key] = d.to(device=device, dtype=dtype)
+    return _DCT_CACHE[key]
+
+
 class TimestepEmbedder(nn.Module):
     """Sinusoidal timestep features -> MLP -> hidden."""
 
@@ -179,6 +195,7 @@ class GestureDiT(nn.Module):
         pos_embed: str = "sin",
         max_frames: int = 1024,
         latent_dim: int = 0,
+        psd_frames: int = 160,
     ):
         super().__init__()
         self.pose_dim, self.patch, self.hidden, self.pos_kind = pose_dim, patch, hidden, pos_embed
@@ -188,6 +205,9 @@ class GestureDiT(nn.Module):
             self.register_buffer("basis", torch.zeros(pose_dim, latent_dim))  # orthonormal columns once fitted
             self.register_buffer("basis_scale", torch.ones(()))  # coordinates / basis_scale ~ unit variance
             self.register_buffer("basis_var", torch.ones(latent_dim))  # data variance along each direction
+            # variance of each direction's DCT-II coefficients over windows of max(1, window) frames (k, window):
+            # the temporal spectrum the built-in Wiener filter uses (flat = per-frame filter)
+            self.register_buffer("basis_psd", torch.ones(latent_dim, psd_frames))
         d_in = latent_dim or pose_dim
         self.frame_in = nn.Linear(2 * d_in + 1, frame_dim)
         self.cond_in = nn.Linear(cond_dim, frame_dim)  # c_t also enters each frame's token (see forward)
@@ -205,9 +225,12 @@ class GestureDiT(nn.Module):
 
     @torch.no_grad()
     def fit_basis(self, frames: torch.Tensor) -> float:
-        """Set the basis to the top latent_dim principal directions of normalised frames (N, P); returns the
-        share of their variance it keeps. Directions are uncentred (the data are zero-mean by normalisation),
-        and the sign of each is fixed so the fit is deterministic."""
+        """Fit the pose basis on normalised training motion; returns the share of variance it keeps.
+
+        frames: (N, P) frames, or (n, W, P) windows with W = psd_frames, which also fit each direction's temporal
+        spectrum (without windows it is flat). Directions are uncentred (the data are zero-mean by
+        normalisation), and the sign of each is fixed so the fit is deterministic.
+        """
         if not self.latent_dim:
             raise ValueError("fit_basis needs latent_dim > 0")
         x = frames.double().reshape(-1, self.pose_dim)
@@ -219,7 +242,29 @@ class GestureDiT(nn.Module):
         self.basis.copy_(top.to(self.basis.dtype))
         self.basis_scale.fill_(float(kept.mean().sqrt().clamp_min(1e-6)))
         self.basis_var.copy_(kept.to(self.basis_var.dtype))
+        n_psd = self.basis_psd.shape[1]
+        if frames.dim() == 3 and frames.shape[1] == n_psd:
+            z = frames.double() @ top  # (n, W, k), feature units
+            coef = torch.einsum("jt,ntk->njk", dct_matrix(n_psd, torch.float64), z)
+            self.basis_psd.copy_(coef.pow(2).mean(0).T.clamp_min(1e-8).to(self.basis_psd.dtype))
+        else:
+            self.basis_psd.copy_(kept[:, None].expand_as(self.basis_psd).to(self.basis_psd.dtype))
         return float(kept.sum() / evals.clamp_min(0).sum().clamp_min(1e-12))
+
+    def wiener(self, x_t: torch.Tensor, ab: torch.Tensor) -> torch.Tensor:
+        """Linear least-squares estimate of x0 (B, T, P) in the basis' span from x_t = sqrt(ab) x0 + sqrt(1-ab) eps
+        (ab (B,)): each direction's DCT coefficients over the window are shrunk by sqrt(ab) S / (ab S + 1 - ab),
+        S its fitted spectrum (orthonormal DCT: white noise stays white with variance 1 - ab). So slow,
+        large motion passes, and jitter the data never show is removed."""
+        n = x_t.shape[1]
+        d = dct_matrix(n, x_t.dtype, x_t.device)
+        psd = self.basis_psd.to(x_t.dtype)
+        if n != psd.shape[1]:  # same physical frequencies: coefficient j of n frames ~ j * W / n of W frames
+            psd = F.interpolate(psd[None], size=n, mode="linear", align_corners=True)[0]
+        ab = ab.to(x_t.dtype).view(-1, 1, 1)
+        gain = ab.sqrt() * psd.T[None] / (ab * psd.T[None] + 1 - ab)  # (B, n, k)
+        coef = torch.einsum("jt,btk->bjk", d, x_t @ self.basis)
+        return torch.einsum("jt,bjk->btk", d, gain * coef) @ self.basis.T
 
     def to_latent(self, x: torch.Tensor) -> torch.Tensor:
         """(…, P) normalised features -> (…, k) coordinates (identity without a basis)."""

@@ -85,10 +85,10 @@ class ModelConfig:
     # A token of `patch` frames squeezed through `hidden` units cannot carry white noise of patch * pose_dim
     # values, so an eps-predicting DiT with temporal patches plateaus near noise MSE 1 (measured: 0.98 after
     # 30 steps on one repeated batch); motion itself is low-dimensional and passes the bottleneck.
-    # "x0_wiener" (needs latent_dim): x0 = F + B (g(t) * z_t), z_t = x_t's basis coordinates and g the per-coordinate
-    # linear least-squares (Wiener) gain sqrt(ab) v / (ab v + 1 - ab) for coordinate variance v: the best linear
-    # denoiser of each coordinate is built in (x0 ~ x_t at light noise, ~0 at heavy noise, in low-variance
-    # coordinates ~0 always), so the network F only learns what a linear filter cannot, and its loss is plain
+    # "x0_wiener" (needs latent_dim): x0 = F + W_t(x_t), W_t the linear least-squares (Wiener) estimate of x0 from
+    # x_t in the pose basis, per direction and DCT frequency over the window, from the spectra fitted with the
+    # basis: the best linear denoiser is built in (x0 ~ x_t at light noise, smooth large motion kept at heavy
+    # noise, jitter never), so the network F only learns what a linear filter cannot, and its loss is plain
     # x0 MSE (not EDM's F-target weighting, which asked F to predict white noise at light noise levels).
     prediction: str = "x0_wiener"
     sigma_data: float = 0.5  # typical std of normalised motion, for the "x0_skip" preconditioning
@@ -192,7 +192,7 @@ class GestureModel(nn.Module):
         )  # fmt: skip
         self.dit = GestureDiT(
             cfg.pose_dim, cfg.d_cond, cfg.hidden, cfg.depth, cfg.heads, cfg.patch, cfg.frame_dim, cfg.mlp_ratio,
-            cfg.dropout, cfg.pos_embed, cfg.max_frames, cfg.latent_dim,
+            cfg.dropout, cfg.pos_embed, cfg.max_frames, cfg.latent_dim, cfg.window,
         )  # fmt: skip
         self.null_style = nn.Parameter(torch.zeros(cfg.d_style))
         self.diffusion = GaussianDiffusion(cfg.diffusion_steps, cfg.beta_start, cfg.beta_end, cfg.schedule)
@@ -236,17 +236,9 @@ class GestureModel(nn.Module):
             c_skip, c_out, scale = self.preconditioning(t, x_t)
             out = c_skip * x_t * scale + c_out * out
         elif self.cfg.prediction == "x0_wiener":
-            out = out + self.dit.from_latent(self.wiener_gain(t, x_t) * self.dit.to_latent(x_t))
+            ab = self.diffusion.alphas_cumprod.to(x_t.device)[t.long()]
+            out = out + self.dit.wiener(x_t, ab)
         return self.diffusion.predict_eps(x_t, t, out), out
-
-    def wiener_gain(self, t, like) -> torch.Tensor:
-        """Per-coordinate gain (B, 1, k) of the linear least-squares estimate of x0's basis coordinates from x_t's.
-
-        Signal and noise are both in feature units along each (orthonormal) direction: x_t = sqrt(ab) x0 + sqrt(1-ab)
-        eps puts variance ab v + (1 - ab) on a direction whose data variance is v (basis_var)."""
-        ab = self.diffusion.alphas_cumprod.to(like.device)[t.long()].to(like.dtype)[:, None, None]
-        v = self.dit.basis_var.to(like.dtype)
-        return ab.sqrt() * v / (ab * v + 1 - ab)
 
     def preconditioning(self, t, like) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """(c_skip, c_out, 1/sqrt(ab)) per sample, shaped to broadcast over `like` (B, T, P)."""
