@@ -101,6 +101,16 @@ def keys_of(action, ob):
         out[(fc.data_path, fc.array_index)] = co.reshape(-1, 2)
     return out
 
+def key_errors(keys, ob, m, fps):
+    # largest key errors (quaternion, cm) against motion m resampled to fps and converted to ob's pose
+    r, p = keying.resample(m.rotations, m.root_positions, m.fps, fps)
+    basis, loc = armature.rig_conversion(ob).to_pose(r, p)
+    err_rot = max(float(np.abs(keys[(keying.ROT_PATH.format(n), i)][:, 1] - basis[:, j, i]).max())
+                  for j, n in enumerate(armature.zeggs().names) for i in range(4))
+    err_loc = max(float(np.abs(keys[(keying.LOC_PATH.format("Hips"), i)][:, 1] - loc[:, i]).max()) for i in range(3))
+    return err_rot, err_loc
+
+
 def run_op():
     try:
         res = bpy.ops.gesture.generate()
@@ -125,11 +135,7 @@ keys = keys_of(act, ob)
 # expected: the same job run directly, resampled to the scene rate and converted to the rig's pose
 prep = operators.prepare_job(ctx, **{**properties.keywords(scene.gesture_settings)})
 m = operators.fit_to_scene_frames(backend.run_job(prep.job)[0], prep.n_frames, 30.0)
-r, p = keying.resample(m.rotations, m.root_positions, m.fps, 30.0)
-basis, loc = armature.rig_conversion(ob).to_pose(r, p)
-err_rot = max(float(np.abs(keys[(keying.ROT_PATH.format(n), i)][:, 1] - basis[:, j, i]).max())
-              for j, n in enumerate(armature.zeggs().names) for i in range(4))
-err_loc = max(float(np.abs(keys[(keying.LOC_PATH.format("Hips"), i)][:, 1] - loc[:, i]).max()) for i in range(3))
+err_rot, err_loc = key_errors(keys, ob, m, 30.0)
 frames = sorted({tuple(v[:, 0]) for v in keys.values()})
 emit({"res": res, "err": err, "new": new, "n_fc": len(keys), "frames": [float(frames[0][0]), float(frames[0][-1]), len(frames[0])],
       "n_frame_sets": len(frames), "strip": [strip.frame_final_start, strip.frame_final_end],
@@ -166,11 +172,7 @@ act = ob.animation_data.action
 keys = keys_of(act, ob)
 prep = operators.prepare_job(ctx, **properties.keywords(scene.gesture_settings))
 m = backend.run_job(prep.job)[0]  # the same job run directly: keyed as is (no strip length to fit), resampled to 30 fps
-r, p = keying.resample(m.rotations, m.root_positions, m.fps, 30.0)
-basis, loc = armature.rig_conversion(ob).to_pose(r, p)
-err_rot = max(float(np.abs(keys[(keying.ROT_PATH.format(n), i)][:, 1] - basis[:, j, i]).max())
-              for j, n in enumerate(armature.zeggs().names) for i in range(4))
-err_loc = max(float(np.abs(keys[(keying.LOC_PATH.format("Hips"), i)][:, 1] - loc[:, i]).max()) for i in range(3))
+err_rot, err_loc = key_errors(keys, ob, m, 30.0)
 frames = sorted({tuple(v[:, 0]) for v in keys.values()})
 # a '//' path relative to the saved .blend resolves to the same file
 bpy.ops.wm.save_as_mainfile(filepath=os.path.join(PARAMS["tmp"], "scene.blend"))
