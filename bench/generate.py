@@ -14,6 +14,7 @@ preset.
 
 from __future__ import annotations
 
+import argparse
 import json
 import math
 import os
@@ -92,8 +93,12 @@ def main() -> int:
         p, s, k, g, sec = sys.argv[2:7]
         print("RESULT " + json.dumps(child(p, s, int(k), float(g), float(sec))))
         return 0
-    rows = QUICK_ROWS if "--quick" in sys.argv else ROWS
-    threads = sys.argv[sys.argv.index("--threads") + 1] if "--threads" in sys.argv else "1"
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--quick", action="store_true", help="a few rows only")
+    ap.add_argument("--threads", type=int, default=1, help="torch threads per row (default 1)")
+    args = ap.parse_args()
+    rows = QUICK_ROWS if args.quick else ROWS
+    threads = str(args.threads)
     results = []
     for preset, sampler, steps, guidance, seconds in rows:
         cmd = [sys.executable, __file__, "--child", preset, sampler, str(steps), str(guidance), str(seconds)]
