@@ -204,8 +204,7 @@ class GestureDiT(nn.Module):
         if latent_dim:
             self.register_buffer("basis", torch.zeros(pose_dim, latent_dim))  # orthonormal columns once fitted
             self.register_buffer("basis_scale", torch.ones(()))  # coordinates / basis_scale ~ unit variance
-            self.register_buffer("basis_var", torch.ones(latent_dim))  # data variance along each direction
-            # variance of each direction's DCT-II coefficients over windows of max(1, window) frames (k, window):
+            # variance of each direction's DCT-II coefficients over windows of psd_frames frames (k, psd_frames):
             # the temporal spectrum the built-in Wiener filter uses (flat = per-frame filter)
             self.register_buffer("basis_psd", torch.ones(latent_dim, psd_frames))
         d_in = latent_dim or pose_dim
@@ -241,7 +240,6 @@ class GestureDiT(nn.Module):
         kept = evals[-self.latent_dim :].flip(0).clamp_min(0)
         self.basis.copy_(top.to(self.basis.dtype))
         self.basis_scale.fill_(float(kept.mean().sqrt().clamp_min(1e-6)))
-        self.basis_var.copy_(kept.to(self.basis_var.dtype))
         n_psd = self.basis_psd.shape[1]
         if frames.dim() == 3 and frames.shape[1] == n_psd:
             z = frames.double() @ top  # (n, W, k), feature units
