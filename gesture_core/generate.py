@@ -283,20 +283,23 @@ class _AudioSource:
 
 
 def kaldi_fbank(wave: np.ndarray, n_mels: int = 128) -> np.ndarray:
-    """(n, 128) Kaldi-style log mel fbank at 100 fps (25 ms Povey window, 10 ms hop, pre-emphasis 0.97, no
-    dither), normalised as the AudioSet AST expects: (fbank + 4.2677393) / (2 * 4.5689974).
+    """(n, 128) Kaldi-style log mel fbank at 100 fps, normalised as the AudioSet AST expects:
+    (fbank + 4.2677393) / (2 * 4.5689974).
 
-    Only the pretrained-AST layout (ModelConfig.ast_pretrained, the paper preset) reads it."""
+    The settings the AST was trained with (torchaudio's kaldi.fbank as AST's recipe and Hugging Face's
+    ASTFeatureExtractor call it): samples in [-1, 1] (not 16-bit values), 25 ms Hann ('hanning') window,
+    10 ms hop, DC removed, pre-emphasis 0.97, no dither. tests/test_ast_port.py checks it against
+    ASTFeatureExtractor. Only the pretrained-AST layout (ModelConfig.ast_pretrained, the paper preset) reads it."""
     sr, win, hop, n_fft = audio_mod.SAMPLE_RATE, 400, 160, 512
-    wave = np.asarray(wave, np.float64) * 32768.0  # Kaldi works on 16-bit sample values
+    wave = np.asarray(wave, np.float64)
     if len(wave) < win:
         wave = np.pad(wave, (0, win - len(wave)))
     n = 1 + (len(wave) - win) // hop
     frames = wave[np.arange(n)[:, None] * hop + np.arange(win)]
     frames = frames - frames.mean(axis=1, keepdims=True)
     frames = np.concatenate([frames[:, :1] * (1 - 0.97), frames[:, 1:] - 0.97 * frames[:, :-1]], axis=1)
-    povey = (0.5 - 0.5 * np.cos(2 * np.pi * np.arange(win) / (win - 1))) ** 0.85
-    power = np.abs(np.fft.rfft(frames * povey, n=n_fft, axis=1)) ** 2
+    hann = 0.5 - 0.5 * np.cos(2 * np.pi * np.arange(win) / (win - 1))
+    power = np.abs(np.fft.rfft(frames * hann, n=n_fft, axis=1)) ** 2
     mel = lambda f: 1127.0 * np.log1p(np.asarray(f) / 700.0)  # noqa: E731
     edges = np.linspace(mel(20.0), mel(sr / 2), n_mels + 2)
     fm = mel(np.arange(n_fft // 2 + 1) * sr / n_fft)

@@ -95,3 +95,18 @@ def test_checkpoint_errors(tmp_path):
     safetensors_torch.save_file(sd3, str(deeper))
     with pytest.raises(CheckpointError, match="more AST layers"):
         load_hf_ast_weights(_ours(), deeper)
+
+
+def test_fbank_matches_the_feature_extractor_the_ast_was_trained_with(tmp_path):
+    """kaldi_fbank gives the pretrained AST the input Hugging Face's ASTFeatureExtractor makes (Kaldi fbank,
+    Hann window, samples in [-1, 1], AudioSet mean/std): a 16-bit scale or a Povey window shifts every value."""
+    import numpy as np
+    from test_generate import speech_like
+
+    from gesture_core.generate import kaldi_fbank
+
+    wave = speech_like(2.0).astype(np.float32)
+    ref = transformers.ASTFeatureExtractor()(wave, sampling_rate=16000, return_tensors="np")["input_values"][0]
+    ours = kaldi_fbank(wave)
+    assert ours.shape == (198, 128)
+    assert np.abs(ours - ref[: len(ours)]).max() < 1e-4

@@ -42,15 +42,22 @@ def test_report_has_every_row_metric_and_plot(prepared, tmp_path):
                       fgd_steps=20, log=lambda *a: None)
     for name in ("report.md", "report.json", "per_style_accuracy.png", "onsets_hand_speed.png"):
         assert (tmp_path / "report" / name).stat().st_size > 0
-    assert set(report["rows"]) == {"ground truth", "model", "shuffled audio", "shuffled style"}
-    gt = report["rows"]["ground truth"]
+    assert set(report["rows"]) == {
+        "ground truth",
+        "ground truth, other audio",
+        "model",
+        "shuffled audio",
+        "shuffled style",
+    }
+    gt, chance = report["rows"]["ground truth"], report["rows"]["ground truth, other audio"]
+    assert chance["jitter"] == gt["jitter"] and chance["fgd"] == gt["fgd"]  # same motion, other clip's onsets
     for row in report["rows"].values():
         assert np.isfinite([row["fgd"], row["beat_alignment"], row["jitter"], row["foot_sliding"]]).all()
         assert 0.0 <= row["style_accuracy"] <= 1.0
     # ground truth measured against itself: the FGD floor is the GT row's FGD, and beats align with speech
     assert abs(gt["fgd"] - report["fgd_floor_valid_vs_train"]) < 1e-9
-    assert gt["beat_alignment"] > 0.2
+    assert gt["beat_alignment"] > 0.1
     assert report["rows"]["model"]["diversity"] is not None
     assert json.loads((tmp_path / "report" / "report.json").read_text())["n_clips"] == 2
     md = (tmp_path / "report" / "report.md").read_text()
-    assert "| shuffled style |" in md and "FGD floor" in md
+    assert "| shuffled style |" in md and "| ground truth, other audio |" in md and "FGD floor" in md

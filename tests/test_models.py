@@ -348,3 +348,105 @@ def test_built_in_wiener_filter_is_the_linear_least_squares_denoiser():
     assert heavy.abs().max() < 0.05 * one.abs().max()  # pure noise -> the mean (0)
     short = m.dit.wiener(torch.randn(2, w // 2 + 3, cfg.pose_dim), m.diffusion.alphas_cumprod[[10, 500]])
     assert short.shape == (2, w // 2 + 3, cfg.pose_dim)  # any window length (spectra resampled)
+
+
+def _smooth_and_rough_windows(cfg, n=400, seed=0):
+    """Windows whose rotations are smooth in time while the velocity features also carry frame-rate noise that
+    is correlated with them, as finite-difference velocities are: one joint PCA mixes the two."""
+    from gesture_core.features import feature_slices
+
+    g = torch.Generator().manual_seed(seed)
+    sl = feature_slices((cfg.pose_dim - 6) // 15)
+    w = cfg.window
+    kernel = torch.exp(-0.5 * (torch.arange(-12, 13.0) / 4) ** 2)
+    s = torch.nn.functional.conv1d(torch.randn(n * 4, 1, w + 24, generator=g), kernel.view(1, 1, -1)).view(n, 4, w)
+    s = s.transpose(1, 2) / s.std()  # (n, W, 4) smooth signals
+    x = torch.zeros(n, w, cfg.pose_dim)
+    rot, vel = sl["rot6d"], sl["vel"]
+    x[..., rot.start : rot.start + 4] = s
+    rough = torch.randn(n, w, 4, generator=g)
+    x[..., vel.start : vel.start + 4] = 0.7 * s + 0.7 * rough
+    return x, rot, vel
+
+
+def test_block_basis_keeps_frame_rate_noise_out_of_the_rotations():
+    """basis_fit='block': every direction lies in one feature group, so the Wiener estimate at light noise
+    keeps the rotations smooth; a joint PCA shares directions between rotations and the rough velocity
+    features, and the noise the filter must keep for the velocities lands in the rotations."""
+    torch.manual_seed(0)
+    errs = {}
+    for fit in ("block", "joint"):
+        cfg = ModelConfig.preset("tiny", prediction="x0_wiener", latent_dim=8, basis_fit=fit, beta_end=0.02)
+        m = GestureModel(cfg).eval()
+        x, rot, vel = _smooth_and_rough_windows(cfg)
+        m.fit_basis(x[:350])
+        owners = [[g for g in (rot, vel) if m.dit.basis[g, j].abs().sum() > 1e-6] for j in range(8)]
+        if fit == "block":
+            assert all(len(o) <= 1 for o in owners)
+        else:
+            assert any(len(o) == 2 for o in owners)
+        test = x[350:]
+        t = torch.full((len(test),), 20)
+        x_t = m.diffusion.q_sample(test, t, torch.randn(test.shape, generator=torch.Generator().manual_seed(1)))
+        est = m.dit.wiener(x_t, m.diffusion.alphas_cumprod[t].float())
+        rough_rot = [torch.diff(v[..., rot.start : rot.start + 4], 3, dim=1).pow(2).mean() for v in (est, test)]
+        errs[fit] = (rough_rot[0] / rough_rot[1]).item()
+    assert errs["block"] < 3 and errs["joint"] > 30, errs  # measured: 1.8 and 240
+    with pytest.raises(ConfigError, match="basis_fit"):
+        ModelConfig.preset("tiny", basis_fit="pca")
+    odd = GestureModel(ModelConfig.preset("tiny", pose_dim=100, latent_dim=4, prediction="x0"))
+    with pytest.raises(ConfigError, match="pose_dim"):
+        odd.fit_basis(torch.randn(4, odd.cfg.window, 100))
+
+
+def test_output_filter_removes_frequencies_the_data_never_hold():
+    """output_floor: the network's output keeps the frequencies the fitted spectra hold and loses the others,
+    so even an untrained or wrong network cannot add frame-rate jitter to x0_hat."""
+    from gesture_core.models.dit import dct_matrix
+
+    torch.manual_seed(0)
+    outs = {}
+    for floor in (0.0, 1e-3):
+        cfg = ModelConfig.preset("tiny", prediction="x0_wiener", latent_dim=8, output_floor=floor)
+        m = GestureModel(cfg).eval()
+        x, _, _ = _smooth_and_rough_windows(cfg)
+        m.fit_basis(x)
+        with torch.no_grad():
+            torch.manual_seed(1)
+            z = torch.randn(2, cfg.window, 8)
+            for p in m.dit.parameters():  # a network that outputs something
+                p.add_(0.05 * torch.randn_like(p))
+            x0_hat = m.predict(
+                torch.randn(2, cfg.window, cfg.pose_dim),
+                torch.tensor([999, 999]),
+                torch.randn(2, cfg.window, cfg.d_cond),
+            )[1]  # the Wiener part is ~0 here
+            outs[floor] = (m.dit.output_filter(z), z, m.dit.basis_psd.clone(), m.dit.to_latent(x0_hat))
+    filtered, z, psd, model_out = outs[1e-3]
+    assert torch.equal(outs[0.0][0], outs[0.0][1])  # floor 0: untouched
+    d = dct_matrix(z.shape[1])
+    coef_in, coef_out = (torch.einsum("jt,btk->bjk", d, v) for v in (z, filtered))
+    empty, full = psd.T < 1e-5, psd.T > 0.1  # (W, k): where the data have (almost) no power / plenty
+    assert empty.any() and full.any()
+    assert coef_out[:, empty].abs().max() < 0.02 * coef_in[:, empty].abs().max()
+    assert torch.allclose(coef_out[:, full], coef_in[:, full], rtol=0.02, atol=1e-4)
+    # and the model's x0_hat goes through it: high frequencies gone with the floor, present without
+    hf = {f: torch.einsum("jt,btk->bjk", d, outs[f][3])[:, empty].abs().max() for f in outs}
+    assert hf[1e-3] < 0.05 * hf[0.0], hf
+    with pytest.raises(ConfigError, match="output_floor"):
+        ModelConfig.preset("tiny", output_floor=-1.0)
+
+
+def test_kl_free_bits_leave_a_quiet_posterior_alone():
+    """free_bits: dims whose KL is below the floor get no gradient; above it the KL is the plain one."""
+    mu = torch.tensor([[0.1, 2.0], [-0.1, 2.2]], requires_grad=True)
+    logvar = torch.tensor([[-0.1, -3.0], [0.05, -3.2]], requires_grad=True)
+    plain = kl_divergence(mu, logvar)
+    floored = kl_divergence(mu, logvar, free_bits=1.0)
+    per_dim = 0.5 * (mu**2 + logvar.exp() - 1 - logvar).mean(0)
+    assert per_dim[0] < 1.0 < per_dim[1]
+    assert torch.allclose(floored, 1.0 + per_dim[1])
+    floored.backward()
+    assert mu.grad[:, 0].abs().max() == 0 and logvar.grad[:, 0].abs().max() == 0
+    assert mu.grad[:, 1].abs().min() > 0
+    assert torch.allclose(plain, per_dim.sum())

@@ -149,13 +149,13 @@ def evaluate(checkpoint, data, out, seconds: float = 10.0, max_clips: int | None
         others = [k for k, (u, _, _) in enumerate(segs) if u["style"] != t["style"]]
         style_perm.append(int(rng.choice(others)) if others else (i + 1) % n)
 
-    rows = {name: {"positions": [], "example_label": [], "take_label": []}
-            for name in ("ground truth", "model", "shuffled audio", "shuffled style")}
-    onsets, per_clip = [], []
+    rows = {name: {"positions": [], "example_label": [], "take_label": [], "onsets": []}
+            for name in ("ground truth", "ground truth, other audio", "model", "shuffled audio", "shuffled style")}
+    onsets = [metrics.onset_times_from_mel(corpus.audio_of(t, a, b).mel) for t, (a, b), _ in segs]
+    per_clip = []
     diversity_scores = []
     for i, (t, (a, b), (c, d)) in enumerate(segs):
         log(f"[{i + 1}/{n}] {t['name']} ({t['style']}), {time.time() - t0:.0f} s elapsed")
-        onsets.append(metrics.onset_times_from_mel(corpus.audio_of(t, a, b).mel))
         gt = corpus.positions(t, a, b)
         example = corpus.motion_of(t, c, d)
         audio = corpus.audio_of(t, a, b)
@@ -165,17 +165,20 @@ def evaluate(checkpoint, data, out, seconds: float = 10.0, max_clips: int | None
             "shuffled style": (audio, corpus.motion_of(segs[style_perm[i]][0], *segs[style_perm[i]][2]),
                                segs[style_perm[i]][0]),
         }
-        rows["ground truth"]["positions"].append(gt)
-        rows["ground truth"]["example_label"].append(t["label"])
-        rows["ground truth"]["take_label"].append(t["label"])
+        for name, clip_onsets in (("ground truth", onsets[i]), ("ground truth, other audio", onsets[audio_perm[i]])):
+            rows[name]["positions"].append(gt)  # the second: the beat metric's chance level for real motion
+            rows[name]["example_label"].append(t["label"])
+            rows[name]["take_label"].append(t["label"])
+            rows[name]["onsets"].append(clip_onsets)
         for name, (aud, ex, ex_take) in jobs.items():
             m = generate(aud, StyleSpec(clip=ex), loaded, seed=i, sampler=sampler, steps=steps, guidance=guidance)
             pos = m.world()[1][: b - a]
             rows[name]["positions"].append(pos)
             rows[name]["example_label"].append(ex_take["label"])
             rows[name]["take_label"].append(t["label"])
+            rows[name]["onsets"].append(onsets[i])  # shuffled audio: scored against the segment's own audio
             if name == "model":
-                per_clip.append({"take": t["name"], "style": t["style"], "gt": gt, "model": pos, "onsets": onsets[-1]})
+                per_clip.append({"take": t["name"], "style": t["style"], "gt": gt, "model": pos, "onsets": onsets[i]})
         if i < 3 and seeds > 1:
             samples = [rows["model"]["positions"][-1]] + [
                 generate(audio, StyleSpec(clip=example), loaded, seed=1000 + s, sampler=sampler, steps=steps,
@@ -189,7 +192,7 @@ def evaluate(checkpoint, data, out, seconds: float = 10.0, max_clips: int | None
     for name, r in rows.items():
         pos = r["positions"]
         preds = [classify(p) for p in pos]
-        ba = [metrics.beat_alignment(on, metrics.kinematic_beats(p, hand_ids)) for on, p in zip(onsets, pos)]
+        ba = [metrics.beat_alignment(on, metrics.kinematic_beats(p, hand_ids)) for on, p in zip(r["onsets"], pos)]
         report["rows"][name] = {
             "fgd": metrics.frechet_distance(train_lat, fgd.latents(pos)),
             "beat_alignment": float(np.mean(ba)),
@@ -234,7 +237,8 @@ def _write(report: dict, per_clip: list, labels: list, out: Path, hand_ids: list
               f"- Diversity across seeds (model, cm per joint per frame): {report['rows']['model']['diversity']}",
               f"- Beat alignment: mean over kinematic beats (local minima of mean hand/forearm speed) of "
               f"exp(-d^2 / 2 sigma^2), sigma = {report['beat_sigma_s']} s, d = distance to the nearest audio onset "
-              "(spectral-flux peaks of the log-mel).",
+              f"(spectral-flux peaks of the log-mel, threshold {metrics.ONSET_DELTA}). 'ground truth, other audio' scores "
+              "the real motion against another clip's onsets: the metric's chance level.",
               "- Style accuracy (example): a classifier trained on training-split ground truth labels each clip; "
               "the target is the style of the example given. (take): target is the style of the take whose audio is used.",
               f"- Took {report['seconds']:.0f} s.", "", "![per-style accuracy](per_style_accuracy.png)",

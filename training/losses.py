@@ -23,7 +23,8 @@ abar_t < ``recon_min_abar`` are left out of L_recon entirely; x0_hat is also cla
 +-``x0_clamp`` normalised units before forward kinematics.
 
 KL: the style VAE's KL to N(0, I), summed over latent dims, averaged over the batch, weighted by
-``kl`` * min(1, step / ``kl_warmup``) (cost annealing). L_LD: MSE(eps_hat, eps) (eq. 7).
+``kl`` * min(1, step / ``kl_warmup``) (cost annealing); with ``kl_free_bits`` the optimised KL
+floors each dim at that many nats (the logged ``kl`` is the true one). L_LD: MSE(eps_hat, eps) (eq. 7).
 Seed frames (given to the model) are excluded from every per-frame term.
 """
 
@@ -52,6 +53,10 @@ class LossWeights:
     # posterior collapsed to the prior (std 0.98 after 760 steps)
     kl: float = 1e-5
     kl_warmup: int = 1000
+    # nats per latent dim below which the KL exerts no pull (0 = plain KL). Even at weight 1e-5 the posterior
+    # drifted to std 0.81 by step 2,000 (the denoiser gives the log-variance little gradient, and Adam turns the
+    # KL's tiny one into full-size steps) while label means differ by ~0.5: the sampled style was mostly noise
+    kl_free_bits: float = 0.0
     world_scale: float = 0.05  # cm -> loss units (a 20 cm world error counts like 1 std of a feature)
     recon_min_abar: float = 1e-3
     x0_clamp: float = 10.0
@@ -149,9 +154,10 @@ def total_loss(eps_hat, eps, x0_hat, x0, alpha_bar_t, score_mask, recon: ReconLo
     total = total + recon_total
     if mu is not None and logvar is not None:
         kl = kl_divergence(mu, logvar)
+        kl_loss = kl_divergence(mu, logvar, w.kl_free_bits) if w.kl_free_bits > 0 else kl
         kw = w.kl_weight(step)
         logs["kl"] = kl
         logs["kl_weight"] = torch.tensor(kw)
-        total = total + kw * kl
+        total = total + kw * kl_loss
     logs["total"] = total
     return total, {k: float(v.detach()) for k, v in logs.items()}

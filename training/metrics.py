@@ -51,7 +51,16 @@ def kinematic_beats(positions: np.ndarray, joint_ids: list[int], fps: float = FP
     return mins / fps
 
 
-def onset_times_from_mel(log_mel: np.ndarray, fps: float = FPS, delta: float = 0.07, wait_s: float = 0.1) -> np.ndarray:
+# Peak-picking threshold on the max-normalised spectral flux. librosa's usual 0.07 marks ~4 onsets/s in speech
+# (nearly every syllable), and then any motion beat is near one: synthetic ground truth scored 0.643 against its
+# own audio and 0.585 against another take's. At 0.25 (~2.3 strong onsets/s, the ones beats are timed to) the
+# same ground truth scores 0.549 vs 0.415 (11 validation clips of 8 s), so the metric can tell aligned from not.
+ONSET_DELTA = 0.25
+
+
+def onset_times_from_mel(
+    log_mel: np.ndarray, fps: float = FPS, delta: float = ONSET_DELTA, wait_s: float = 0.1
+) -> np.ndarray:
     """Audio onsets (s) from a per-frame log-mel spectrogram (F, n_mels): peaks of half-wave-rectified spectral flux."""
     import librosa
 

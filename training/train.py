@@ -319,7 +319,7 @@ def fit_pose_basis(model, ds, max_windows: int = 400, seed: int = 0) -> float | 
     starts = np.concatenate([np.arange(t["start"], t["end"] - w + 1, w // 2) for t in ds.takes])
     if len(starts) > max_windows:
         starts = np.sort(np.random.default_rng([seed, 7]).choice(starts, max_windows, replace=False))
-    return model.dit.fit_basis(torch.stack([ds._norm(ds.motion[s : s + w]) for s in starts]))
+    return model.fit_basis(torch.stack([ds._norm(ds.motion[s : s + w]) for s in starts]))
 
 
 # ------------------------------------------------------------------------------------------- main

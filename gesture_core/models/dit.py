@@ -196,11 +196,12 @@ class GestureDiT(nn.Module):
         max_frames: int = 1024,
         latent_dim: int = 0,
         psd_frames: int = 160,
+        output_floor: float = 0.0,
     ):
         super().__init__()
         self.pose_dim, self.patch, self.hidden, self.pos_kind = pose_dim, patch, hidden, pos_embed
         self.max_tokens = math.ceil(max_frames / patch)
-        self.latent_dim = latent_dim
+        self.latent_dim, self.output_floor = latent_dim, float(output_floor)
         if latent_dim:
             self.register_buffer("basis", torch.zeros(pose_dim, latent_dim))  # orthonormal columns once fitted
             self.register_buffer("basis_scale", torch.ones(()))  # coordinates / basis_scale ~ unit variance
@@ -223,17 +224,29 @@ class GestureDiT(nn.Module):
         self.initialize_weights()
 
     @torch.no_grad()
-    def fit_basis(self, frames: torch.Tensor) -> float:
+    def fit_basis(self, frames: torch.Tensor, groups: list[slice] | None = None) -> float:
         """Fit the pose basis on normalised training motion; returns the share of variance it keeps.
 
         frames: (N, P) frames, or (n, W, P) windows with W = psd_frames, which also fit each direction's temporal
         spectrum (without windows it is flat). Directions are uncentred (the data are zero-mean by
         normalisation), and the sign of each is fixed so the fit is deterministic.
+
+        groups: feature ranges that must not share a direction (the covariance between groups is dropped, so
+        each direction lies in one group and the top directions are shared out by variance). Why: velocity
+        features are rich in high frequencies that rotations do not have; in a joint direction the Wiener
+        filter must keep those frequencies, and the noise it keeps lands in the rotations too (measured on
+        the synthetic corpus, hand jerk of the Wiener estimate at t = 0: 5.4e4 with one joint PCA, 1.2e4
+        with per-group directions, ground truth 5.1e3).
         """
         if not self.latent_dim:
             raise ValueError("fit_basis needs latent_dim > 0")
         x = frames.double().reshape(-1, self.pose_dim)
         cov = x.T @ x / x.shape[0]
+        if groups:
+            keep = torch.zeros_like(cov, dtype=torch.bool)
+            for g in groups:
+                keep[g, g] = True
+            cov = cov * keep
         evals, evecs = torch.linalg.eigh(cov)  # ascending
         top = evecs[:, -self.latent_dim :].flip(-1)
         top = top * torch.sign(top[top.abs().argmax(0), torch.arange(self.latent_dim)])
@@ -263,6 +276,21 @@ class GestureDiT(nn.Module):
         gain = ab.sqrt() * psd.T[None] / (ab * psd.T[None] + 1 - ab)  # (B, n, k)
         coef = torch.einsum("jt,btk->bjk", d, x_t @ self.basis)
         return torch.einsum("jt,bjk->btk", d, gain * coef) @ self.basis.T
+
+    def output_filter(self, z: torch.Tensor) -> torch.Tensor:
+        """Keep the network's latent output (B, T, k) out of the frequencies the data never show: each
+        direction's DCT coefficients are scaled by S / (S + output_floor) (S its fitted spectrum, in the
+        normalised feature units), so a DCT coefficient of the training windows with power well below the floor (e.g.
+        10-30 Hz in a rotation) is removed, while whatever the motion really holds passes unchanged."""
+        if not (self.latent_dim and self.output_floor > 0):
+            return z
+        n = z.shape[1]
+        psd = self.basis_psd.to(z.dtype)  # feature units; the ratio is the same for the scaled coordinates
+        if n != psd.shape[1]:
+            psd = F.interpolate(psd[None], size=n, mode="linear", align_corners=True)[0]
+        mask = (psd / (psd + self.output_floor)).T  # (n, k)
+        d = dct_matrix(n, z.dtype, z.device)
+        return torch.einsum("jt,bjk->btk", d, mask[None] * torch.einsum("jt,btk->bjk", d, z))
 
     def to_latent(self, x: torch.Tensor) -> torch.Tensor:
         """(…, P) normalised features -> (…, k) coordinates (identity without a basis)."""
@@ -327,4 +355,4 @@ class GestureDiT(nn.Module):
         for blk in self.blocks:
             x = blk(x, cond)
         x = self.final_layer(x, cond).reshape(b, n * p, -1)  # (B, T', F)
-        return self.from_latent(self.frame_out(x)[:, :n_frames])
+        return self.from_latent(self.output_filter(self.frame_out(x)[:, :n_frames]))

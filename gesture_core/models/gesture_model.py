@@ -65,6 +65,10 @@ class ModelConfig:
     patch: int = 4  # frames per token
     frame_dim: int = 96  # per-frame bottleneck before patchify / after unpatchify
     latent_dim: int = 160  # > 0: the DiT works on this many principal coordinates of the pose (GestureDiT)
+    basis_fit: str = "block"  # "block": each basis direction within one feature group (GestureDiT.fit_basis); "joint"
+    # > 0: the DiT's output is kept out of DCT frequencies whose fitted power is far below this (normalised
+    # units; 1e-4 = the noise variance at t = 0), see GestureDiT.output_filter; 0 = off
+    output_floor: float = 1e-4
     pos_embed: str = "sin"  # "sin" (any length) or "learned" (up to max_frames)
     max_frames: int = 1024
     # generation windows
@@ -120,6 +124,8 @@ class ModelConfig:
             ("pos_embed", self.pos_embed in ("sin", "learned"), "must be 'sin' or 'learned'"),
             ("window", self.window >= self.patch and self.window <= self.max_frames, "must be in [patch, max_frames]"),
             ("seed_frames", 0 <= self.seed_frames < self.window, "must be in [0, window)"),
+            ("basis_fit", self.basis_fit in ("block", "joint"), "must be 'block' or 'joint'"),
+            ("output_floor", self.output_floor >= 0, "must be >= 0"),
             ("style_dropout", 0.0 <= self.style_dropout < 1.0, "must be in [0, 1)"),
             ("seed_prob", 0.0 <= self.seed_prob <= 1.0, "must be in [0, 1]"),
             ("schedule", self.schedule in ("linear", "cosine"), "must be 'linear' or 'cosine'"),
@@ -192,7 +198,7 @@ class GestureModel(nn.Module):
         )  # fmt: skip
         self.dit = GestureDiT(
             cfg.pose_dim, cfg.d_cond, cfg.hidden, cfg.depth, cfg.heads, cfg.patch, cfg.frame_dim, cfg.mlp_ratio,
-            cfg.dropout, cfg.pos_embed, cfg.max_frames, cfg.latent_dim, cfg.window,
+            cfg.dropout, cfg.pos_embed, cfg.max_frames, cfg.latent_dim, cfg.window, cfg.output_floor,
         )  # fmt: skip
         self.null_style = nn.Parameter(torch.zeros(cfg.d_style))
         self.diffusion = GaussianDiffusion(cfg.diffusion_steps, cfg.beta_start, cfg.beta_end, cfg.schedule)
@@ -201,6 +207,20 @@ class GestureModel(nn.Module):
     def initialize_weights(self):
         """Components initialise themselves; the null style starts as a small random vector."""
         nn.init.normal_(self.null_style, std=0.02)
+
+    def fit_basis(self, windows: torch.Tensor) -> float:
+        """Fit the DiT's pose basis and spectra on normalised training windows (n, W, P), by cfg.basis_fit."""
+        groups = None
+        if self.cfg.basis_fit == "block":
+            from gesture_core.features import feature_slices
+
+            n_joints, rest = divmod(self.cfg.pose_dim - 6, 15)
+            if rest:
+                raise ConfigError(
+                    f"basis_fit 'block' needs ZeroEGGS features (6 + 15 J); pose_dim is {self.cfg.pose_dim}"
+                )
+            groups = list(feature_slices(n_joints).values())
+        return self.dit.fit_basis(windows, groups)
 
     # -- the four stages ----------------------------------------------------------------------------------------
     def encode_audio(self, audio: dict[str, torch.Tensor]) -> torch.Tensor:

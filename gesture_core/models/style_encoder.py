@@ -15,9 +15,16 @@ from gesture_core.models.dit import TransformerBlock, blocked, sincos_1d
 INIT_LOGVAR = -4.0  # posterior std e^-2 = 0.14 at initialisation
 
 
-def kl_divergence(mu: torch.Tensor, logvar: torch.Tensor) -> torch.Tensor:
-    """KL(N(mu, exp(logvar)) || N(0, I)), summed over latent dims and averaged over the batch (scalar)."""
-    return 0.5 * torch.mean(torch.sum(mu.pow(2) + logvar.exp() - 1.0 - logvar, dim=-1))
+def kl_divergence(mu: torch.Tensor, logvar: torch.Tensor, free_bits: float = 0.0) -> torch.Tensor:
+    """KL(N(mu, exp(logvar)) || N(0, I)), summed over latent dims and averaged over the batch (scalar).
+
+    free_bits > 0 (nats per dim, Kingma et al. 2016): each dim's batch-mean KL counts as at least that much,
+    so a dim below it gets no gradient at all and the KL can only rein in a posterior that carries more.
+    """
+    per_dim = 0.5 * torch.mean(mu.pow(2) + logvar.exp() - 1.0 - logvar, dim=0)  # (d,)
+    if free_bits > 0:
+        per_dim = per_dim.clamp_min(free_bits)
+    return per_dim.sum()
 
 
 def reparameterize(mu, logvar, temperature: float = 1.0, generator: torch.Generator | None = None):
