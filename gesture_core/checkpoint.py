@@ -188,7 +188,7 @@ def load_checkpoint(path=None, device="cpu") -> LoadedModel:
     except (SafetensorError, OSError, ValueError) as e:
         raise CheckpointError(path, f"not a readable safetensors file: {e}") from None
     try:
-        config = ModelConfig.from_dict(meta["config"])
+        config = ModelConfig.from_checkpoint_dict(meta["config"])
     except (ConfigError, TypeError, ValueError, KeyError) as e:
         raise CheckpointError(jp, f"bad model config: {e}") from None
     try:

@@ -185,3 +185,22 @@ def test_label_embeddings_must_match_labels(tmp_path):
     _edit_tensors(path, lambda t: t.__setitem__("labels.embeddings", t["labels.embeddings"][:1].clone()))
     with pytest.raises(CheckpointError, match="label embeddings"):
         load_checkpoint(path)
+
+
+def test_checkpoint_from_before_a_config_key_existed_loads_as_written(tmp_path):
+    """A key missing from a stored config (written before it existed) gets the value that rebuilds the saved
+    network, not today's default: such a checkpoint loads and predicts exactly as before."""
+    old = dict(style_to_dit=False, output_floor=0.0, latent_dim=0)
+    path, model, _, _ = make_tiny(tmp_path / "old.safetensors", **old)
+    meta = json.loads(json_path_for(path).read_text())
+    for key in ModelConfig.ADDED_KEYS:
+        meta["config"].pop(key)
+    json_path_for(path).write_text(json.dumps(meta))
+    loaded = load_checkpoint(path)
+    assert loaded.config.style_to_dit is False and loaded.config.output_floor == 0.0
+    cfg = loaded.config
+    g = torch.Generator().manual_seed(0)
+    x, c = torch.randn(1, cfg.window, cfg.pose_dim, generator=g), torch.randn(1, cfg.window, cfg.c_dim, generator=g)
+    with torch.no_grad():
+        want = model.eval().denoise(x, torch.tensor([300]), c)
+        assert torch.equal(loaded.model.eval().denoise(x, torch.tensor([300]), c), want)

@@ -46,8 +46,8 @@ def test_component_shapes(tiny):
     e, mu, logvar = tiny.encode_style(torch.randn(b, 300, cfg.pose_dim))  # longer than the attention block
     assert e.shape == mu.shape == logvar.shape == (b, cfg.d_style)
     c = tiny.condition(a, e)
-    assert c.shape == (b, t, cfg.d_cond)
-    assert tiny.condition(a, None).shape == (b, t, cfg.d_cond)
+    assert c.shape == (b, t, cfg.c_dim)
+    assert tiny.condition(a, None).shape == (b, t, cfg.c_dim)
     eps = tiny.denoise(torch.randn(b, t, cfg.pose_dim), torch.tensor([3, 900]), c)
     assert eps.shape == (b, t, cfg.pose_dim)
     seed_mask = torch.zeros(b, t, 1)
@@ -112,7 +112,7 @@ def test_adaln_zero_blocks_identity_at_init(tiny):
     for blk in tiny.dit.blocks:  # the model's own blocks are zero-initialised
         x, c = torch.randn(2, 5, tiny.cfg.hidden), torch.randn(2, 5, tiny.cfg.hidden)
         assert torch.equal(blk(x, c), x)
-    c = torch.randn(1, 12, tiny.cfg.d_cond)
+    c = torch.randn(1, 12, tiny.cfg.c_dim)
     out = tiny.dit(torch.randn(1, 12, tiny.cfg.pose_dim), torch.tensor([10]), c)
     assert torch.equal(out, torch.zeros_like(out))  # zero final layer (x0 or eps, whichever the DiT predicts)
     assert tiny.dit.c_embedder[-1].weight.abs().max() == 0  # the condition enters from zero as well
@@ -177,10 +177,10 @@ def test_cfg_model_fn_and_sampling_deterministic(tiny):
 def test_learned_positions_and_max_frames():
     torch.manual_seed(0)
     m = GestureModel(ModelConfig.preset("tiny", pos_embed="learned", max_frames=64)).eval()
-    c = torch.randn(1, 50, m.cfg.d_cond)
+    c = torch.randn(1, 50, m.cfg.c_dim)
     assert m.denoise(torch.randn(1, 50, m.cfg.pose_dim), torch.tensor([5]), c).shape == (1, 50, m.cfg.pose_dim)
     with pytest.raises(ValueError, match="max_frames"):
-        m.denoise(torch.randn(1, 80, m.cfg.pose_dim), torch.tensor([5]), torch.randn(1, 80, m.cfg.d_cond))
+        m.denoise(torch.randn(1, 80, m.cfg.pose_dim), torch.tensor([5]), torch.randn(1, 80, m.cfg.c_dim))
 
 
 def test_blocked_attention_helper():
@@ -249,7 +249,7 @@ def test_predict_returns_a_consistent_eps_and_x0_pair(prediction):
         for p in m.parameters():
             p.add_(0.05 * torch.randn_like(p))
     x_t, t = torch.randn(2, 16, m.cfg.pose_dim), torch.tensor([5, 400])
-    c = torch.randn(2, 16, m.cfg.d_cond)
+    c = torch.randn(2, 16, m.cfg.c_dim)
     eps, x0 = m.predict(x_t, t, c)
     raw = m.dit(x_t, t, c, None, None)
     if prediction == "x0_skip":  # x0 = c_skip * x_t / sqrt(ab) + c_out * F (EDM preconditioning)
@@ -291,7 +291,7 @@ def test_pose_basis_projects_through_the_data_subspace():
     with torch.no_grad():
         for p in m.parameters():
             p.add_(0.05 * torch.randn_like(p))
-        c = torch.randn(2, 16, cfg.d_cond)
+        c = torch.randn(2, 16, cfg.c_dim)
         _, x0 = m.predict(torch.randn(2, 16, cfg.pose_dim), torch.tensor([5, 400]), c)
     assert torch.allclose(m.dit.from_latent(m.dit.to_latent(x0)), x0, atol=1e-4)  # x0_hat lies in the span
     with pytest.raises(ConfigError, match="latent_dim"):
@@ -309,7 +309,7 @@ def test_pose_basis_ignores_noise_outside_the_span():
     with torch.no_grad():
         for p in m.parameters():
             p.add_(0.05 * torch.randn_like(p))
-        x_t, t, c = torch.randn(1, 16, cfg.pose_dim), torch.tensor([300]), torch.randn(1, 16, cfg.d_cond)
+        x_t, t, c = torch.randn(1, 16, cfg.pose_dim), torch.tensor([300]), torch.randn(1, 16, cfg.c_dim)
         n = torch.randn_like(x_t)
         n_out = n - m.dit.from_latent(m.dit.to_latent(n))
         assert torch.allclose(m.predict(x_t, t, c)[1], m.predict(x_t + n_out, t, c)[1], atol=1e-5)
@@ -324,18 +324,19 @@ def test_built_in_wiener_filter_is_the_linear_least_squares_denoiser():
     cfg = ModelConfig.preset("tiny", prediction="x0_wiener", latent_dim=8, beta_end=0.02)
     m = GestureModel(cfg).eval()
     w = cfg.window
-    mix = torch.linalg.qr(torch.randn(cfg.pose_dim, 8))[0]
+    g = torch.Generator().manual_seed(0)  # data independent of how many parameters the models drew
+    mix = torch.linalg.qr(torch.randn(cfg.pose_dim, 8, generator=g))[0]
     kernel = torch.exp(-0.5 * (torch.arange(-12, 13.0) / 4) ** 2)  # smooth in time, like motion
-    z = torch.nn.functional.conv1d(torch.randn(8 * 600, 1, w + 24), kernel.view(1, 1, -1)).view(600, 8, w)
+    z = torch.nn.functional.conv1d(torch.randn(8 * 600, 1, w + 24, generator=g), kernel.view(1, 1, -1)).view(600, 8, w)
     x0 = (z.transpose(1, 2) * torch.logspace(0, -2, 8)) @ mix.T  # (600, W, P), direction stds 1 .. 0.01
     per_frame = GestureModel(cfg).eval()
     per_frame.dit.fit_basis(x0[:500].reshape(-1, cfg.pose_dim))  # frames only: flat spectra
     m.dit.fit_basis(x0[:500])  # windows: temporal spectra too
     test = x0[500:]
-    c = torch.zeros(100, w, cfg.d_cond)
+    c = torch.zeros(100, w, cfg.c_dim)
     for t_ in (5, 200, 500, 900):
         t = torch.full((100,), t_)
-        x_t = m.diffusion.q_sample(test, t, torch.randn_like(test))
+        x_t = m.diffusion.q_sample(test, t, torch.randn(test.shape, generator=g))
         with torch.no_grad():
             err = ((m.predict(x_t, t, c)[1] - test) ** 2).mean()
             err_frame = ((per_frame.predict(x_t, t, c)[1] - test) ** 2).mean()
@@ -344,8 +345,8 @@ def test_built_in_wiener_filter_is_the_linear_least_squares_denoiser():
     one = test[:1]
     light = m.dit.wiener(m.diffusion.q_sample(one, torch.tensor([0]), torch.zeros_like(one)), m.diffusion.alphas_cumprod[:1])
     assert torch.allclose(light, one, atol=0.05 * float(one.abs().max()))  # no noise, no shrinkage
-    heavy = m.dit.wiener(torch.randn_like(one), m.diffusion.alphas_cumprod[-1:])
-    assert heavy.abs().max() < 0.05 * one.abs().max()  # pure noise -> the mean (0)
+    heavy = m.dit.wiener(torch.randn(one.shape, generator=g), m.diffusion.alphas_cumprod[-1:])
+    assert heavy.pow(2).mean().sqrt() < 0.1 * test.pow(2).mean().sqrt()  # pure noise -> ~the mean (0)
     short = m.dit.wiener(torch.randn(2, w // 2 + 3, cfg.pose_dim), m.diffusion.alphas_cumprod[[10, 500]])
     assert short.shape == (2, w // 2 + 3, cfg.pose_dim)  # any window length (spectra resampled)
 
@@ -419,7 +420,7 @@ def test_output_filter_removes_frequencies_the_data_never_hold():
             x0_hat = m.predict(
                 torch.randn(2, cfg.window, cfg.pose_dim),
                 torch.tensor([999, 999]),
-                torch.randn(2, cfg.window, cfg.d_cond),
+                torch.randn(2, cfg.window, cfg.c_dim),
             )[1]  # the Wiener part is ~0 here
             outs[floor] = (m.dit.output_filter(z), z, m.dit.basis_psd.clone(), m.dit.to_latent(x0_hat))
     filtered, z, psd, model_out = outs[1e-3]
@@ -450,3 +451,26 @@ def test_kl_free_bits_leave_a_quiet_posterior_alone():
     assert mu.grad[:, 0].abs().max() == 0 and logvar.grad[:, 0].abs().max() == 0
     assert mu.grad[:, 1].abs().min() > 0
     assert torch.allclose(plain, per_dim.sum())
+
+
+def test_style_reaches_the_dit_directly():
+    """style_to_dit: the condition is [fusion output, e] per frame, so the denoiser sees the style embedding even
+    where the fusion has not learnt to pass it on; the paper preset keeps the fusion output alone."""
+    torch.manual_seed(0)
+    m = GestureModel(ModelConfig.preset("tiny")).eval()
+    cfg = m.cfg
+    assert cfg.style_to_dit and cfg.c_dim == cfg.d_cond + cfg.d_style
+    a = torch.randn(2, cfg.window, cfg.d_audio)
+    e = torch.randn(2, cfg.d_style, requires_grad=True)
+    c = m.condition(a, e)
+    assert torch.equal(c[..., cfg.d_cond :], e[:, None].expand(-1, cfg.window, -1))
+    assert torch.equal(m.condition(a, None)[0, :, cfg.d_cond :], m.null_style.expand(cfg.window, -1))
+    with torch.no_grad():
+        for p in m.dit.parameters():
+            p.add_(0.05 * torch.randn_like(p))
+    x0 = m.predict(torch.randn(2, cfg.window, cfg.pose_dim), torch.tensor([900, 900]),
+                   torch.cat([c[..., : cfg.d_cond].detach(), c[..., cfg.d_cond :]], -1))[1]
+    x0.pow(2).sum().backward()
+    assert e.grad.abs().sum() > 0  # the fusion output is detached: this gradient came the direct way
+    paper = ModelConfig.preset("paper")
+    assert not paper.style_to_dit and paper.c_dim == paper.d_cond

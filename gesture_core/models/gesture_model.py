@@ -57,6 +57,11 @@ class ModelConfig:
     fusion_cross_layers: int = 1
     fusion_heads: int = 4
     style_tokens: int = 4
+    # True: the DiT's condition is [c_t, e] per frame, the style embedding beside the fusion output, so style
+    # reaches the denoiser in one linear step as a class label does in DiT; measured with the fusion path
+    # alone (2,000 steps): a shuffled style example changed the x0 error at t = 900 by 6% although take-level
+    # means hold 39% of the pose variance, and generated clips had one style's speed and height whatever the example
+    style_to_dit: bool = True
     # DiT
     hidden: int = 240
     depth: int = 4
@@ -138,6 +143,11 @@ class ModelConfig:
             if not ok:
                 raise ConfigError(f"ModelConfig.{name} = {getattr(self, name)!r}: {why}")
 
+    @property
+    def c_dim(self) -> int:
+        """Width of the per-frame condition the DiT reads (see style_to_dit)."""
+        return self.d_cond + (self.d_style if self.style_to_dit else 0)
+
     def to_dict(self) -> dict:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
 
@@ -149,6 +159,15 @@ class ModelConfig:
             if key not in known:
                 raise ConfigError(f"unknown ModelConfig key {key!r}")
         return cls(**d)
+
+    # Keys that checkpoints written before they existed lack, with the value that rebuilds those models.
+    ADDED_KEYS = {"latent_dim": 0, "basis_fit": "joint", "output_floor": 0.0, "style_to_dit": False}
+
+    @classmethod
+    def from_checkpoint_dict(cls, d: dict) -> ModelConfig:
+        """from_dict for a checkpoint's stored config: a key it lacks gets the value its writer used, not today's
+        default (which would build a different network than the weights belong to)."""
+        return cls.from_dict({**cls.ADDED_KEYS, **d})
 
     @classmethod
     def preset(cls, name: str, **overrides) -> ModelConfig:
@@ -169,7 +188,7 @@ PRESETS: dict[str, dict] = {
         ast_hidden=768, ast_depth=12, ast_heads=12, d_audio=256, d_style=128, style_hidden=512, style_depth=4,
         style_heads=8, d_cond=512, fusion_hidden=512, fusion_self_layers=4, fusion_cross_layers=2, fusion_heads=8,
         style_tokens=8, hidden=1024, mlp_ratio=4.0, depth=8, heads=16, patch=2, frame_dim=512, max_frames=2048, window=240,
-        seed_frames=30, prediction="eps", latent_dim=0,
+        seed_frames=30, prediction="eps", latent_dim=0, style_to_dit=False,
     ),  # fmt: skip
     # CPU-sized: see the class defaults (the fast preset is the default configuration).
     "fast": dict(),
@@ -197,7 +216,7 @@ class GestureModel(nn.Module):
             cfg.fusion_cross_layers, cfg.fusion_heads, cfg.style_tokens, cfg.window, cfg.dropout,
         )  # fmt: skip
         self.dit = GestureDiT(
-            cfg.pose_dim, cfg.d_cond, cfg.hidden, cfg.depth, cfg.heads, cfg.patch, cfg.frame_dim, cfg.mlp_ratio,
+            cfg.pose_dim, cfg.c_dim, cfg.hidden, cfg.depth, cfg.heads, cfg.patch, cfg.frame_dim, cfg.mlp_ratio,
             cfg.dropout, cfg.pos_embed, cfg.max_frames, cfg.latent_dim, cfg.window, cfg.output_floor,
         )  # fmt: skip
         self.null_style = nn.Parameter(torch.zeros(cfg.d_style))
@@ -238,10 +257,13 @@ class GestureModel(nn.Module):
         return torch.where(drop.bool().view(-1, 1), self.null_style.to(e.dtype).expand_as(e), e)
 
     def condition(self, audio_emb: torch.Tensor, style_emb: torch.Tensor | None) -> torch.Tensor:
-        """A (B,T,Da), e (B,Ds) or None (= null style, unconditional for CFG) -> c (B, T, d_cond)."""
+        """A (B,T,Da), e (B,Ds) or None (= null style, unconditional for CFG) -> c (B, T, cfg.c_dim)."""
         if style_emb is None:
             style_emb = self.null_style.to(audio_emb.dtype).expand(audio_emb.shape[0], -1)
-        return self.fusion(audio_emb, style_emb)
+        c = self.fusion(audio_emb, style_emb)
+        if self.cfg.style_to_dit:
+            c = torch.cat([c, style_emb[:, None].expand(-1, c.shape[1], -1)], dim=-1)
+        return c
 
     def denoise(self, x_t, t, c, seed=None, seed_mask=None) -> torch.Tensor:
         """eps_theta(x_t (B,T,P), t (B,), c (B,T,Dc), seed (B,T,P), seed_mask (B,T,1)) -> eps_hat (B,T,P)."""
