@@ -123,6 +123,12 @@ def dct_matrix(n: int, dtype=torch.float32, device=None) -> torch.Tensor:
     return _DCT_CACHE[key]
 
 
+def dct_gain(z: torch.Tensor, gain: torch.Tensor) -> torch.Tensor:
+    """Scale each DCT-II coefficient over time of z (B, n, k) by gain (B or 1, n, k) and transform back."""
+    d = dct_matrix(z.shape[1], z.dtype, z.device)
+    return torch.einsum("jt,bjk->btk", d, gain * torch.einsum("jt,btk->bjk", d, z))
+
+
 class TimestepEmbedder(nn.Module):
     """Sinusoidal timestep features -> MLP -> hidden."""
 
@@ -267,15 +273,9 @@ class GestureDiT(nn.Module):
         (ab (B,)): each direction's DCT coefficients over the window are shrunk by sqrt(ab) S / (ab S + 1 - ab),
         S its fitted spectrum (orthonormal DCT: white noise stays white with variance 1 - ab). So slow,
         large motion passes, and jitter the data never show is removed."""
-        n = x_t.shape[1]
-        d = dct_matrix(n, x_t.dtype, x_t.device)
-        psd = self.basis_psd.to(x_t.dtype)
-        if n != psd.shape[1]:  # same physical frequencies: coefficient j of n frames ~ j * W / n of W frames
-            psd = F.interpolate(psd[None], size=n, mode="linear", align_corners=True)[0]
+        s = self.spectra(x_t.shape[1], x_t.dtype)[None]  # (1, n, k)
         ab = ab.to(x_t.dtype).view(-1, 1, 1)
-        gain = ab.sqrt() * psd.T[None] / (ab * psd.T[None] + 1 - ab)  # (B, n, k)
-        coef = torch.einsum("jt,btk->bjk", d, x_t @ self.basis)
-        return torch.einsum("jt,bjk->btk", d, gain * coef) @ self.basis.T
+        return dct_gain(x_t @ self.basis, ab.sqrt() * s / (ab * s + 1 - ab)) @ self.basis.T
 
     def output_filter(self, z: torch.Tensor) -> torch.Tensor:
         """Keep the network's latent output (B, T, k) out of the frequencies the data never show: each
@@ -284,13 +284,16 @@ class GestureDiT(nn.Module):
         10-30 Hz in a rotation) is removed, while whatever the motion really holds passes unchanged."""
         if not (self.latent_dim and self.output_floor > 0):
             return z
-        n = z.shape[1]
-        psd = self.basis_psd.to(z.dtype)  # feature units; the ratio is the same for the scaled coordinates
+        s = self.spectra(z.shape[1], z.dtype)  # feature units; the ratio is the same for the scaled coordinates
+        return dct_gain(z, (s / (s + self.output_floor))[None])
+
+    def spectra(self, n: int, dtype) -> torch.Tensor:
+        """Fitted spectra (n, k) for windows of n frames: same physical frequencies, so coefficient j of n frames
+        reads the fitted spectrum near j * W / n of W frames."""
+        psd = self.basis_psd.to(dtype)
         if n != psd.shape[1]:
             psd = F.interpolate(psd[None], size=n, mode="linear", align_corners=True)[0]
-        mask = (psd / (psd + self.output_floor)).T  # (n, k)
-        d = dct_matrix(n, z.dtype, z.device)
-        return torch.einsum("jt,bjk->btk", d, mask[None] * torch.einsum("jt,btk->bjk", d, z))
+        return psd.T
 
     def to_latent(self, x: torch.Tensor) -> torch.Tensor:
         """(…, P) normalised features -> (…, k) coordinates (identity without a basis)."""
