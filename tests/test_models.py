@@ -474,3 +474,74 @@ def test_style_reaches_the_dit_directly():
     assert e.grad.abs().sum() > 0  # the fusion output is detached: this gradient came the direct way
     paper = ModelConfig.preset("paper")
     assert not paper.style_to_dit and paper.c_dim == paper.d_cond
+
+
+def test_style_prior_gives_the_wiener_estimate_each_styles_posture_and_energy():
+    """style_prior: the built-in estimate uses a prior conditioned on style. Zero-initialised it is the marginal
+    filter; once it reads a style as 'still, hands raised', heavy noise maps to that posture instead of to
+    motion of the average amplitude, and training reaches the prior through the loss."""
+    from gesture_core.models.dit import PRIOR_RATE
+
+    torch.manual_seed(0)
+    cfg = ModelConfig.preset("tiny", prediction="x0_wiener", latent_dim=8, beta_end=0.02, style_prior=True)
+    m = GestureModel(cfg).eval()
+    x, _, _ = _smooth_and_rough_windows(cfg)
+    m.fit_basis(x)
+    w, k = cfg.window, cfg.latent_dim
+    e = torch.randn(3, cfg.d_style)
+    c = m.condition(torch.randn(3, w, cfg.d_audio), e)
+    assert torch.allclose(m.style_of(c), e)  # the style part of the condition, frame mean
+    x_t = torch.randn(3, w, cfg.pose_dim)
+    ab = m.diffusion.alphas_cumprod[[300, 500, 700]].float()
+    assert torch.equal(m.dit.wiener(x_t, ab, e), m.dit.wiener(x_t, ab))  # zero init: the marginal prior
+    # a prior that says: mean posture `pose` and (nearly) no motion around it
+    pose = torch.zeros(k)
+    pose[0] = 2.0
+    with torch.no_grad():
+        m.dit.prior.bias.zero_()
+        m.dit.prior.bias[:k] = pose / m.dit.basis_scale / PRIOR_RATE
+        m.dit.prior.bias[k:] = -3.0 / PRIOR_RATE  # every band's power x ~e^-2.4
+    still = m.dit.wiener(x_t, ab, e)
+    marginal = m.dit.wiener(x_t, ab)
+    target = (pose @ m.dit.basis.T).expand_as(still)
+    assert ((still - target) ** 2).mean() < 0.25 * ((marginal - target) ** 2).mean()
+    assert torch.diff(still, dim=1).pow(2).mean() < 0.1 * torch.diff(marginal, dim=1).pow(2).mean()  # less motion
+    _, gains = m.dit.style_prior(e, w // 2 + 3)
+    assert gains.shape == (3, w // 2 + 3, k)  # any window length
+    # gradient reaches the prior through x0_hat
+    m.train()
+    x0_hat = m.predict(x_t, torch.tensor([300, 500, 700]), c)[1]
+    x0_hat.pow(2).sum().backward()
+    assert m.dit.prior.weight.grad.abs().sum() > 0
+    with pytest.raises(ConfigError, match="style_prior"):
+        ModelConfig.preset("tiny", style_prior=True)  # x0_skip: there is no Wiener estimate to condition
+    assert ModelConfig.preset("fast").style_prior and not ModelConfig.preset("paper").style_prior
+
+
+def test_style_prior_is_fitted_by_maximum_likelihood():
+    """prior_nll: minimising it on windows of a quiet and a lively style (same motion, 0.1x and 1x amplitude)
+    teaches the prior each style's power, so the Wiener estimate from heavy noise stays quiet for the quiet one."""
+    torch.manual_seed(0)
+    cfg = ModelConfig.preset("tiny", prediction="x0_wiener", latent_dim=8, beta_end=0.02, style_prior=True)
+    m = GestureModel(cfg)
+    x, _, _ = _smooth_and_rough_windows(cfg, n=200)
+    quiet, lively = 0.1 * x[:100], x[100:]
+    m.fit_basis(torch.cat([quiet, lively]))
+    styles = torch.randn(2, cfg.d_style)
+    data = torch.cat([quiet[:16], lively[:16]])
+    e = styles.repeat_interleave(16, 0)
+    assert abs(float(m.dit.prior_nll(data, e).detach())) < 1e-6  # zero init: the marginal prior exactly
+    opt = torch.optim.Adam(m.dit.prior.parameters(), lr=0.005)
+    for _ in range(150):
+        loss = m.dit.prior_nll(data, e)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    held_out = torch.cat([quiet[16:32], lively[16:32]])
+    assert float(m.dit.prior_nll(held_out, e).detach()) < -0.5  # fits new windows of the same styles better than the marginal
+    with torch.no_grad():
+        gains = m.dit.style_prior(styles, cfg.window)[1].mean((1, 2))
+        assert gains[0] < -1.0 and gains[0] < gains[1] - 1.0
+        ab = m.diffusion.alphas_cumprod[[600, 600]].float()
+        est = m.dit.wiener(torch.randn(2, cfg.window, cfg.pose_dim), ab, styles)
+        assert est[0].pow(2).mean() < 0.2 * est[1].pow(2).mean()

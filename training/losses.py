@@ -57,6 +57,8 @@ class LossWeights:
     # drifted to std 0.81 by step 2,000 (the denoiser gives the log-variance little gradient, and Adam turns the
     # KL's tiny one into full-size steps) while label means differ by ~0.5: the sampled style was mostly noise
     kl_free_bits: float = 0.0
+    # weight of the style prior's likelihood (GestureDiT.prior_nll; models with ModelConfig.style_prior)
+    prior: float = 0.1
     world_scale: float = 0.05  # cm -> loss units (a 20 cm world error counts like 1 std of a feature)
     recon_min_abar: float = 1e-3
     x0_clamp: float = 10.0
@@ -128,13 +130,14 @@ class ReconLoss:
 
 
 def total_loss(eps_hat, eps, x0_hat, x0, alpha_bar_t, score_mask, recon: ReconLoss, mu=None, logvar=None,
-               step: int = 0) -> tuple[torch.Tensor, dict[str, float]]:
+               step: int = 0, prior_nll=None) -> tuple[torch.Tensor, dict[str, float]]:
     """(L, float logs) for one batch.
 
     eps_hat, eps, x0_hat, x0: (B, T, D) normalised; alpha_bar_t (B,) of each sample's timestep. For an
     x0-predicting model (ModelConfig.prediction = "x0") the caller passes (x0_hat, x0) as the first pair, so
     the "noise" term is the MSE of the clean sample, and alpha_bar_t = 1;
-    score_mask (B, T) 1 on frames the model generates (0 on seed frames); mu/logvar of the style VAE.
+    score_mask (B, T) 1 on frames the model generates (0 on seed frames); mu/logvar of the style VAE;
+    prior_nll the style prior's likelihood term (GestureDiT.prior_nll), when the model has one.
     """
     w = recon.w
     m = score_mask.to(eps.dtype)
@@ -159,5 +162,8 @@ def total_loss(eps_hat, eps, x0_hat, x0, alpha_bar_t, score_mask, recon: ReconLo
         logs["kl"] = kl
         logs["kl_weight"] = torch.tensor(kw)
         total = total + kw * kl_loss
+    if prior_nll is not None:
+        logs["prior"] = prior_nll
+        total = total + w.prior * prior_nll
     logs["total"] = total
     return total, {k: float(v.detach()) for k, v in logs.items()}

@@ -156,6 +156,7 @@ class TrainStep(nn.Module):
         c = self.model.condition(a_emb, e)
         eps_hat, x0_hat = self.model.predict(x_t, t, c, seed=x0 * seed_mask, seed_mask=seed_mask)
         abar = self.diffusion.alphas_cumprod.to(x0.device)[t].float()
+        extra = {"prior_nll": self.model.dit.prior_nll(x0, self.model.style_of(c))} if self.model.cfg.style_prior else {}
         if self.model.cfg.prediction != "eps":
             # the DiT outputs x0: the diffusion term is MSE on x0 (eps-MSE would weight it by the SNR, up to 1e4;
             # with the x0_skip preconditioning it is divided by c_out^2, i.e. MSE of what the DiT itself must
@@ -164,7 +165,7 @@ class TrainStep(nn.Module):
             if self.model.cfg.prediction == "x0_skip":
                 scale = 1.0 / self.model.preconditioning(t, x0)[1]
             return {"eps_hat": x0_hat * scale, "eps": x0 * scale, "x0_hat": x0_hat, "abar": torch.ones_like(abar),
-                    "mu": mu, "logvar": logvar}
+                    "mu": mu, "logvar": logvar, **extra}
         return {
             "eps_hat": eps_hat,
             "eps": noise,
@@ -172,6 +173,7 @@ class TrainStep(nn.Module):
             "abar": abar,
             "mu": mu,
             "logvar": logvar,
+            **extra,
         }
 
 
@@ -463,7 +465,7 @@ def train(cfg: dict, resume: bool = False, command: list[str] | None = None) -> 
             vb = to_device(collate(items), device)
             o = step_module(vb)
             loss, _ = total_loss(o["eps_hat"], o["eps"], o["x0_hat"], vb["motion"], o["abar"], 1.0 - vb["seed_mask"][..., 0],
-                                 recon, o["mu"], o["logvar"], step)
+                                 recon, o["mu"], o["logvar"], step, o.get("prior_nll"))
             vals.append(float(loss))
         torch.set_rng_state(cpu_state)
         runner.train()
@@ -494,7 +496,7 @@ def train(cfg: dict, resume: bool = False, command: list[str] | None = None) -> 
         o = runner(batch)
         score = 1.0 - batch["seed_mask"][..., 0]
         loss, logs = total_loss(o["eps_hat"], o["eps"], o["x0_hat"], batch["motion"], o["abar"], score, recon,
-                                o["mu"], o["logvar"], step)
+                                o["mu"], o["logvar"], step, o.get("prior_nll"))
         if not math.isfinite(logs["total"]):
             raise FloatingPointError(f"loss became {logs['total']} at step {step}: {logs}")
         opt.zero_grad(set_to_none=True)

@@ -62,6 +62,12 @@ class ModelConfig:
     # alone (2,000 steps): a shuffled style example changed the x0 error at t = 900 by 6% although take-level
     # means hold 39% of the pose variance, and generated clips had one style's speed and height whatever the example
     style_to_dit: bool = True
+    # True (needs x0_wiener and style_to_dit): the Wiener estimate uses a Gaussian prior conditioned on style, a
+    # mean posture and per-band spectrum gains read linearly from e (GestureDiT.style_prior), instead of the one
+    # spectrum fitted over every style. Why: with the marginal spectrum the filter turns noise into motion of the
+    # average amplitude, and the network must learn to cancel it; measured on the bundled model without it,
+    # generated hands moved at 13-24 cm/s in every style, also where the example's move at 2-7 cm/s
+    style_prior: bool = True
     # DiT
     hidden: int = 240
     depth: int = 4
@@ -138,6 +144,8 @@ class ModelConfig:
             ("diffusion_steps", self.diffusion_steps >= 1, "must be >= 1"),
             ("prediction", self.prediction in PREDICTIONS, f"must be one of {PREDICTIONS}"),
             ("prediction", self.prediction != "x0_wiener" or self.latent_dim > 0, "'x0_wiener' needs latent_dim > 0"),
+            ("style_prior", not self.style_prior or (self.prediction == "x0_wiener" and self.style_to_dit),
+             "needs prediction 'x0_wiener' and style_to_dit"),
         ]
         for name, ok, why in checks:
             if not ok:
@@ -161,7 +169,8 @@ class ModelConfig:
         return cls(**d)
 
     # Keys that checkpoints written before they existed lack, with the value that rebuilds those models.
-    ADDED_KEYS = {"latent_dim": 0, "basis_fit": "joint", "output_floor": 0.0, "style_to_dit": False}
+    ADDED_KEYS = {"latent_dim": 0, "basis_fit": "joint", "output_floor": 0.0, "style_to_dit": False,
+                  "style_prior": False}
 
     @classmethod
     def from_checkpoint_dict(cls, d: dict) -> ModelConfig:
@@ -188,7 +197,7 @@ PRESETS: dict[str, dict] = {
         ast_hidden=768, ast_depth=12, ast_heads=12, d_audio=256, d_style=128, style_hidden=512, style_depth=4,
         style_heads=8, d_cond=512, fusion_hidden=512, fusion_self_layers=4, fusion_cross_layers=2, fusion_heads=8,
         style_tokens=8, hidden=1024, mlp_ratio=4.0, depth=8, heads=16, patch=2, frame_dim=512, max_frames=2048, window=240,
-        seed_frames=30, prediction="eps", latent_dim=0, style_to_dit=False,
+        seed_frames=30, prediction="eps", latent_dim=0, style_to_dit=False, style_prior=False,
     ),  # fmt: skip
     # CPU-sized: see the class defaults (the fast preset is the default configuration).
     "fast": dict(),
@@ -196,7 +205,7 @@ PRESETS: dict[str, dict] = {
         audio_channels=(8, 16, 16, 32), audio_window=9, ast_frames=16, ast_hidden=32, ast_depth=1, ast_heads=2,
         d_audio=32, d_style=16, style_hidden=32, style_depth=1, style_heads=2, d_cond=32, fusion_hidden=32,
         fusion_self_layers=1, fusion_cross_layers=1, fusion_heads=2, style_tokens=2, hidden=64, depth=2, heads=2,
-        frame_dim=32, max_frames=256, window=32, seed_frames=8, latent_dim=0, prediction="x0_skip",
+        frame_dim=32, max_frames=256, window=32, seed_frames=8, latent_dim=0, prediction="x0_skip", style_prior=False,
     ),  # fmt: skip
 }
 
@@ -218,6 +227,7 @@ class GestureModel(nn.Module):
         self.dit = GestureDiT(
             cfg.pose_dim, cfg.c_dim, cfg.hidden, cfg.depth, cfg.heads, cfg.patch, cfg.frame_dim, cfg.mlp_ratio,
             cfg.dropout, cfg.pos_embed, cfg.max_frames, cfg.latent_dim, cfg.window, cfg.output_floor,
+            cfg.d_style if cfg.style_prior else 0,
         )  # fmt: skip
         self.null_style = nn.Parameter(torch.zeros(cfg.d_style))
         self.diffusion = GaussianDiffusion(cfg.diffusion_steps, cfg.beta_start, cfg.beta_end, cfg.schedule)
@@ -265,6 +275,11 @@ class GestureModel(nn.Module):
             c = torch.cat([c, style_emb[:, None].expand(-1, c.shape[1], -1)], dim=-1)
         return c
 
+    def style_of(self, c: torch.Tensor) -> torch.Tensor:
+        """The style embedding inside a style_to_dit condition c (B, T, c_dim), averaged over the window's frames
+        (a style schedule can move it within a window) -> (B, d_style)."""
+        return c[..., self.cfg.d_cond :].mean(1)
+
     def denoise(self, x_t, t, c, seed=None, seed_mask=None) -> torch.Tensor:
         """eps_theta(x_t (B,T,P), t (B,), c (B,T,Dc), seed (B,T,P), seed_mask (B,T,1)) -> eps_hat (B,T,P)."""
         return self.predict(x_t, t, c, seed, seed_mask)[0]
@@ -279,7 +294,7 @@ class GestureModel(nn.Module):
             out = c_skip * x_t * scale + c_out * out
         elif self.cfg.prediction == "x0_wiener":
             ab = self.diffusion.alphas_cumprod.to(x_t.device)[t.long()]
-            out = out + self.dit.wiener(x_t, ab)
+            out = out + self.dit.wiener(x_t, ab, self.style_of(c) if self.cfg.style_prior else None)
         return self.diffusion.predict_eps(x_t, t, out), out
 
     def preconditioning(self, t, like) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
