@@ -506,7 +506,7 @@ def test_style_prior_gives_the_wiener_estimate_each_styles_posture_and_energy():
     target = (pose @ m.dit.basis.T).expand_as(still)
     assert ((still - target) ** 2).mean() < 0.25 * ((marginal - target) ** 2).mean()
     assert torch.diff(still, dim=1).pow(2).mean() < 0.1 * torch.diff(marginal, dim=1).pow(2).mean()  # less motion
-    _, gains = m.dit.style_prior(e, w // 2 + 3)
+    _, gains = m.dit.prior_terms(e, None, w // 2 + 3)
     assert gains.shape == (3, w // 2 + 3, k)  # any window length
     # gradient reaches the prior through x0_hat
     m.train()
@@ -540,8 +540,47 @@ def test_style_prior_is_fitted_by_maximum_likelihood():
     held_out = torch.cat([quiet[16:32], lively[16:32]])
     assert float(m.dit.prior_nll(held_out, e).detach()) < -0.5  # fits new windows of the same styles better than the marginal
     with torch.no_grad():
-        gains = m.dit.style_prior(styles, cfg.window)[1].mean((1, 2))
+        gains = m.dit.prior_terms(styles, None, cfg.window)[1].mean((1, 2))
         assert gains[0] < -1.0 and gains[0] < gains[1] - 1.0
         ab = m.diffusion.alphas_cumprod[[600, 600]].float()
         est = m.dit.wiener(torch.randn(2, cfg.window, cfg.pose_dim), ab, styles)
         assert est[0].pow(2).mean() < 0.2 * est[1].pow(2).mean()
+
+
+def test_speech_prior_puts_the_beats_the_condition_implies_into_the_estimate():
+    """speech_prior: the prior's mean follows the per-frame condition. Fitted by maximum likelihood on windows
+    whose motion has a stroke after every onset marked in c_t, the Wiener estimate from pure noise already
+    holds those strokes at the right frames; zero-initialised it is the marginal filter."""
+    torch.manual_seed(0)
+    cfg = ModelConfig.preset("tiny", prediction="x0_wiener", latent_dim=8, beta_end=0.02, speech_prior=True)
+    m = GestureModel(cfg)
+    w, n = cfg.window * 4, 256
+    g = torch.Generator().manual_seed(0)
+    onsets = (torch.rand(n, w, generator=g) < 0.04).float()
+    stroke = torch.exp(-0.5 * ((torch.arange(25.0) - 8) / 3) ** 2)  # a bump peaking 8 frames after the onset
+    bumps = torch.nn.functional.conv1d(torch.nn.functional.pad(onsets[:, None], (24, 0)), stroke.flip(0).view(1, 1, -1))[:, 0]
+    direction = torch.linalg.qr(torch.randn(cfg.pose_dim, 8, generator=g))[0]
+    rest = [0.3 * torch.randn(n, w, generator=g) for _ in range(7)]
+    x0 = torch.stack([bumps * 2.0, *rest], -1) @ direction.T  # (n, W, P): strokes along one direction
+    cond = torch.randn(n, w, cfg.c_dim, generator=g) * 0.1
+    cond[..., 0] = onsets
+    m.dit.fit_basis(x0)
+    ab = m.diffusion.alphas_cumprod[[999]].float().expand(8)
+    noise = torch.randn(8, w, cfg.pose_dim, generator=g)
+    assert torch.equal(m.dit.wiener(noise, ab, None, cond[:8]), m.dit.wiener(noise, ab))  # zero init
+    params = [p for name, p in m.dit.named_parameters() if name.startswith(("prior_speech", "speech_kernel"))]
+    opt = torch.optim.Adam(params, lr=3e-3)
+    for _ in range(200):
+        idx = torch.randint(0, 200, (32,), generator=g)
+        loss = m.dit.prior_nll(x0[idx], None, cond[idx])
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    with torch.no_grad():
+        assert float(m.dit.prior_nll(x0[200:], None, cond[200:])) < -0.03  # held-out windows fit better (one of 8 directions moves)
+        est = m.dit.wiener(noise, ab, None, cond[200:208]) @ direction[:, 0]  # heavy noise: ~the prior mean
+        truth = bumps[200:208] * 2.0
+        r = torch.corrcoef(torch.stack([est.flatten(), truth.flatten()]))[0, 1]
+    assert r > 0.8, r
+    with pytest.raises(ConfigError, match="speech_prior"):
+        ModelConfig.preset("tiny", speech_prior=True)  # x0_skip

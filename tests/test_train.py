@@ -92,18 +92,20 @@ def test_pose_basis_is_fitted_saved_and_resumed(prepared_dir, tmp_path):
     assert json.loads((tmp_path / "run" / "final.json").read_text())["weights_dtype"] == "float16"
 
 
-def test_style_prior_is_trained_and_logged(prepared_dir, tmp_path):
-    """style_prior: the loop adds the prior's likelihood term (logged as 'prior') and the prior leaves its
+def test_priors_are_trained_and_logged(prepared_dir, tmp_path):
+    """style_prior, speech_prior: the loop adds the prior's likelihood term (logged as 'prior') and the prior leaves its
     zero init; the checkpoint rebuilds a model that has it."""
     from gesture_core.checkpoint import load_checkpoint
     from training.train import train
 
-    ov = ("model.latent_dim=8", 'model.prediction="x0_wiener"', "model.style_prior=true", "lr=0.01")
+    ov = ("model.latent_dim=8", 'model.prediction="x0_wiener"', "model.style_prior=true", "model.speech_prior=true",
+          "lr=0.01")
     train(_cfg(prepared_dir, tmp_path / "run", *ov, "steps=4", "log_every=1"))
     rows = list(csv.DictReader((tmp_path / "run" / "log.csv").open()))
     assert rows and all(math.isfinite(float(r["prior"])) for r in rows)
     loaded = load_checkpoint(tmp_path / "run" / "final.safetensors")
     assert loaded.config.style_prior and loaded.model.dit.prior.weight.abs().sum() > 0
+    assert loaded.config.speech_prior and loaded.model.dit.prior_speech.weight.abs().sum() > 0
 
 
 def test_loss_decreases_on_repeated_batch(prepared_dir):

@@ -156,7 +156,9 @@ class TrainStep(nn.Module):
         c = self.model.condition(a_emb, e)
         eps_hat, x0_hat = self.model.predict(x_t, t, c, seed=x0 * seed_mask, seed_mask=seed_mask)
         abar = self.diffusion.alphas_cumprod.to(x0.device)[t].float()
-        extra = {"prior_nll": self.model.dit.prior_nll(x0, self.model.style_of(c))} if self.model.cfg.style_prior else {}
+        cfg = self.model.cfg
+        extra = {"prior_nll": self.model.dit.prior_nll(x0, *self.model.prior_inputs(c))} if (
+            cfg.style_prior or cfg.speech_prior) else {}
         if self.model.cfg.prediction != "eps":
             # the DiT outputs x0: the diffusion term is MSE on x0 (eps-MSE would weight it by the SNR, up to 1e4;
             # with the x0_skip preconditioning it is divided by c_out^2, i.e. MSE of what the DiT itself must

@@ -180,6 +180,9 @@ PRIOR_GAIN_BOUND = 4.0  # |log gain| <= 4: a style's power per band between 1/55
 # The prior's linear output is multiplied by this, i.e. the head learns 10x faster than the rest under Adam: at
 # the model's rate the gains moved 0.002 per step, measured, where a still style needs about -3
 PRIOR_RATE = 10.0
+# Frames (odd) of the per-direction kernel that smooths the speech prior's mean: 1 s at 60 fps, the span of a
+# beat stroke from its rise to the end of its fall
+SPEECH_KERNEL = 61
 
 
 class GestureDiT(nn.Module):
@@ -213,6 +216,7 @@ class GestureDiT(nn.Module):
         psd_frames: int = 160,
         output_floor: float = 0.0,
         style_dim: int = 0,
+        speech_prior: bool = False,
     ):
         super().__init__()
         self.pose_dim, self.patch, self.hidden, self.pos_kind = pose_dim, patch, hidden, pos_embed
@@ -237,9 +241,13 @@ class GestureDiT(nn.Module):
         self.blocks = nn.ModuleList([DiTBlock(hidden, heads, mlp_ratio, dropout) for _ in range(depth)])
         self.final_layer = FinalLayer(hidden, patch * frame_dim)
         self.frame_out = nn.Linear(frame_dim, d_in)
-        self.style_dim = style_dim
-        if style_dim:  # style -> (mean, one log gain per band) per basis direction, see style_prior
+        self.style_dim, self.speech_prior = style_dim, bool(speech_prior)
+        if style_dim:  # style -> (mean, one log gain per band) per basis direction, see prior_terms()
             self.prior = nn.Linear(style_dim, latent_dim * (1 + len(PRIOR_BANDS)))
+        if speech_prior:  # c_t -> a mean that moves with the speech, see prior_terms()
+            self.prior_speech = nn.Linear(cond_dim, latent_dim)
+            self.speech_kernel = nn.Conv1d(latent_dim, latent_dim, SPEECH_KERNEL, padding=SPEECH_KERNEL // 2,
+                                           groups=latent_dim, bias=False)
         self.initialize_weights()
 
     @torch.no_grad()
@@ -281,51 +289,61 @@ class GestureDiT(nn.Module):
             self.basis_psd.copy_(kept[:, None].expand_as(self.basis_psd).to(self.basis_psd.dtype))
         return float(kept.sum() / evals.clamp_min(0).sum().clamp_min(1e-12))
 
-    def wiener(self, x_t: torch.Tensor, ab: torch.Tensor, style: torch.Tensor | None = None) -> torch.Tensor:
+    def wiener(self, x_t: torch.Tensor, ab: torch.Tensor, style: torch.Tensor | None = None,
+               cond: torch.Tensor | None = None) -> torch.Tensor:
         """Linear least-squares estimate of x0 (B, T, P) in the basis' span from x_t = sqrt(ab) x0 + sqrt(1-ab) eps
         (ab (B,)): each direction's DCT coefficients over the window are shrunk by sqrt(ab) S / (ab S + 1 - ab),
         S its fitted spectrum (orthonormal DCT: white noise stays white with variance 1 - ab). So slow,
-        large motion passes, and jitter the data never show is removed. With a style (B, style_dim) the prior is
-        that style's: x0 - m around its mean posture m, with S scaled per band (style_prior)."""
+        large motion passes, and jitter the data never show is removed. Given a style (B, style_dim) and/or
+        the per-frame condition (B, T, cond_dim), the prior is theirs (see `prior_terms`): the filter works on
+        x0 - m around the prior's mean, with S scaled per band."""
         n = x_t.shape[1]
         s = self.spectra(n, x_t.dtype)[None]  # (1, n, k)
         ab = ab.to(x_t.dtype).view(-1, 1, 1)
-        z = x_t @ self.basis
-        mean = 0.0
-        if style is not None and self.style_dim:
-            mean, log_gain = self.style_prior(style, n)
-            s = s * log_gain.exp()
-            z = z - ab.sqrt() * mean
+        mean, log_gain = self.prior_terms(style, cond, n)
+        s = s * log_gain.exp()
+        z = x_t @ self.basis - ab.sqrt() * mean
         return (dct_gain(z, ab.sqrt() * s / (ab * s + 1 - ab)) + mean) @ self.basis.T
 
-    def style_prior(self, style: torch.Tensor, n: int) -> tuple[torch.Tensor, torch.Tensor]:
-        """style (B, style_dim) -> mean posture (B, 1, k) in feature units and log spectrum gains (B, n, k) for the
-        DCT coefficients of n frames (one gain per band of PRIOR_BANDS, bounded to +-4 so one step cannot
-        empty or flood the filter). Zero-initialised: the marginal prior until training moves it."""
-        b, k = style.shape[0], self.latent_dim
-        out = PRIOR_RATE * self.prior(style.to(self.prior.weight.dtype)).view(b, 1 + len(PRIOR_BANDS), k)
-        mean = out[:, :1] * self.basis_scale
-        log_gain = PRIOR_GAIN_BOUND * torch.tanh(out[:, 1:] / PRIOR_GAIN_BOUND)
-        psd_frames = self.basis_psd.shape[1]
-        j = torch.arange(n, device=style.device, dtype=torch.float64) * psd_frames / n
-        edges = torch.tensor(PRIOR_BANDS, device=style.device, dtype=torch.float64)
-        band = torch.bucketize(j, edges, right=True) - 1  # (n,) band of each coefficient
-        return mean, log_gain[:, band]
+    def prior_terms(self, style: torch.Tensor | None, cond: torch.Tensor | None, n: int):
+        """The Gaussian prior of x0's latent coordinates: (mean (B, 1 or n, k) in feature units, log spectrum gains
+        (B or 1, n, k) for the DCT coefficients of n frames). Zero-initialised parts give the marginal prior.
 
-    def prior_nll(self, x0: torch.Tensor, style: torch.Tensor) -> torch.Tensor:
-        """Gaussian negative log-likelihood per coefficient of x0's (B, T, P) latent DCT coefficients under the style
-        prior, minus the same under the marginal prior (0 at init, < 0 where the style prior fits better).
+        style (style_dim > 0): a mean posture and one gain per band of PRIOR_BANDS and direction, linear in the
+        style embedding, gains bounded to +-4 so one step cannot empty or flood the filter. cond (speech_prior):
+        a mean that moves with the per-frame condition c_t, a linear map per frame smoothed over
+        SPEECH_KERNEL frames per direction, so the beats the speech implies are in the estimate itself."""
+        k = self.latent_dim
+        mean = torch.zeros((), device=self.basis.device)
+        log_gain = torch.zeros(1, n, k, device=self.basis.device)
+        if style is not None and self.style_dim:
+            b = style.shape[0]
+            out = PRIOR_RATE * self.prior(style.to(self.prior.weight.dtype)).view(b, 1 + len(PRIOR_BANDS), k)
+            mean = out[:, :1] * self.basis_scale
+            psd_frames = self.basis_psd.shape[1]
+            j = torch.arange(n, device=style.device, dtype=torch.float64) * psd_frames / n
+            edges = torch.tensor(PRIOR_BANDS, device=style.device, dtype=torch.float64)
+            band = torch.bucketize(j, edges, right=True) - 1  # (n,) band of each coefficient
+            log_gain = (PRIOR_GAIN_BOUND * torch.tanh(out[:, 1:] / PRIOR_GAIN_BOUND))[:, band]
+        if cond is not None and self.speech_prior:
+            h = self.prior_speech(cond.to(self.prior_speech.weight.dtype)).transpose(1, 2)  # (B, k, T)
+            mean = mean + PRIOR_RATE * self.speech_kernel(h).transpose(1, 2) * self.basis_scale
+        return mean, log_gain
+
+    def prior_nll(self, x0: torch.Tensor, style: torch.Tensor | None, cond: torch.Tensor | None = None) -> torch.Tensor:
+        """Gaussian negative log-likelihood per coefficient of x0's (B, T, P) latent DCT coefficients under the
+        conditioned prior, minus the same under the marginal prior (0 at init, < 0 where it fits better).
         Training minimises it so the prior is a maximum-likelihood fit; the diffusion loss alone reaches the
         prior only where the filter's output matters and moved its gains by ~0.03 in 150 steps."""
         n = x0.shape[1]
         s = self.spectra(n, x0.dtype)[None].clamp_min(1e-8)  # float16 checkpoints store the smallest powers as 0
         z = x0 @ self.basis
-        mean, log_gain = self.style_prior(style, n)
+        mean, log_gain = self.prior_terms(style, cond, n)
         d = dct_matrix(n, x0.dtype, x0.device)
         coef = torch.einsum("jt,btk->bjk", d, z - mean)
         coef0 = torch.einsum("jt,btk->bjk", d, z)
-        styled = coef.pow(2) / (s * log_gain.exp()) + log_gain
-        return 0.5 * (styled - coef0.pow(2) / s).mean()
+        fitted = coef.pow(2) / (s * log_gain.exp()) + log_gain
+        return 0.5 * (fitted - coef0.pow(2) / s).mean()
 
     def output_filter(self, z: torch.Tensor) -> torch.Tensor:
         """Keep the network's latent output (B, T, k) out of the frequencies the data never show: each
@@ -379,6 +397,13 @@ class GestureDiT(nn.Module):
         nn.init.zeros_(self.c_embedder[-1].weight)
         if self.style_dim:
             nn.init.zeros_(self.prior.weight)
+        if self.speech_prior:
+            # the linear starts at zero (the marginal prior), the kernel as a normalised Gaussian (sigma 4 frames):
+            # a zero kernel behind a zero linear would give neither a gradient
+            nn.init.zeros_(self.prior_speech.weight)
+            x = torch.arange(SPEECH_KERNEL, dtype=torch.float32) - SPEECH_KERNEL // 2
+            g = torch.exp(-0.5 * (x / 4.0) ** 2)
+            self.speech_kernel.weight.data.copy_((g / g.sum()).expand_as(self.speech_kernel.weight[:, 0]).unsqueeze(1))
 
     def forward(
         self,

@@ -68,6 +68,11 @@ class ModelConfig:
     # average amplitude, and the network must learn to cancel it; measured on the bundled model without it,
     # generated hands moved at 13-24 cm/s in every style, also where the example's move at 2-7 cm/s
     style_prior: bool = True
+    # True (needs x0_wiener): the prior's mean also moves with the per-frame condition c_t (speech through the
+    # fusion), GestureDiT.prior_terms, so the beats the speech implies are in the built-in estimate and the
+    # audio encoder learns from a direct regression of motion on c_t; measured without it (bundled model at
+    # 1,375 steps), beat alignment with the true audio was no higher than with another take's
+    speech_prior: bool = True
     # DiT
     hidden: int = 240
     depth: int = 4
@@ -146,6 +151,7 @@ class ModelConfig:
             ("prediction", self.prediction != "x0_wiener" or self.latent_dim > 0, "'x0_wiener' needs latent_dim > 0"),
             ("style_prior", not self.style_prior or (self.prediction == "x0_wiener" and self.style_to_dit),
              "needs prediction 'x0_wiener' and style_to_dit"),
+            ("speech_prior", not self.speech_prior or self.prediction == "x0_wiener", "needs prediction 'x0_wiener'"),
         ]
         for name, ok, why in checks:
             if not ok:
@@ -170,7 +176,7 @@ class ModelConfig:
 
     # Keys that checkpoints written before they existed lack, with the value that rebuilds those models.
     ADDED_KEYS = {"latent_dim": 0, "basis_fit": "joint", "output_floor": 0.0, "style_to_dit": False,
-                  "style_prior": False}
+                  "style_prior": False, "speech_prior": False}
 
     @classmethod
     def from_checkpoint_dict(cls, d: dict) -> ModelConfig:
@@ -197,7 +203,7 @@ PRESETS: dict[str, dict] = {
         ast_hidden=768, ast_depth=12, ast_heads=12, d_audio=256, d_style=128, style_hidden=512, style_depth=4,
         style_heads=8, d_cond=512, fusion_hidden=512, fusion_self_layers=4, fusion_cross_layers=2, fusion_heads=8,
         style_tokens=8, hidden=1024, mlp_ratio=4.0, depth=8, heads=16, patch=2, frame_dim=512, max_frames=2048, window=240,
-        seed_frames=30, prediction="eps", latent_dim=0, style_to_dit=False, style_prior=False,
+        seed_frames=30, prediction="eps", latent_dim=0, style_to_dit=False, style_prior=False, speech_prior=False,
     ),  # fmt: skip
     # CPU-sized: see the class defaults (the fast preset is the default configuration).
     "fast": dict(),
@@ -206,6 +212,7 @@ PRESETS: dict[str, dict] = {
         d_audio=32, d_style=16, style_hidden=32, style_depth=1, style_heads=2, d_cond=32, fusion_hidden=32,
         fusion_self_layers=1, fusion_cross_layers=1, fusion_heads=2, style_tokens=2, hidden=64, depth=2, heads=2,
         frame_dim=32, max_frames=256, window=32, seed_frames=8, latent_dim=0, prediction="x0_skip", style_prior=False,
+        speech_prior=False,
     ),  # fmt: skip
 }
 
@@ -227,7 +234,7 @@ class GestureModel(nn.Module):
         self.dit = GestureDiT(
             cfg.pose_dim, cfg.c_dim, cfg.hidden, cfg.depth, cfg.heads, cfg.patch, cfg.frame_dim, cfg.mlp_ratio,
             cfg.dropout, cfg.pos_embed, cfg.max_frames, cfg.latent_dim, cfg.window, cfg.output_floor,
-            cfg.d_style if cfg.style_prior else 0,
+            cfg.d_style if cfg.style_prior else 0, cfg.speech_prior,
         )  # fmt: skip
         self.null_style = nn.Parameter(torch.zeros(cfg.d_style))
         self.diffusion = GaussianDiffusion(cfg.diffusion_steps, cfg.beta_start, cfg.beta_end, cfg.schedule)
@@ -280,6 +287,10 @@ class GestureModel(nn.Module):
         (a style schedule can move it within a window) -> (B, d_style)."""
         return c[..., self.cfg.d_cond :].mean(1)
 
+    def prior_inputs(self, c: torch.Tensor) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+        """(style, cond) for GestureDiT.wiener / prior_nll: what the configured priors read from c."""
+        return (self.style_of(c) if self.cfg.style_prior else None), (c if self.cfg.speech_prior else None)
+
     def denoise(self, x_t, t, c, seed=None, seed_mask=None) -> torch.Tensor:
         """eps_theta(x_t (B,T,P), t (B,), c (B,T,Dc), seed (B,T,P), seed_mask (B,T,1)) -> eps_hat (B,T,P)."""
         return self.predict(x_t, t, c, seed, seed_mask)[0]
@@ -294,7 +305,7 @@ class GestureModel(nn.Module):
             out = c_skip * x_t * scale + c_out * out
         elif self.cfg.prediction == "x0_wiener":
             ab = self.diffusion.alphas_cumprod.to(x_t.device)[t.long()]
-            out = out + self.dit.wiener(x_t, ab, self.style_of(c) if self.cfg.style_prior else None)
+            out = out + self.dit.wiener(x_t, ab, *self.prior_inputs(c))
         return self.diffusion.predict_eps(x_t, t, out), out
 
     def preconditioning(self, t, like) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
