@@ -63,7 +63,7 @@ class ModelConfig:
     # means hold 39% of the pose variance, and generated clips had one style's speed and height whatever the example
     style_to_dit: bool = True
     # True (needs x0_wiener and style_to_dit): the Wiener estimate uses a Gaussian prior conditioned on style, a
-    # mean posture and per-band spectrum gains read linearly from e (GestureDiT.style_prior), instead of the one
+    # mean posture and per-band spectrum gains read linearly from e (GestureDiT.prior_terms), instead of the one
     # spectrum fitted over every style. Why: with the marginal spectrum the filter turns noise into motion of the
     # average amplitude, and the network must learn to cancel it; measured on the bundled model without it,
     # generated hands moved at 13-24 cm/s in every style, also where the example's move at 2-7 cm/s
@@ -71,8 +71,9 @@ class ModelConfig:
     # True (needs x0_wiener): the prior's mean also moves with the per-frame condition c_t (speech through the
     # fusion), GestureDiT.prior_terms, so the beats the speech implies are in the built-in estimate and the
     # audio encoder learns from a direct regression of motion on c_t; measured without it (bundled model at
-    # 1,375 steps), beat alignment with the true audio was no higher than with another take's
-    speech_prior: bool = True
+    # 1,375 steps), beat alignment with the true audio was no higher than with another take's. Off by default
+    # until a training run shows it helps (issue 4's notes)
+    speech_prior: bool = False
     # DiT
     hidden: int = 240
     depth: int = 4
