@@ -6,8 +6,6 @@ import numpy as np
 import pytest
 import torch
 
-pytestmark = pytest.mark.slow
-
 
 @pytest.fixture(scope="module")
 def prepared(tmp_path_factory):
@@ -34,6 +32,7 @@ def _tiny_checkpoint(path, prepared):
     return save_checkpoint(path, model, cfg, stats, zeggs(), labels, torch.zeros(len(labels), cfg.d_style))
 
 
+@pytest.mark.slow
 def test_report_has_every_row_metric_and_plot(prepared, tmp_path):
     from training.evaluate import evaluate
 
@@ -58,6 +57,41 @@ def test_report_has_every_row_metric_and_plot(prepared, tmp_path):
     assert abs(gt["fgd"] - report["fgd_floor_valid_vs_train"]) < 1e-9
     assert gt["beat_alignment"] > 0.1
     assert report["rows"]["model"]["diversity"] is not None
+    for gain in (report["beat_gain_over_shuffled_audio"], report["beat_gain_over_other_audio_gt"]):
+        assert np.isfinite(gain["mean"]) and gain["se"] >= 0
+    model, shuffled = report["rows"]["model"], report["rows"]["shuffled audio"]
+    paired = np.subtract(model["beat_alignment_per_clip"], shuffled["beat_alignment_per_clip"]).mean()
+    assert abs(report["beat_gain_over_shuffled_audio"]["mean"] - paired) < 1e-12
     assert json.loads((tmp_path / "report" / "report.json").read_text())["n_clips"] == 2
     md = (tmp_path / "report" / "report.md").read_text()
     assert "| shuffled style |" in md and "| ground truth, other audio |" in md and "FGD floor" in md
+
+
+class _Takes:
+    """The two things _segments reads from a Corpus."""
+
+    def __init__(self, lengths):
+        self.takes = [{"name": f"t{i}", "split": "valid", "mirrored": False, "start": 0, "end": n}
+                      for i, n in enumerate(lengths)]
+        self.takes.append({"name": "train", "split": "train", "mirrored": False, "start": 0, "end": 5000})
+
+    def length(self, take):
+        return take["end"] - take["start"]
+
+
+def test_segments_use_whole_takes_and_examples_never_overlap_their_segment():
+    from gesture_core.generate import MIN_STYLE_FRAMES
+    from training.evaluate import EXAMPLE_FRAMES, _other_take, _segments
+
+    corpus = _Takes([2000, 730, 1000, 400])  # 4, 1, 2 segments of 480 frames; the last take is too short
+    segs = _segments(corpus, 8.0, None)
+    assert [t["name"] for t, _, _ in segs] == ["t0", "t1", "t2", "t0", "t2", "t0", "t0"]  # round-robin
+    for t, (a, b), (c, d) in segs:
+        assert b - a == 480 and b <= t["end"]
+        assert d <= a or c >= b, "example overlaps the segment it stands for"
+        assert MIN_STYLE_FRAMES <= d - c <= EXAMPLE_FRAMES and 0 <= c and d <= t["end"]
+    assert segs[1][2] == (480, 730)  # a 12 s take: the rest after its one segment, not a window inside it
+    assert all(segs[_other_take(segs, i)][0] is not segs[i][0] for i in range(len(segs)))
+    assert [t["name"] for t, _, _ in _segments(corpus, 8.0, 2)] == ["t0", "t1"]
+    with pytest.raises(Exception, match="2 validation takes"):
+        _segments(_Takes([2000]), 8.0, None)

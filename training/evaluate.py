@@ -81,22 +81,41 @@ class Corpus:
 
 
 def _segments(corpus: Corpus, seconds: float, max_clips: int | None):
-    """(take, segment [a, b), example [c, d)) for validation takes long enough to hold both."""
+    """(take, segment [a, b), example [c, d)) for every whole segment of every validation take.
+
+    A take of n frames gives n // seg segments, so long takes count more than once (11 clips made one clip 0.09
+    of style accuracy); each example is up to EXAMPLE_FRAMES of the same take outside its segment (after it
+    where there is room, else before), never overlapping it. Ordered round-robin over takes, so ``max_clips``
+    keeps as many takes as it can.
+    """
+    from gesture_core.generate import MIN_STYLE_FRAMES
+
     seg = int(round(seconds * metrics.FPS))
-    out = []
+    per_take = []
     for t in corpus.takes:
         if t["split"] != "valid" or t["mirrored"]:
             continue
-        n = corpus.length(t)
-        if n >= seg + EXAMPLE_FRAMES:
-            out.append((t, (0, seg), (seg, seg + EXAMPLE_FRAMES)))
-        elif n >= seg and n >= 2 * min(seg, EXAMPLE_FRAMES):
-            out.append((t, (0, seg), (n - EXAMPLE_FRAMES, n) if n - EXAMPLE_FRAMES >= 0 else (0, n)))
+        n, rows = corpus.length(t), []
+        for a in range(0, n - seg + 1, seg):
+            b = a + seg
+            after, before = (b, min(n, b + EXAMPLE_FRAMES)), (max(0, a - EXAMPLE_FRAMES), a)
+            c, d = after if after[1] - after[0] >= min(EXAMPLE_FRAMES, before[1] - before[0]) else before
+            if d - c >= MIN_STYLE_FRAMES:
+                rows.append((t, (a, b), (c, d)))
+        per_take.append(rows)
+    out = [rows[k] for k in range(max(map(len, per_take), default=0)) for rows in per_take if k < len(rows)]
     if max_clips:
         out = out[:max_clips]
-    if len(out) < 2:
-        raise GestureError(f"need at least 2 validation takes of {seconds + EXAMPLE_FRAMES / 60:.0f} s; found {len(out)}")
+    if len({id(t) for t, _, _ in out}) < 2:
+        raise GestureError(f"need at least 2 validation takes of {seconds + MIN_STYLE_FRAMES / 60:.0f} s; found "
+                           f"{len({id(t) for t, _, _ in out})}")
     return out
+
+
+def _other_take(segs, i: int) -> int:
+    """The next segment (cyclically) from another take: the shuffled-audio partner of segment i."""
+    n = len(segs)
+    return next(k % n for k in range(i + 1, i + n) if segs[k % n][0] is not segs[i][0])
 
 
 def _joint_ids(skeleton, names) -> list[int]:
@@ -143,7 +162,7 @@ def evaluate(checkpoint, data, out, seconds: float = 10.0, max_clips: int | None
     segs = _segments(corpus, seconds, max_clips)
     rng = np.random.default_rng(0)
     n = len(segs)
-    audio_perm = np.roll(np.arange(n), 1)  # another take's audio
+    audio_perm = [_other_take(segs, i) for i in range(n)]  # another take's audio
     style_perm = []
     for i, (t, _, _) in enumerate(segs):  # an example of a different style when there is one
         others = [k for k, (u, _, _) in enumerate(segs) if u["style"] != t["style"]]
@@ -196,18 +215,34 @@ def evaluate(checkpoint, data, out, seconds: float = 10.0, max_clips: int | None
         report["rows"][name] = {
             "fgd": metrics.frechet_distance(train_lat, fgd.latents(pos)),
             "beat_alignment": float(np.mean(ba)),
+            "beat_alignment_se": _se(ba),
+            "beat_alignment_per_clip": [float(v) for v in ba],
             "style_accuracy": float(np.mean([p == e for p, e in zip(preds, r["example_label"])])),
             "style_accuracy_vs_take": float(np.mean([p == e for p, e in zip(preds, r["take_label"])])),
             "jitter": float(np.mean([metrics.jitter(p) for p in pos])),
             "foot_sliding": float(np.mean([metrics.foot_sliding(p, foot_ids) for p in pos])),
             "per_style": _per_style(preds, r["example_label"], corpus.labels),
         }
+    report["beat_gain_over_shuffled_audio"] = _paired_gain(report["rows"], "model", "shuffled audio")
+    report["beat_gain_over_other_audio_gt"] = _paired_gain(report["rows"], "ground truth", "ground truth, other audio")
     report["rows"]["model"]["diversity"] = float(np.mean(diversity_scores)) if diversity_scores else None
     gt_acc = report["rows"]["ground truth"]["style_accuracy"]
     report["style_accuracy_ratio"] = report["rows"]["model"]["style_accuracy"] / gt_acc if gt_acc > 0 else None
     report["seconds"] = time.time() - t0
     _write(report, per_clip, corpus.labels, out, hand_ids)
     return report
+
+
+def _se(values) -> float:
+    """Standard error of the mean over clips."""
+    v = np.asarray(values, dtype=np.float64)
+    return float(v.std(ddof=1) / np.sqrt(len(v))) if len(v) > 1 else float("nan")
+
+
+def _paired_gain(rows: dict, a: str, b: str) -> dict:
+    """Beat alignment of row a minus row b, paired clip by clip (same clips, same onsets): mean and its se."""
+    d = np.subtract(rows[a]["beat_alignment_per_clip"], rows[b]["beat_alignment_per_clip"])
+    return {"mean": float(d.mean()), "se": _se(d)}
 
 
 def _per_style(preds, targets, labels) -> dict:
@@ -229,9 +264,12 @@ def _write(report: dict, per_clip: list, labels: list, out: Path, hand_ids: list
              "| condition | " + " | ".join(c[1] for c in cols) + " |",
              "| --- | " + " | ".join("---" for _ in cols) + " |"]
     for name, r in report["rows"].items():
-        lines.append(f"| {name} | " + " | ".join(f"{r[k]:.3f}" for k, _ in cols) + " |")
+        cells = [f"{r[k]:.3f}" + (f" +- {r['beat_alignment_se']:.3f}" if k == "beat_alignment" else "") for k, _ in cols]
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
     ratio = report["style_accuracy_ratio"]
     lines += ["", f"- FGD floor (validation ground truth vs training ground truth): {report['fgd_floor_valid_vs_train']:.3f}",
+              _gain_line("model", "shuffled audio", report["beat_gain_over_shuffled_audio"]),
+              _gain_line("ground truth", "ground truth, other audio", report["beat_gain_over_other_audio_gt"]),
               f"- Style accuracy of the model relative to ground truth: {ratio:.2f}x" if ratio is not None else
               "- Style accuracy of ground truth is 0: ratio undefined",
               f"- Diversity across seeds (model, cm per joint per frame): {report['rows']['model']['diversity']}",
@@ -246,6 +284,12 @@ def _write(report: dict, per_clip: list, labels: list, out: Path, hand_ids: list
     (out / "report.md").write_text("\n".join(lines))
     (out / "report.json").write_text(json.dumps(report, indent=1))
     _plots(report, per_clip, out, hand_ids)
+
+
+def _gain_line(a: str, b: str, gain: dict) -> str:
+    z = gain["mean"] / gain["se"] if gain["se"] > 0 else float("nan")
+    return (f"- Beat alignment, {a} minus {b} (paired over clips): {gain['mean']:+.3f} +- {gain['se']:.3f} (se), "
+            f"{z:+.1f} se")
 
 
 def _plots(report: dict, per_clip: list, out: Path, hand_ids: list[int]) -> None:
