@@ -21,16 +21,36 @@ def test_beat_alignment_rewards_matching_beats():
     assert metrics.beat_alignment(onsets, np.array([])) == 0.0
 
 
-def test_kinematic_beats_are_speed_minima():
-    # a hand oscillating at 2 Hz stops (speed minimum) every 0.25 s
-    t = np.arange(240) / 60.0
-    pos = np.zeros((240, 4, 3))
-    pos[:, :, 0] = 10 * np.sin(2 * np.pi * 2 * t)[:, None]
-    beats = metrics.kinematic_beats(pos, [0, 1, 2, 3], smooth=1)
-    expected = np.arange(16) * 0.25 + 0.125
-    expected = expected[(expected > 0.02) & (expected < 3.98)]
-    d = np.abs(beats[:, None] - expected[None]).min(axis=1)
-    assert len(beats) >= len(expected) - 1 and d.max() < 0.03
+def _stroke_train(apexes, n=360, rise=0.2, fall=1.0):
+    """A hand that strokes into a firm stop at each apex (fast in), then drifts back slowly (slow out) until the
+    next stroke starts."""
+    t = np.arange(n) / 60.0
+    x = np.zeros(n)
+    for a in apexes:
+        u = np.clip((t - (a - rise)) / rise, 0, 1) ** 2  # accelerates into the stop
+        v = np.clip((t - a) / fall, 0, 1)
+        x += 20 * (3 * u**2 - 2 * u**3) * (t < a) + 20 * (1 - (3 * v**2 - 2 * v**3)) * (t >= a)
+    pos = np.zeros((n, 4, 3))
+    pos[:, :, 0] = x[:, None]
+    return pos
+
+
+def test_kinematic_beats_are_the_stops_that_end_strokes():
+    apexes = np.array([1.0, 2.1, 3.3, 4.4])
+    beats = metrics.kinematic_beats(_stroke_train(apexes), [0, 1, 2, 3])
+    # each apex found within 2 frames; the minimum where the next stroke starts (slow in, fast out) is not a beat
+    assert len(beats) == len(apexes), beats
+    assert np.abs(beats - apexes).max() <= 2 / 60
+    # played backwards, each apex becomes a stop that a fast motion leaves (slow in, fast out): not a beat any more
+    # (the stops now are where the strokes started, which the backwards motion reaches fast)
+    backwards = metrics.kinematic_beats(_stroke_train(apexes)[::-1], [0, 1, 2, 3])
+    flipped = (360 - 1) / 60 - apexes
+    assert len(backwards) and np.abs(backwards[:, None] - flipped[None]).min() > 0.15
+
+
+def test_kinematic_beats_ignore_the_jitter_of_a_still_pose(rng):
+    still = np.full((360, 4, 3), 50.0) + rng.normal(0, 0.01, (360, 4, 3))  # 0.1 mm noise: speeds ~1 cm/s
+    assert len(metrics.kinematic_beats(still, [0, 1, 2, 3])) == 0
 
 
 def test_jitter_separates_smooth_from_noisy(rng):

@@ -31,6 +31,7 @@ from gesture_core.skeleton import zeggs, zeggs_mean_pose
 
 HERE = Path(__file__).resolve().parent
 SENTENCES = HERE / "sentences.txt"
+VALIDATION_FRACTION = 0.2  # of each style's takes, held out (plan_corpus)
 RANGES = HERE / "data" / "zeggs_motion_ranges.json"
 SR = 16000
 FPS = 60
@@ -473,15 +474,22 @@ def synth_gesture(rig: Rig, style: StyleParams, ac: Acoustics, n_frames: int, rn
     beat = {
         s: {k: np.zeros(n_frames) for k in ("elbow", "arm_flex", "arm_abduct", "wrist_flex", "open")} for s in sides
     }
-    last = -1e9
+    # Accented syllables first: onsets are visited strongest first, each taken with the style's beat probability
+    # unless a beat already lies within the style's minimum gap, so strokes land on the locally strongest onsets
+    # (gesture apexes align with stressed syllables, not with every syllable onset). Visiting them in time order
+    # put as many strokes on weak onsets as on strong ones, and ground truth's kinematic beats were then hardly
+    # closer to the (strong) onsets an evaluation detects than to another take's.
+    chosen: list[int] = []
+    for k in np.argsort(-ac.onset_strength, kind="stable"):
+        if phrase_of(ac.onsets[k]) < 0 or rng.random() > style.beat_prob:
+            continue
+        gap = style.min_gap * rng.uniform(0.85, 1.2)
+        if all(abs(ac.onsets[k] - ac.onsets[c]) >= gap for c in chosen):
+            chosen.append(int(k))
     n_beats = 0
-    for on, pk, st in zip(ac.onsets, ac.peaks, ac.onset_strength):
+    for k in sorted(chosen):
+        on, pk, st = ac.onsets[k], ac.peaks[k], ac.onset_strength[k]
         p = phrase_of(on)
-        if p < 0 or on - last < style.min_gap * rng.uniform(0.85, 1.2):
-            continue
-        if rng.random() > style.beat_prob * (0.55 + 0.45 * min(st, 1.0)):
-            continue
-        last = on
         n_beats += 1
         rise = style.stroke_s * rng.uniform(0.85, 1.15)
         apex = pk - rng.uniform(0.05, 0.10)
@@ -637,8 +645,10 @@ def make_take(job: TakeJob) -> dict:
 
 
 def plan_corpus(out_dir: str, minutes: float, seed: int, styles: list[str], lo: float, hi: float) -> list[TakeJob]:
-    """Take lengths and styles (round robin), numbered NNN_Style_K by style like the real data; the last take of
-    every style with two or more takes is held out for validation (at least one take overall when possible)."""
+    """Take lengths and styles (round robin), numbered NNN_Style_K by style like the real data; the last fifth
+    of every style's takes (at least one, when it has two or more) is held out for validation (at least one take
+    overall when possible). One validation take per style gave an evaluation only 11 takes: too few to tell a
+    beat-alignment gain of 0.05 from noise."""
     rng = np.random.default_rng(np.random.SeedSequence([seed, 99]))
     budget = minutes * 60.0
     counts = dict.fromkeys(styles, 0)
@@ -651,8 +661,9 @@ def plan_corpus(out_dir: str, minutes: float, seed: int, styles: list[str], lo: 
     any_val = any(c >= 2 for c in counts.values())
     used = [s for s in styles if counts[s]]
     for s in used:
+        n_val = min(counts[s] - 1, max(1, round(VALIDATION_FRACTION * counts[s])))
         for k in range(counts[s]):
-            val = (counts[s] >= 2 and k == counts[s] - 1) or (not any_val and i >= 2 and s == used[-1])
+            val = (counts[s] >= 2 and k >= counts[s] - n_val) or (not any_val and i >= 2 and s == used[-1])
             jobs.append(TakeJob(out_dir, f"{n:03d}_{s}_{k}", s, val, seed, n, lo, hi))
             n += 1
     return jobs
