@@ -96,6 +96,27 @@ def test_style_classifier_learns_separable_styles(rng):
     assert list(clf.predict(test)) == [0, 1]
 
 
+def test_style_classifier_is_not_led_by_dimensions_that_never_vary(rng):
+    # style lives in the hands (large spread); the legs never move in training. A test clip whose legs drift by
+    # 1 cm/s must still be labelled by its hands (the unfloored classifier labels it by the legs)
+    calm = [_clip(rng, amp=2.0, freq=0.5) for _ in range(12)]
+    lively = [_clip(rng, amp=12.0, freq=3.0) for _ in range(12)]
+    for c in calm + lively:
+        c[:, -2:] = [0.0, 0.0, 0.0]
+    desc = np.stack([metrics.style_descriptor(c) for c in calm + lively])
+    labels = np.array([0] * 12 + [1] * 12)
+    drift = (np.arange(600) / 60.0)[:, None, None] * np.array([1.0, 0.0, 0.0])  # legs drift 1 cm/s
+    tests = [_clip(rng, amp=2.0, freq=0.5), _clip(rng, amp=12.0, freq=3.0)]
+    for c in tests:
+        c[:, -2:] = drift
+    drifted = np.stack([metrics.style_descriptor(c) for c in tests])
+    floored = metrics.train_style_classifier(desc, labels, 2, steps=200)
+    assert list(floored.predict(drifted)) == [0, 1]
+    # what the floor prevents: standardised by a spread of ~1e-4, the drift decides, and both get one label
+    bare = metrics.train_style_classifier(desc + rng.normal(0, 1e-4, desc.shape), labels, 2, steps=200, std_floor=0.0)
+    assert len(set(bare.predict(drifted))) == 1
+
+
 def test_diversity_zero_for_identical_samples(rng):
     c = _clip(rng)
     assert metrics.diversity([c, c.copy()]) == 0.0

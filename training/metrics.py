@@ -67,7 +67,8 @@ def kinematic_beats(positions: np.ndarray, joint_ids: list[int], fps: float = FP
 # Peak-picking threshold on the max-normalised spectral flux. librosa's usual 0.07 marks ~4 onsets/s in speech
 # (nearly every syllable), and then any motion beat is near one: synthetic ground truth scored 0.643 against its
 # own audio and 0.585 against another take's. At 0.25 (~2.3 strong onsets/s, the ones beats are timed to) the
-# same ground truth scores 0.549 vs 0.415 (11 validation clips of 8 s), so the metric can tell aligned from not.
+# same ground truth scored 0.549 vs 0.415 (11 validation clips of 8 s, the earlier beat detector); with the stroke-end
+# detector on the 40-minute corpus, 0.566 vs 0.435 (52 clips, paired gain 4.8 standard errors).
 ONSET_DELTA = 0.25
 
 
@@ -243,11 +244,20 @@ class StyleClassifier:
         return np.argmax(z @ self.weights + self.bias, axis=1)
 
 
+# Floor of each descriptor dimension's spread (cm for positions, cm/s for speeds), added in quadrature before
+# standardising. Without it, dimensions that hardly vary in the training takes (the synthetic legs: spread below
+# 0.03 cm) get standardised into the largest numbers, and a clip whose legs drift by 1 cm/s is labelled by that
+# drift: ground-truth accuracy fell from 0.79 to 0.15 under such a drift (52 validation clips), 0.83 with the
+# floor (0.81 without the drift). Chosen on ground truth alone: clean and drifted accuracy.
+STYLE_STD_FLOOR = 1.0
+
+
 def train_style_classifier(descriptors: np.ndarray, labels: np.ndarray, n_classes: int, steps: int = 800,
-                           l2: float = 1e-3, seed: int = 0) -> StyleClassifier:
+                           l2: float = 1e-3, seed: int = 0, std_floor: float = STYLE_STD_FLOOR) -> StyleClassifier:
     """Full-batch gradient descent on softmax cross-entropy; small and deterministic."""
     torch.manual_seed(seed)
-    mean, std = descriptors.mean(0), descriptors.std(0) + 1e-6
+    mean = descriptors.mean(0)
+    std = np.sqrt(descriptors.std(0) ** 2 + std_floor**2) + 1e-6
     x = torch.from_numpy((descriptors - mean) / std).float()
     y = torch.from_numpy(np.asarray(labels)).long()
     w = torch.zeros(x.shape[1], n_classes, requires_grad=True)
