@@ -187,7 +187,5 @@ def test_plan_holds_out_the_last_fifth_of_each_style():
     jobs = synth.plan_corpus("unused", 40.0, 7, list(synth.STYLES), 10.0, 40.0)
     for style in synth.STYLES:
         flags = [j.validation for j in jobs if j.style == style]
-        n_val = sum(flags)
-        assert 1 <= n_val < len(flags) and n_val == max(1, round(synth.VALIDATION_FRACTION * len(flags)))
-        assert flags[-n_val:] == [True] * n_val  # the last takes, as the published split holds out the last
-    assert sum(j.validation for j in jobs) >= 2 * len(synth.STYLES)  # 40 minutes: two per style
+        assert len(flags) >= 8 and sum(flags) == 2  # 40 minutes: 8-9 takes per style, a fifth of them held out
+        assert flags[-2:] == [True, True]  # the last ones, as the published split holds out the last
