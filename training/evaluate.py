@@ -84,8 +84,8 @@ def _segments(corpus: Corpus, seconds: float, max_clips: int | None):
     """(take, segment [a, b), example [c, d)) for every whole segment of every validation take.
 
     A take of n frames gives n // seg segments, so long takes count more than once (11 clips made one clip 0.09
-    of style accuracy); each example is up to EXAMPLE_FRAMES of the same take outside its segment (after it
-    where there is room, else before), never overlapping it. Ordered round-robin over takes, so ``max_clips``
+    of style accuracy); each example is up to EXAMPLE_FRAMES of the same take outside its segment (the longer of
+    the stretches after and before it), never overlapping it. Ordered round-robin over takes, so ``max_clips``
     keeps as many takes as it can.
     """
     from gesture_core.generate import MIN_STYLE_FRAMES
@@ -99,16 +99,16 @@ def _segments(corpus: Corpus, seconds: float, max_clips: int | None):
         for a in range(0, n - seg + 1, seg):
             b = a + seg
             after, before = (b, min(n, b + EXAMPLE_FRAMES)), (max(0, a - EXAMPLE_FRAMES), a)
-            c, d = after if after[1] - after[0] >= min(EXAMPLE_FRAMES, before[1] - before[0]) else before
+            c, d = after if after[1] - after[0] >= before[1] - before[0] else before  # the longer; ties: after
             if d - c >= MIN_STYLE_FRAMES:
                 rows.append((t, (a, b), (c, d)))
         per_take.append(rows)
     out = [rows[k] for k in range(max(map(len, per_take), default=0)) for rows in per_take if k < len(rows)]
     if max_clips:
         out = out[:max_clips]
-    if len({id(t) for t, _, _ in out}) < 2:
-        raise GestureError(f"need at least 2 validation takes of {seconds + MIN_STYLE_FRAMES / 60:.0f} s; found "
-                           f"{len({id(t) for t, _, _ in out})}")
+    n_takes = len({id(t) for t, _, _ in out})
+    if n_takes < 2:
+        raise GestureError(f"need at least 2 validation takes of {seconds + MIN_STYLE_FRAMES / 60:.0f} s; found {n_takes}")
     return out
 
 
