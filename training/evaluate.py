@@ -273,7 +273,7 @@ def _write(report: dict, per_clip: list, labels: list, out: Path, hand_ids: list
               f"- Style accuracy of the model relative to ground truth: {ratio:.2f}x" if ratio is not None else
               "- Style accuracy of ground truth is 0: ratio undefined",
               f"- Diversity across seeds (model, cm per joint per frame): {report['rows']['model']['diversity']}",
-              f"- Beat alignment: mean over kinematic beats (local minima of mean hand/forearm speed) of "
+              f"- Beat alignment: mean over kinematic beats (stroke ends: minima of mean hand/forearm speed reached by a sudden stop, training.metrics.kinematic_beats) of "
               f"exp(-d^2 / 2 sigma^2), sigma = {report['beat_sigma_s']} s, d = distance to the nearest audio onset "
               f"(spectral-flux peaks of the log-mel, threshold {metrics.ONSET_DELTA}). 'ground truth, other audio' scores "
               "the real motion against another clip's onsets: the metric's chance level.",

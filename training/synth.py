@@ -2,7 +2,7 @@
 
 The real dataset cannot be shipped, so the bundled model learns from this: espeak-ng speech of our own
 sentences, and procedural gesture on the ZeroEGGS skeleton whose beats are timed to the speech's onsets
-(stroke apex 50-150 ms before the acoustic peak), head nods on stressed syllables, breathing and sway in
+(stroke apex 50-100 ms before the acoustic peak), head nods on stressed syllables, breathing and sway in
 pauses, finger curl, and per-style parameter sets. Per-joint motion ranges come from
 training/data/zeggs_motion_ranges.json (derived once from the ZeroEGGS stats.npz, see derive_motion_ranges).
 
@@ -464,7 +464,7 @@ def synth_gesture(rig: Rig, style: StyleParams, ac: Acoustics, n_frames: int, rn
         for k, vals in pose[s].items():
             add(*axes[s][k], engage * _steps(t, key_t, vals, key_d))
 
-    # -- beats: strokes on onsets; apex leads the acoustic peak by 50-150 ms
+    # -- beats: strokes on onsets; apex leads the acoustic peak by 50-100 ms
     def phrase_of(time: float) -> int:
         for i, (a, b) in enumerate(phrases):
             if a - 0.2 <= time <= b + 0.2:
@@ -679,8 +679,8 @@ training/synth.py of the Speech Gestures project:
   independently of the style) reading sentences written for the project (training/sentences.txt),
   several per take with breathing pauses, resampled to 16 kHz mono 16-bit.
 - Motion: procedural gesture on the 75-joint ZeroEGGS skeleton at 60 fps, rotations relative to
-  the dataset's mean pose. Beat strokes of arms, forearms and hands are timed to onsets found in
-  the audio (stroke apex 50-150 ms before the acoustic peak); head nods on stressed syllables;
+  the dataset's mean pose. Beat strokes of arms, forearms and hands are timed to the strongest onsets found in
+  the audio (stroke apex 50-100 ms before the acoustic peak); head nods on stressed syllables;
   breathing and sway in pauses; finger curl; minimum-jerk trajectories. Per-joint ranges are scaled
   from the ZeroEGGS per-joint rotation statistics (training/data/zeggs_motion_ranges.json).
 - Styles: {styles}; each a fixed parameter set with ~8% per-take jitter.
