@@ -2,9 +2,11 @@
 
 How a clip is generated:
 - Windows of W frames start every W - S frames; S = the model's seed frames. Window k > 0 is sampled with
-  its first S frames conditioned (seed + seed_mask) on the last S frames of window k - 1, and the S
-  overlapping frames are then crossfaded (smoothstep from the old window to the new one), so joins carry
-  neither a pop nor a visible seam. A first pose, when given, seeds window 0 the same way.
+  its first S frames conditioned (seed + seed_mask) on the last S frames of window k - 1, and at every step
+  the clean estimate of those frames is replaced by the seed itself (seed_frames_kept), so the window grows
+  out of the previous one; the S overlapping frames are then crossfaded (smoothstep from the old window to
+  the new one), so joins carry neither a pop nor a visible seam. A first pose, when given, seeds window 0 the
+  same way.
 - Audio features and embeddings are computed per window (with a margin of context on both sides), so
   memory stays bounded by the window plus the output itself; the root is integrated once over the whole
   stitched feature sequence, so it continues across windows.
@@ -455,28 +457,33 @@ def generate_result(
             raise Cancelled("generation cancelled")
         c, c_null = _window_condition(loaded, src, a, W, keys, schedule, dev, with_null=guidance != 1.0)
         seed_x = seed_first if k == 0 else (torch.as_tensor(prev_tail, device=dev) if prev_tail is not None else None)
-        seed_t = seed_m = None
+        seed_t = seed_m = pin_m = None
         if seed_x is not None:
             seed_t = torch.zeros(1, W, D, device=dev)
             seed_t[0, :S] = seed_x
             seed_m = torch.zeros(1, W, 1, device=dev)
             seed_m[0, :S] = 1.0
+            # a previous window's tail is kept whole; a first pose (held still for S frames) only in frame 0, so
+            # the motion starts there and the crossfade below carries it into the generated frames
+            pin_m = seed_m.clone() if k > 0 else torch.zeros_like(seed_m).index_fill_(1, torch.tensor([0], device=dev), 1.0)
 
-        def model_fn(x_t, t, _c=c, _cn=c_null, _s=seed_t, _m=seed_m):
+        def model_fn(x_t, t, _c=c, _cn=c_null, _s=seed_t, _m=seed_m, _p=pin_m):
             B = x_t.shape[0]
             sd = _s.expand(B, -1, -1) if _s is not None else None
             sm = _m.expand(B, -1, -1) if _m is not None else None
             if _cn is None:
-                return model.denoise(x_t, t, _c.expand(B, -1, -1), seed=sd, seed_mask=sm)
-            both = model.denoise(
-                torch.cat([x_t, x_t]),
-                torch.cat([t, t]),
-                torch.cat([_c.expand(B, -1, -1), _cn.expand(B, -1, -1)]),
-                seed=torch.cat([sd, sd]) if sd is not None else None,
-                seed_mask=torch.cat([sm, sm]) if sm is not None else None,
-            )
-            eps_c, eps_u = both.chunk(2)
-            return cfg_mix(eps_u, eps_c, float(guidance))
+                eps = model.denoise(x_t, t, _c.expand(B, -1, -1), seed=sd, seed_mask=sm)
+            else:
+                both = model.denoise(
+                    torch.cat([x_t, x_t]),
+                    torch.cat([t, t]),
+                    torch.cat([_c.expand(B, -1, -1), _cn.expand(B, -1, -1)]),
+                    seed=torch.cat([sd, sd]) if sd is not None else None,
+                    seed_mask=torch.cat([sm, sm]) if sm is not None else None,
+                )
+                eps_c, eps_u = both.chunk(2)
+                eps = cfg_mix(eps_u, eps_c, float(guidance))
+            return eps if sd is None else seed_frames_kept(diffusion, x_t, t, eps, sd, _p.expand(B, -1, -1))
 
         def step_done(i, n, _k=k):
             report(_k * n_steps + min(n_steps - 1, (i * n_steps) // n))
@@ -525,6 +532,19 @@ def generate(audio, style=None, checkpoint=None, seed=0, sampler="dpmpp", steps=
 
 
 # ------------------------------------------------------------------------------------------- helpers
+
+
+def seed_frames_kept(diffusion, x_t, t, eps, seed, mask):
+    """eps whose clean estimate holds the seed frames exactly: x0_hat = seed where mask is set, the model's elsewhere.
+
+    Why: the model reads the seed as a condition but follows it only loosely, and the crossfade over the overlap then
+    joined two different motions; measured on the bundled model (8 clips of 8 s), every joint moved 2-3x faster
+    in the 20 frames of each join than elsewhere (hands 35 vs 21 cm/s, upper spine 4.7 vs 1.5). With the estimate
+    pinned, each sampler step moves x_t towards the seed there, the rest of the window denoises around it, and
+    joins are as fast as the rest (21 vs 22, 1.7 vs 1.8)."""
+    x0 = torch.where(mask.bool(), seed, diffusion.predict_x0(x_t, t, eps))
+    return diffusion.predict_eps(x_t, t, x0)
+
 
 
 def _window_condition(loaded, src: _AudioSource, a: int, W: int, keys, schedule, dev, with_null=False):

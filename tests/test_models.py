@@ -584,3 +584,47 @@ def test_speech_prior_puts_the_beats_the_condition_implies_into_the_estimate():
     assert r > 0.8, r
     with pytest.raises(ConfigError, match="speech_prior"):
         ModelConfig.preset("tiny", speech_prior=True)  # x0_skip
+
+
+def _two_speed_windows(n, w, seed):
+    """Three features (n, W, 3): a slow signal, a fast one, and minus their sum (a joint that the other two keep
+    still, as leg rotations keep a planted foot): the frame-level principal directions mix the slow and the fast
+    signal, so they are uncorrelated frame by frame but not band by band."""
+    g = torch.Generator().manual_seed(seed)
+    kernel = torch.ones(15) / 15
+    white = torch.randn(n, 1, w + 14, generator=g)
+    slow = torch.nn.functional.conv1d(white, kernel.view(1, 1, -1))[:, 0]
+    fast = torch.randn(n, w, generator=g)
+    fast = fast - torch.nn.functional.conv1d(fast[:, None], kernel.view(1, 1, -1), padding="same")[:, 0]
+    slow, fast = slow / slow.std(), fast / fast.std()
+    return torch.stack([slow, fast, -(slow + fast)], dim=-1)
+
+
+def test_band_prior_keeps_the_correlation_between_directions():
+    """band_prior: the Wiener estimate is the least-squares one for a prior with the directions' covariance kept per
+    band; it denoises held-out data better than the independent-directions prior, and it does not put slow motion
+    into the fast-only feature; the fitted rotations travel in the state dict."""
+    from gesture_core.models.dit import GestureDiT, dct_matrix
+
+    w = 64
+    x = _two_speed_windows(600, w, seed=0)
+    dits = {}
+    for band in (False, True):
+        torch.manual_seed(0)
+        dits[band] = GestureDiT(3, 4, hidden=16, depth=1, heads=2, patch=4, frame_dim=8, latent_dim=2, psd_frames=w,
+                                band_prior=band).eval()
+        dits[band].fit_basis(x[:500])
+    test, ab = x[500:], torch.full((100,), 0.3)
+    x_t = ab.sqrt().view(-1, 1, 1) * test + (1 - ab).sqrt().view(-1, 1, 1) * torch.randn(test.shape, generator=torch.Generator().manual_seed(1))
+    err = {band: float(((d.wiener(x_t, ab) - test) ** 2).mean()) for band, d in dits.items()}
+    assert err[True] < 0.9 * err[False], err
+    low = dct_matrix(w)[:4]  # the lowest four DCT frequencies, where the fast feature has no power
+    leak = {band: float((low @ d.wiener(x_t, ab)[..., 1].T).pow(2).mean()) for band, d in dits.items()}
+    truth = float((low @ test[..., 1].T).pow(2).mean())
+    assert leak[True] < 0.3 * leak[False] and leak[True] < 3 * truth + 1e-3, (leak, truth)
+    state = dits[True].state_dict()
+    assert "band_rot" in state and "band_rot" not in dits[False].state_dict()
+    again = GestureDiT(3, 4, hidden=16, depth=1, heads=2, patch=4, frame_dim=8, latent_dim=2, psd_frames=w,
+                       band_prior=True).eval()
+    again.load_state_dict(state)
+    assert torch.equal(again.wiener(x_t, ab), dits[True].wiener(x_t, ab))

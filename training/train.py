@@ -313,10 +313,11 @@ def label_embeddings(model, ds, n_per_label: int, device, seed: int = 0) -> tupl
 # ---------------------------------------------------------------------------------- pose basis
 
 
-def fit_pose_basis(model, ds, max_windows: int = 400, seed: int = 0) -> float | None:
+def fit_pose_basis(model, ds, max_windows: int = 1000, seed: int = 0) -> float | None:
     """Fit the DiT's pose basis and its temporal spectra (ModelConfig.latent_dim > 0) on training windows of
     the model's window length; returns the share of variance kept. A pure function of (data, seed), so every
-    DDP rank fits the same basis."""
+    DDP rank fits the same basis. 1000 windows: with band_prior the lowest band has one coefficient per window
+    for a covariance across 160 directions."""
     if not model.cfg.latent_dim:
         return None
     w = model.cfg.window

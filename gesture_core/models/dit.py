@@ -123,10 +123,17 @@ def dct_matrix(n: int, dtype=torch.float32, device=None) -> torch.Tensor:
     return _DCT_CACHE[key]
 
 
-def dct_gain(z: torch.Tensor, gain: torch.Tensor) -> torch.Tensor:
-    """Scale each DCT-II coefficient over time of z (B, n, k) by gain (B or 1, n, k) and transform back."""
+def dct_gain(z: torch.Tensor, gain: torch.Tensor, rot: list[tuple[int, int, torch.Tensor]] | None = None) -> torch.Tensor:
+    """Scale each DCT-II coefficient over time of z (B, n, k) by gain (B or 1, n, k) and transform back. With rot
+    (coefficient ranges lo:hi, each with an orthonormal (k, k) rotation) the gain acts on the rotated coefficients."""
     d = dct_matrix(z.shape[1], z.dtype, z.device)
-    return torch.einsum("jt,bjk->btk", d, gain * torch.einsum("jt,btk->bjk", d, z))
+    coef = torch.einsum("jt,btk->bjk", d, z)
+    if rot is None:
+        coef = gain * coef
+    else:
+        coef = torch.cat([((coef[:, lo:hi] @ u.to(coef.dtype)) * gain[:, lo:hi]) @ u.to(coef.dtype).T for lo, hi, u in rot],
+                         dim=1)
+    return torch.einsum("jt,bjk->btk", d, coef)
 
 
 class TimestepEmbedder(nn.Module):
@@ -217,6 +224,7 @@ class GestureDiT(nn.Module):
         output_floor: float = 0.0,
         style_dim: int = 0,
         speech_prior: bool = False,
+        band_prior: bool = False,
     ):
         super().__init__()
         self.pose_dim, self.patch, self.hidden, self.pos_kind = pose_dim, patch, hidden, pos_embed
@@ -228,6 +236,9 @@ class GestureDiT(nn.Module):
             # variance of each direction's DCT-II coefficients over windows of psd_frames frames (k, psd_frames):
             # the temporal spectrum the built-in Wiener filter uses (flat = per-frame filter)
             self.register_buffer("basis_psd", torch.ones(latent_dim, psd_frames))
+            if band_prior:  # per band of PRIOR_BANDS, the principal axes of the coefficients across directions
+                self.register_buffer("band_rot", torch.eye(latent_dim).repeat(len(PRIOR_BANDS), 1, 1))
+        self.band_prior = bool(band_prior and latent_dim)
         d_in = latent_dim or pose_dim
         self.frame_in = nn.Linear(2 * d_in + 1, frame_dim)
         self.cond_in = nn.Linear(cond_dim, frame_dim)  # c_t also enters each frame's token (see forward)
@@ -264,6 +275,13 @@ class GestureDiT(nn.Module):
         filter must keep those frequencies, and the noise it keeps lands in the rotations too (measured on
         the synthetic corpus, hand jerk of the Wiener estimate at t = 0: 5.4e4 with one joint PCA, 1.2e4
         with per-group directions, ground truth 5.1e3).
+
+        band_prior: per band of PRIOR_BANDS the coefficients are rotated onto the principal axes of their covariance
+        across directions, and the spectra are fitted on those axes. Why: the directions are uncorrelated frame by
+        frame, not band by band, and a prior that draws them independently loses what holds joints together; on
+        the synthetic corpus a Gaussian with independent directions and the fitted spectra moved the upper spine
+        at 1.95 cm/s, the head at 5.7 and the feet at 1.3 (ground truth 0.36, 1.5, 0.11), band-rotated 0.35,
+        1.6 and 0.63, and the generated motion had the first kind's numbers (1.9, 5.2, 1.6).
         """
         if not self.latent_dim:
             raise ValueError("fit_basis needs latent_dim > 0")
@@ -281,9 +299,18 @@ class GestureDiT(nn.Module):
         self.basis.copy_(top.to(self.basis.dtype))
         self.basis_scale.fill_(float(kept.mean().sqrt().clamp_min(1e-6)))
         n_psd = self.basis_psd.shape[1]
+        if self.band_prior:
+            self.band_rot.copy_(torch.eye(self.latent_dim, dtype=self.band_rot.dtype).expand_as(self.band_rot))
         if frames.dim() == 3 and frames.shape[1] == n_psd:
             z = frames.double() @ top  # (n, W, k), feature units
             coef = torch.einsum("jt,ntk->njk", dct_matrix(n_psd, torch.float64), z)
+            if self.band_prior:
+                for b, (lo, hi) in enumerate(self._band_edges(n_psd)):
+                    c = coef[:, lo:hi].reshape(-1, self.latent_dim)
+                    u = torch.linalg.eigh(c.T @ c / c.shape[0])[1].flip(-1)  # descending power
+                    u = u * torch.sign(u[u.abs().argmax(0), torch.arange(self.latent_dim)])
+                    self.band_rot[b].copy_(u.to(self.band_rot.dtype))
+                    coef[:, lo:hi] = coef[:, lo:hi] @ u
             self.basis_psd.copy_(coef.pow(2).mean(0).T.clamp_min(1e-8).to(self.basis_psd.dtype))
         else:
             self.basis_psd.copy_(kept[:, None].expand_as(self.basis_psd).to(self.basis_psd.dtype))
@@ -293,7 +320,8 @@ class GestureDiT(nn.Module):
                cond: torch.Tensor | None = None) -> torch.Tensor:
         """Linear least-squares estimate of x0 (B, T, P) in the basis' span from x_t = sqrt(ab) x0 + sqrt(1-ab) eps
         (ab (B,)): each direction's DCT coefficients over the window are shrunk by sqrt(ab) S / (ab S + 1 - ab),
-        S its fitted spectrum (orthonormal DCT: white noise stays white with variance 1 - ab). So slow,
+        S its fitted spectrum (orthonormal DCT: white noise stays white with variance 1 - ab); with band_prior the
+        directions are each band's principal axes (fit_basis), orthonormal, so the noise stays white there too. So slow,
         large motion passes, and jitter the data never show is removed. Given a style (B, style_dim) and/or
         the per-frame condition (B, T, cond_dim), the prior is theirs (see `prior_terms`): the filter works on
         x0 - m around the prior's mean, with S scaled per band."""
@@ -303,7 +331,7 @@ class GestureDiT(nn.Module):
         mean, log_gain = self.prior_terms(style, cond, n)
         s = s * log_gain.exp()
         z = x_t @ self.basis - ab.sqrt() * mean
-        return (dct_gain(z, ab.sqrt() * s / (ab * s + 1 - ab)) + mean) @ self.basis.T
+        return (dct_gain(z, ab.sqrt() * s / (ab * s + 1 - ab), self.band_rotations(n)) + mean) @ self.basis.T
 
     def prior_terms(self, style: torch.Tensor | None, cond: torch.Tensor | None, n: int):
         """The Gaussian prior of x0's latent coordinates: (mean (B, 1 or n, k) in feature units, log spectrum gains
@@ -320,10 +348,7 @@ class GestureDiT(nn.Module):
             b = style.shape[0]
             out = PRIOR_RATE * self.prior(style.to(self.prior.weight.dtype)).view(b, 1 + len(PRIOR_BANDS), k)
             mean = out[:, :1] * self.basis_scale
-            psd_frames = self.basis_psd.shape[1]
-            j = torch.arange(n, device=style.device, dtype=torch.float64) * psd_frames / n
-            edges = torch.tensor(PRIOR_BANDS, device=style.device, dtype=torch.float64)
-            band = torch.bucketize(j, edges, right=True) - 1  # (n,) band of each coefficient
+            band = self.coef_bands(n, style.device)
             log_gain = (PRIOR_GAIN_BOUND * torch.tanh(out[:, 1:] / PRIOR_GAIN_BOUND))[:, band]
         if cond is not None and self.speech_prior:
             h = self.prior_speech(cond.to(self.prior_speech.weight.dtype)).transpose(1, 2)  # (B, k, T)
@@ -339,9 +364,7 @@ class GestureDiT(nn.Module):
         s = self.spectra(n, x0.dtype)[None].clamp_min(1e-8)  # float16 checkpoints store the smallest powers as 0
         z = x0 @ self.basis
         mean, log_gain = self.prior_terms(style, cond, n)
-        d = dct_matrix(n, x0.dtype, x0.device)
-        coef = torch.einsum("jt,btk->bjk", d, z - mean)
-        coef0 = torch.einsum("jt,btk->bjk", d, z)
+        coef, coef0 = self.dct_coefs(z - mean), self.dct_coefs(z)
         fitted = coef.pow(2) / (s * log_gain.exp()) + log_gain
         return 0.5 * (fitted - coef0.pow(2) / s).mean()
 
@@ -353,7 +376,7 @@ class GestureDiT(nn.Module):
         if not (self.latent_dim and self.output_floor > 0):
             return z
         s = self.spectra(z.shape[1], z.dtype)  # feature units; the ratio is the same for the scaled coordinates
-        return dct_gain(z, (s / (s + self.output_floor))[None])
+        return dct_gain(z, (s / (s + self.output_floor))[None], self.band_rotations(z.shape[1]))
 
     def spectra(self, n: int, dtype) -> torch.Tensor:
         """Fitted spectra (n, k) for windows of n frames: same physical frequencies, so coefficient j of n frames
@@ -362,6 +385,32 @@ class GestureDiT(nn.Module):
         if n != psd.shape[1]:
             psd = F.interpolate(psd[None], size=n, mode="linear", align_corners=True)[0]
         return psd.T
+
+    def coef_bands(self, n: int, device=None) -> torch.Tensor:
+        """(n,) band of PRIOR_BANDS of each DCT coefficient of n frames (coefficient j of n frames is the frequency of
+        j * psd_frames / n of the fitted windows)."""
+        j = torch.arange(n, device=device, dtype=torch.float64) * self.basis_psd.shape[1] / n
+        edges = torch.tensor(PRIOR_BANDS, device=device, dtype=torch.float64)
+        return torch.bucketize(j, edges, right=True) - 1
+
+    def _band_edges(self, n: int) -> list[tuple[int, int]]:
+        """Contiguous coefficient ranges (lo, hi) of n frames, one per band that has coefficients, in band order."""
+        band = self.coef_bands(n).tolist()
+        return [(band.index(b), len(band) - band[::-1].index(b)) for b in sorted(set(band))]
+
+    def band_rotations(self, n: int) -> list[tuple[int, int, torch.Tensor]] | None:
+        """(lo, hi, rotation (k, k)) per band for n frames, or None without band_prior (see fit_basis)."""
+        if not self.band_prior:
+            return None
+        bands = self.coef_bands(n).tolist()
+        return [(lo, hi, self.band_rot[bands[lo]]) for lo, hi in self._band_edges(n)]
+
+    def dct_coefs(self, z: torch.Tensor) -> torch.Tensor:
+        """DCT-II coefficients over time (B, n, k) of latent z (B, n, k), band-rotated with band_prior: the
+        coordinates in which the prior's spectrum is diagonal."""
+        coef = torch.einsum("jt,btk->bjk", dct_matrix(z.shape[1], z.dtype, z.device), z)
+        rot = self.band_rotations(z.shape[1])
+        return coef if rot is None else torch.cat([coef[:, lo:hi] @ u.to(z.dtype) for lo, hi, u in rot], dim=1)
 
     def to_latent(self, x: torch.Tensor) -> torch.Tensor:
         """(…, P) normalised features -> (…, k) coordinates (identity without a basis)."""

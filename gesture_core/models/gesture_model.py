@@ -74,6 +74,10 @@ class ModelConfig:
     # 1,375 steps), beat alignment with the true audio was no higher than with another take's. Off by default
     # until a training run shows it helps (issue 4's notes)
     speech_prior: bool = False
+    # True (needs latent_dim): the x0_wiener prior is Gaussian with the covariance across basis directions kept per
+    # frequency band (GestureDiT.fit_basis's band_prior), not independent directions: what keeps the spine, head
+    # and planted feet still in the data is a correlation between directions that the independent prior drops
+    band_prior: bool = True
     # DiT
     hidden: int = 240
     depth: int = 4
@@ -153,6 +157,7 @@ class ModelConfig:
             ("style_prior", not self.style_prior or (self.prediction == "x0_wiener" and self.style_to_dit),
              "needs prediction 'x0_wiener' and style_to_dit"),
             ("speech_prior", not self.speech_prior or self.prediction == "x0_wiener", "needs prediction 'x0_wiener'"),
+            ("band_prior", not self.band_prior or self.latent_dim > 0, "needs latent_dim > 0"),
         ]
         for name, ok, why in checks:
             if not ok:
@@ -177,7 +182,7 @@ class ModelConfig:
 
     # Keys that checkpoints written before they existed lack, with the value that rebuilds those models.
     ADDED_KEYS = {"latent_dim": 0, "basis_fit": "joint", "output_floor": 0.0, "style_to_dit": False,
-                  "style_prior": False, "speech_prior": False}
+                  "style_prior": False, "speech_prior": False, "band_prior": False}
 
     @classmethod
     def from_checkpoint_dict(cls, d: dict) -> ModelConfig:
@@ -205,6 +210,7 @@ PRESETS: dict[str, dict] = {
         style_heads=8, d_cond=512, fusion_hidden=512, fusion_self_layers=4, fusion_cross_layers=2, fusion_heads=8,
         style_tokens=8, hidden=1024, mlp_ratio=4.0, depth=8, heads=16, patch=2, frame_dim=512, max_frames=2048, window=240,
         seed_frames=30, prediction="eps", latent_dim=0, style_to_dit=False, style_prior=False, speech_prior=False,
+        band_prior=False,
     ),  # fmt: skip
     # CPU-sized: see the class defaults (the fast preset is the default configuration).
     "fast": dict(),
@@ -213,7 +219,7 @@ PRESETS: dict[str, dict] = {
         d_audio=32, d_style=16, style_hidden=32, style_depth=1, style_heads=2, d_cond=32, fusion_hidden=32,
         fusion_self_layers=1, fusion_cross_layers=1, fusion_heads=2, style_tokens=2, hidden=64, depth=2, heads=2,
         frame_dim=32, max_frames=256, window=32, seed_frames=8, latent_dim=0, prediction="x0_skip", style_prior=False,
-        speech_prior=False,
+        speech_prior=False, band_prior=False,
     ),  # fmt: skip
 }
 
@@ -235,7 +241,7 @@ class GestureModel(nn.Module):
         self.dit = GestureDiT(
             cfg.pose_dim, cfg.c_dim, cfg.hidden, cfg.depth, cfg.heads, cfg.patch, cfg.frame_dim, cfg.mlp_ratio,
             cfg.dropout, cfg.pos_embed, cfg.max_frames, cfg.latent_dim, cfg.window, cfg.output_floor,
-            cfg.d_style if cfg.style_prior else 0, cfg.speech_prior,
+            cfg.d_style if cfg.style_prior else 0, cfg.speech_prior, cfg.band_prior,
         )  # fmt: skip
         self.null_style = nn.Parameter(torch.zeros(cfg.d_style))
         self.diffusion = GaussianDiffusion(cfg.diffusion_steps, cfg.beta_start, cfg.beta_end, cfg.schedule)
