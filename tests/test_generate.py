@@ -172,6 +172,36 @@ def test_long_clip_is_windowed_with_smooth_joins(tiny, seconds):
     assert jump[join].max() <= jump[~join].max()
 
 
+@pytest.mark.parametrize("sampler", ["dpmpp", "ddpm"])
+def test_each_window_grows_out_of_the_previous_one(tiny, monkeypatch, sampler):
+    """Window k > 0 comes out of the sampler with its first S frames equal to the last S of window k - 1 (the seed
+    is kept in the clean estimate at every step), however loosely the network itself follows the seed: the tiny
+    model is untrained and follows it not at all. A first pose is kept in frame 0 only."""
+    windows = []
+    orig = tiny.model.diffusion.sample
+
+    def spy(*args, **kw):
+        x = orig(*args, **kw)
+        windows.append(x[0].clone())
+        return x
+
+    monkeypatch.setattr(tiny.model.diffusion, "sample", spy)
+    r = _gen(tiny, speech_like(2.0, seed=2), StyleSpec(label=tiny.labels[0]), seed=3, sampler=sampler)
+    s = r.seed_frames
+    assert len(windows) == len(r.windows) >= 3
+    for prev, cur in zip(windows, windows[1:]):
+        torch.testing.assert_close(cur[:s], prev[-s:], atol=1e-4, rtol=0)
+    assert (windows[1][s:s + 4] - windows[0][-4:]).abs().max() > 1e-3  # the frames after the seed are new
+    windows.clear()
+    pose = gesture_motion(1, amp=0.0)
+    _gen(tiny, speech_like(0.5), StyleSpec(label=tiny.labels[0]), seed=0, first_pose=pose, sampler=sampler)
+    from gesture_core.generate import _first_pose_seed
+
+    first = _first_pose_seed(pose, tiny, s)
+    torch.testing.assert_close(windows[0][0], first[0], atol=1e-4, rtol=0)
+    assert (windows[0][1:s] - first[1:]).abs().max() > 1e-3  # later frames are the model's, not the held pose
+
+
 def test_memory_does_not_scale_with_the_whole_clip(tiny, monkeypatch):
     """Audio is encoded per window: encode_audio never sees more than W + 2 * context frames."""
     seen = []
