@@ -1,15 +1,17 @@
 """Speech (+ style) -> motion for audio of any length, window by window.
 
 How a clip is generated:
-- Windows of W frames start every W - S frames; S = the model's seed frames. Window k > 0 is sampled with
-  its first S frames conditioned (seed + seed_mask) on the last S frames of window k - 1, and at every step
-  the clean estimate of those frames is replaced by the seed itself (seed_frames_kept), so the window grows
-  out of the previous one; the S overlapping frames are then crossfaded (smoothstep from the old window to
-  the new one), so joins carry neither a pop nor a visible seam. A first pose, when given, seeds window 0 the
-  same way.
-- Audio features and embeddings are computed per window (with a margin of context on both sides), so
-  memory stays bounded by the window plus the output itself; the root is integrated once over the whole
-  stitched feature sequence, so it continues across windows.
+- Windows of W frames start every W - J frames (J = JOIN_FRAMES shared frames) and are denoised together: at
+  every sampler step each window's clean estimate is computed, the estimates are averaged over the shared
+  frames with smoothstep weights (window_tapers), and the step is taken on the whole clip, so neighbouring
+  windows agree on their joins from the first, noisiest step on. (The paper samples window by window, each
+  conditioned on the last frames of the one before; our model follows such seed frames hardly at all, and
+  the joins lurched: see README, 'Where we depart'.) A first pose, when given, is frame 0 of the estimate
+  at every step and the first S frames crossfade from it into the generated motion.
+- Audio features and embeddings are computed per window (with a margin of context on both sides) and the
+  network sees JOINT_BATCH windows at a time, so memory stays bounded by that batch plus the clip's own
+  features and conditions; the root is integrated once over the whole
+  feature sequence, so it continues across windows.
 - Style: an example clip (encoded by the model's style VAE; temperature scales the posterior spread, 0 =
   its mean), a stored label embedding, a blend of two styles (linear interpolation of embeddings), or a
   StyleSchedule whose per-frame embedding moves between keys with a smoothstep transition. Classifier-free
@@ -40,6 +42,11 @@ MIN_STYLE_FRAMES = 60  # one second: shorter examples carry too little of a styl
 AUDIO_CONTEXT = 30  # frames of audio context either side of a window (0.5 s)
 SCHEDULE_ANCHOR = 8  # frames between exactly fused style embeddings inside a schedule transition
 SAMPLERS = ("ddpm", "ddim", "dpmpp")
+# Frames consecutive windows share (0.67 s). Measured on the bundled model (6 clips of 8 s, 20-frame blocks): with
+# 20 shared frames the fastest block of head motion was 2.7 cm/s (median 1.6; ground truth 1.7 and 1.3), with 40
+# 2.0 (1.5), with 80 no better (2.1); 40 costs 1.17x the windows of 20.
+JOIN_FRAMES = 40
+JOINT_BATCH = 16  # windows per network call, so memory stays bounded for long clips
 DEFAULT_STEPS = {"ddpm": None, "ddim": 50, "dpmpp": 12}  # None = every diffusion step (the paper)
 
 
@@ -319,17 +326,33 @@ class GenerationResult:
     motion: Motion
     features: np.ndarray  # (F, D) unnormalised pose features, the ones the motion was integrated from
     windows: list[tuple[int, int]] = field(default_factory=list)  # [start, stop) of each window, in frames
-    seed_frames: int = 0
+    overlap: int = 0  # frames that consecutive windows share
 
 
-def window_starts(n_frames: int, window: int, seed_frames: int) -> list[int]:
-    """Start frame of every window: a hop of window - seed_frames, enough windows to cover n_frames."""
-    hop = window - seed_frames
+def window_starts(n_frames: int, window: int, overlap: int) -> list[int]:
+    """Start frame of every window: a hop of window - overlap, enough windows to cover n_frames."""
+    hop = window - overlap
     if hop <= 0:
-        raise ConfigError(f"window ({window}) must be longer than the seed frames ({seed_frames})")
+        raise ConfigError(f"window ({window}) must be longer than the overlap ({overlap})")
     if n_frames <= window:
         return [0]
     return [k * hop for k in range(1 + math.ceil((n_frames - window) / hop))]
+
+
+def join_frames(window: int) -> int:
+    """Frames consecutive windows share: JOIN_FRAMES, at most half a window."""
+    return min(JOIN_FRAMES, window // 2)
+
+
+def window_tapers(n_windows: int, window: int, overlap: int) -> np.ndarray:
+    """(n, W, 1) weights of each window's frames in the joint estimate: 1 inside, a smoothstep across each overlap
+    (rising into a window, falling out of it; none at the clip's ends), so the weights of every frame sum to 1."""
+    w = np.ones((n_windows, window, 1), np.float32)
+    if overlap and n_windows > 1:
+        rise = _smoothstep((np.arange(overlap) + 0.5) / overlap)[:, None]
+        w[1:, :overlap] = rise
+        w[:-1, window - overlap :] = 1.0 - rise
+    return w
 
 
 def crossfade(prev_tail: np.ndarray, new_head: np.ndarray) -> np.ndarray:
@@ -438,82 +461,63 @@ def generate_result(
 
     src = _AudioSource(audio, kinds)
     F = src.n_frames
-    starts = window_starts(F, W, S)
+    J = join_frames(W)
+    starts = window_starts(F, W, J)
     D = int(np.asarray(loaded.stats.mean).shape[-1])
-    out = np.zeros((starts[-1] + W, D), np.float32)  # normalised features, cut to F at the end
-    total = len(starts) * n_steps
-    done = 0
+    L = starts[-1] + W  # frames covered by the windows, cut to F at the end
+    if cancel is not None and cancel():
+        raise Cancelled("generation cancelled")
+    conds = [_window_condition(loaded, src, a, W, keys, schedule, dev, with_null=guidance != 1.0) for a in starts]
+    c_all = torch.cat([c for c, _ in conds])  # (n_windows, W, D_c)
+    c_null = torch.cat([cn for _, cn in conds]) if guidance != 1.0 else None
+    taper = torch.as_tensor(window_tapers(len(starts), W, J), dtype=c_all.dtype, device=dev)  # (n, W, 1)
+    pin = None
+    if seed_first is not None:  # the first pose is frame 0 of the clean estimate at every step
+        pin = torch.zeros(1, L, 1, device=dev)
+        pin[0, 0] = 1.0
+        seed_full = torch.zeros(1, L, D, device=dev)
+        seed_full[0, :S] = seed_first
 
-    def report(v):
-        nonlocal done
-        if v > done:
-            done = v
-            if progress is not None:
-                progress(done, total)
+    def denoise(xs, t, c, cn):
+        """eps (B, W, D) for windows xs, with classifier-free guidance when cn is given."""
+        if cn is None:
+            return model.denoise(xs, t, c)
+        eps_c, eps_u = model.denoise(torch.cat([xs, xs]), torch.cat([t, t]), torch.cat([c, cn])).chunk(2)
+        return cfg_mix(eps_u, eps_c, float(guidance))
 
-    prev_tail = None
-    for k, a in enumerate(starts):
-        if cancel is not None and cancel():
-            raise Cancelled("generation cancelled")
-        c, c_null = _window_condition(loaded, src, a, W, keys, schedule, dev, with_null=guidance != 1.0)
-        seed_x = seed_first if k == 0 else (torch.as_tensor(prev_tail, device=dev) if prev_tail is not None else None)
-        seed_t = seed_m = pin_m = None
-        if seed_x is not None:
-            seed_t = torch.zeros(1, W, D, device=dev)
-            seed_t[0, :S] = seed_x
-            seed_m = torch.zeros(1, W, 1, device=dev)
-            seed_m[0, :S] = 1.0
-            # a previous window's tail is kept whole; a first pose (held still for S frames) only in frame 0, so
-            # the motion starts there and the crossfade below carries it into the generated frames
-            pin_m = seed_m.clone() if k > 0 else torch.zeros_like(seed_m).index_fill_(1, torch.tensor([0], device=dev), 1.0)
+    def model_fn(x_t, t):
+        """eps for the whole clip (1, L, D): every window denoised (JOINT_BATCH at a time), the clean estimates
+        averaged over the overlaps with the tapers, eps derived from that one estimate."""
+        xs = torch.stack([x_t[0, a : a + W] for a in starts])
+        x0 = torch.zeros_like(x_t[0])
+        for i in range(0, len(starts), JOINT_BATCH):
+            if cancel is not None and cancel():  # a step of a long clip is many batches: stay responsive
+                raise Cancelled("generation cancelled")
+            sl = slice(i, i + JOINT_BATCH)
+            tt = t[:1].expand(xs[sl].shape[0])
+            est = diffusion.predict_x0(xs[sl], tt, denoise(xs[sl], tt, c_all[sl], None if c_null is None else c_null[sl]))
+            for a, w, e in zip(starts[sl], taper[sl], est):
+                x0[a : a + W] += w * e
+        x0 = x0[None]
+        if pin is not None:
+            x0 = torch.where(pin.bool(), seed_full, x0)
+        return diffusion.predict_eps(x_t, t, x0)
 
-        def model_fn(x_t, t, _c=c, _cn=c_null, _s=seed_t, _m=seed_m, _p=pin_m):
-            B = x_t.shape[0]
-            sd = _s.expand(B, -1, -1) if _s is not None else None
-            sm = _m.expand(B, -1, -1) if _m is not None else None
-            if _cn is None:
-                eps = model.denoise(x_t, t, _c.expand(B, -1, -1), seed=sd, seed_mask=sm)
-            else:
-                both = model.denoise(
-                    torch.cat([x_t, x_t]),
-                    torch.cat([t, t]),
-                    torch.cat([_c.expand(B, -1, -1), _cn.expand(B, -1, -1)]),
-                    seed=torch.cat([sd, sd]) if sd is not None else None,
-                    seed_mask=torch.cat([sm, sm]) if sm is not None else None,
-                )
-                eps_c, eps_u = both.chunk(2)
-                eps = cfg_mix(eps_u, eps_c, float(guidance))
-            return eps if sd is None else seed_frames_kept(diffusion, x_t, t, eps, sd, _p.expand(B, -1, -1))
+    n_win = len(starts)
 
-        def step_done(i, n, _k=k):
-            report(_k * n_steps + min(n_steps - 1, (i * n_steps) // n))
+    def step_done(i, n):
+        if progress is not None:
+            progress(i * n_win, n * n_win)
 
-        x0 = diffusion.sample(
-            model_fn,
-            (1, W, D),
-            sampler=sampler,
-            steps=n_steps,
-            eta=eta,
-            generator=gen_noise,
-            progress=step_done,
-            cancel=cancel,
-            device=dev,
-        )
-        win = x0[0].float().cpu().numpy()
-        if k == 0:
-            out[a : a + W] = win
-            if seed_first is not None:  # start from the given pose, blending into the generated motion
-                out[:S] = crossfade(seed_first.cpu().numpy(), win[:S])
-        else:
-            out[a : a + S] = crossfade(out[a : a + S], win[:S])
-            out[a + S : a + W] = win[S:]
-        prev_tail = out[a + W - S : a + W].copy()
-        report((k + 1) * n_steps)
-
+    x = diffusion.sample(model_fn, (1, L, D), sampler=sampler, steps=n_steps, eta=eta, generator=gen_noise,
+                         progress=step_done, cancel=cancel, device=dev)
+    out = x[0].float().cpu().numpy()
+    if seed_first is not None:  # start from the given pose, blending into the generated motion
+        out[:S] = crossfade(seed_first.cpu().numpy(), out[:S])
     feats = np.asarray(loaded.stats.denormalize(out[:F]), dtype=np.float32)
     motion = features_to_motion(feats, loaded.skeleton, fps=FPS)
     windows = [(a, min(a + W, F)) for a in starts]
-    return GenerationResult(motion=motion, features=feats, windows=windows, seed_frames=S)
+    return GenerationResult(motion=motion, features=feats, windows=windows, overlap=J)
 
 
 def generate(audio, style=None, checkpoint=None, seed=0, sampler="dpmpp", steps=None, guidance=1.0, temperature=1.0,
@@ -532,18 +536,6 @@ def generate(audio, style=None, checkpoint=None, seed=0, sampler="dpmpp", steps=
 
 
 # ------------------------------------------------------------------------------------------- helpers
-
-
-def seed_frames_kept(diffusion, x_t, t, eps, seed, mask):
-    """eps whose clean estimate holds the seed frames exactly: x0_hat = seed where mask is set, the model's elsewhere.
-
-    Why: the model reads the seed as a condition but follows it only loosely, and the crossfade over the overlap then
-    joined two different motions; measured on the bundled model (8 clips of 8 s), every joint moved 2-3x faster
-    in the 20 frames of each join than elsewhere (hands 35 vs 21 cm/s, upper spine 4.7 vs 1.5). With the estimate
-    pinned, each sampler step moves x_t towards the seed there, the rest of the window denoises around it, and
-    joins are as fast as the rest (21 vs 22, 1.7 vs 1.8)."""
-    x0 = torch.where(mask.bool(), seed, diffusion.predict_x0(x_t, t, eps))
-    return diffusion.predict_eps(x_t, t, x0)
 
 
 

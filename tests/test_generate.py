@@ -19,9 +19,11 @@ from gesture_core.generate import (
     crossfade,
     generate,
     generate_result,
+    join_frames,
     kaldi_fbank,
     style_embedding,
     window_starts,
+    window_tapers,
 )
 from gesture_core.motion import Motion
 from gesture_core.rotations import axis_angle_to_quat, quat_mul
@@ -165,41 +167,38 @@ def test_long_clip_is_windowed_with_smooth_joins(tiny, seconds):
     assert len(r.windows) >= 4
     _, wp = r.motion.world()
     jump = np.linalg.norm(np.diff(wp, axis=0), axis=-1).max(axis=1)  # (F-1,) largest joint step per frame
-    s = r.seed_frames
+    s = r.overlap
     join = np.zeros(len(jump), bool)
     for a, _b in r.windows[1:]:
-        join[max(a - 1, 0) : a + s] = True  # the overlap and the step into it
+        join[max(a - 1, 0) : a + 2 * s] = True  # the overlap, the step into it and as many frames after
     assert jump[join].max() <= jump[~join].max()
 
 
+def test_window_tapers_share_every_frame_out_exactly():
+    w = window_tapers(4, 32, 12)[..., 0]
+    total = np.zeros(3 * 20 + 32)
+    for k, a in enumerate(window_starts(3 * 20 + 32, 32, 12)):
+        total[a : a + 32] += w[k]
+    np.testing.assert_allclose(total, 1.0, atol=1e-6)
+    assert np.all(np.diff(w[1, :12]) > 0) and w[0, 0] == 1.0 and w[-1, -1] == 1.0  # no taper at the clip's ends
+    assert window_tapers(1, 32, 12).min() == 1.0
+
+
 @pytest.mark.parametrize("sampler", ["dpmpp", "ddpm"])
-def test_each_window_grows_out_of_the_previous_one(tiny, monkeypatch, sampler):
-    """Window k > 0 comes out of the sampler with its first S frames equal to the last S of window k - 1 (the seed
-    is kept in the clean estimate at every step), however loosely the network itself follows the seed: the tiny
-    model is untrained and follows it not at all. A first pose is kept in frame 0 only."""
-    windows = []
-    orig = tiny.model.diffusion.sample
+def test_windows_are_denoised_together(tiny, monkeypatch, sampler):
+    """Every network call sees all windows of a short clip at one noise level (one call per step, not one per
+    window and step), so each step's estimate is shared across the joins; no seed frames are passed."""
+    calls = []
+    orig = tiny.model.denoise
 
-    def spy(*args, **kw):
-        x = orig(*args, **kw)
-        windows.append(x[0].clone())
-        return x
+    def spy(x_t, t, c, seed=None, seed_mask=None):
+        calls.append((x_t.shape[0], t.unique().numel(), seed is None and seed_mask is None))
+        return orig(x_t, t, c, seed, seed_mask)
 
-    monkeypatch.setattr(tiny.model.diffusion, "sample", spy)
-    r = _gen(tiny, speech_like(2.0, seed=2), StyleSpec(label=tiny.labels[0]), seed=3, sampler=sampler)
-    s = r.seed_frames
-    assert len(windows) == len(r.windows) >= 3
-    for prev, cur in zip(windows, windows[1:]):
-        torch.testing.assert_close(cur[:s], prev[-s:], atol=1e-4, rtol=0)
-    assert (windows[1][s:s + 4] - windows[0][-4:]).abs().max() > 1e-3  # the frames after the seed are new
-    windows.clear()
-    pose = gesture_motion(1, amp=0.0)
-    _gen(tiny, speech_like(0.5), StyleSpec(label=tiny.labels[0]), seed=0, first_pose=pose, sampler=sampler)
-    from gesture_core.generate import _first_pose_seed
-
-    first = _first_pose_seed(pose, tiny, s)
-    torch.testing.assert_close(windows[0][0], first[0], atol=1e-4, rtol=0)
-    assert (windows[0][1:s] - first[1:]).abs().max() > 1e-3  # later frames are the model's, not the held pose
+    monkeypatch.setattr(tiny.model, "denoise", spy)
+    r = _gen(tiny, speech_like(2.0, seed=2), StyleSpec(label=tiny.labels[0]), seed=3, sampler=sampler, steps=4)
+    assert len(r.windows) >= 3 and r.overlap == join_frames(tiny.config.window)
+    assert calls == [(len(r.windows), 1, True)] * 4
 
 
 def test_memory_does_not_scale_with_the_whole_clip(tiny, monkeypatch):
@@ -312,7 +311,7 @@ def test_first_pose_seeds_the_start(tiny):
     rot = feature_slices(75)["rot6d"]
     err_seeded = np.abs(seeded.features[0, rot] - target[rot]).mean()
     err_free = np.abs(free.features[0, rot] - target[rot]).mean()
-    assert err_seeded < 0.25 * err_free
+    assert err_seeded < 1e-4 < 0.1 * err_free  # frame 0 is the pose itself
 
 
 def test_generate_returns_motion_and_accepts_audio_features(tiny):
