@@ -7,8 +7,8 @@ Random-weight models (speed does not depend on training), style from a stored la
 Every row runs in a fresh process: one warm-up window first (imports, allocator, mel basis), then the timed
 clip. Peak memory = increase of the process's peak RSS (resource.getrusage ru_maxrss, after minus before the
 timed run), i.e. what the timed generation needed beyond the warm-up. Rows marked "scaled" were timed on a
-shorter clip and scaled by the number of windows a 60 s clip needs (cost is linear in windows: each window
-is encoded and sampled on its own); DDPM with all 1000 steps is measured that way, and so is the paper
+shorter clip and scaled by the number of windows a 60 s clip needs (cost is linear in windows: each is
+encoded once and denoised at every step); DDPM with all 1000 steps is measured that way, and so is the paper
 preset.
 """
 
@@ -48,7 +48,7 @@ def child(preset: str, sampler: str, steps: int, guidance: float, seconds: float
 
     from gesture_core.checkpoint import LoadedModel
     from gesture_core.features import FeatureStats
-    from gesture_core.generate import StyleSpec, generate_result, window_starts
+    from gesture_core.generate import StyleSpec, generate_result, join_frames, window_starts
     from gesture_core.models.gesture_model import GestureModel, ModelConfig
     from gesture_core.skeleton import zeggs
 
@@ -79,7 +79,7 @@ def child(preset: str, sampler: str, steps: int, guidance: float, seconds: float
     dt = time.perf_counter() - t0
     after = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     n_win = len(r.windows)
-    n_win_60 = len(window_starts(round(SECONDS * 60), cfg.window, cfg.seed_frames))
+    n_win_60 = len(window_starts(round(SECONDS * 60), cfg.window, join_frames(cfg.window)))
     per60 = dt / n_win * n_win_60 if seconds < SECONDS else dt * SECONDS / seconds
     return {
         "preset": preset, "sampler": sampler, "steps": steps, "guidance": guidance, "seconds": seconds,

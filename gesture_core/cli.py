@@ -382,17 +382,17 @@ def cmd_generate(args) -> int:
 
 
 def cmd_info(args) -> int:
-    from .generate import _diffusion_for, _model_geometry, resolve_checkpoint
+    from .generate import _diffusion_for, _model_geometry, join_frames, resolve_checkpoint
 
     loaded = resolve_checkpoint(args.checkpoint)
     cfg = loaded.config
     cfg_d = cfg.to_dict() if hasattr(cfg, "to_dict") else dict(cfg)
-    window, seed_frames, kinds = _model_geometry(cfg)
+    window, _, kinds = _model_geometry(cfg)
     print(f"checkpoint:     {loaded.path}")
     print(f"format version: {loaded.format_version}")
     print(f"preset:         {loaded.preset or 'custom'}")
     print(f"parameters:     {loaded.n_parameters:,}")
-    print(f"window:         {window} frames ({window / 60:.2f} s), {seed_frames} seed frames")
+    print(f"window:         {window} frames ({window / 60:.2f} s), {join_frames(window)} shared with the next")
     print(f"diffusion:      {_diffusion_for(loaded).steps} steps")
     print(f"audio inputs:   {', '.join(kinds)}")
     print(f"skeleton:       {loaded.skeleton.n_joints} joints")
