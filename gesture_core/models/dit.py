@@ -337,8 +337,9 @@ class GestureDiT(nn.Module):
         """The Gaussian prior of x0's latent coordinates: (mean (B, 1 or n, k) in feature units, log spectrum gains
         (B or 1, n, k) for the DCT coefficients of n frames). Zero-initialised parts give the marginal prior.
 
-        style (style_dim > 0): a mean posture and one gain per band of PRIOR_BANDS and direction, linear in the
-        style embedding, gains bounded to +-4 so one step cannot empty or flood the filter. cond (speech_prior):
+        style (style_dim > 0): a mean posture and one gain per band of PRIOR_BANDS and direction (with band_prior:
+        per axis of the band), linear in the style embedding, gains bounded to +-4 so one step cannot empty or
+        flood the filter. cond (speech_prior):
         a mean that moves with the per-frame condition c_t, a linear map per frame smoothed over
         SPEECH_KERNEL frames per direction, so the beats the speech implies are in the estimate itself."""
         k = self.latent_dim
