@@ -1,4 +1,4 @@
-"""Speech (+ style) -> motion for audio of any length, window by window.
+"""Speech (+ style) -> motion for audio of any length, over overlapping windows.
 
 How a clip is generated:
 - Windows of W frames start every W - J frames (J = JOIN_FRAMES shared frames) and are denoised together: at
@@ -10,8 +10,8 @@ How a clip is generated:
   at every step and the first S frames crossfade from it into the generated motion.
 - Audio features and embeddings are computed per window (with a margin of context on both sides) and the
   network sees JOINT_BATCH windows at a time, so memory stays bounded by that batch plus the clip's own
-  features and conditions; the root is integrated once over the whole
-  feature sequence, so it continues across windows.
+  features and conditions; the root is integrated once over the whole feature sequence, so it continues
+  across windows.
 - Style: an example clip (encoded by the model's style VAE; temperature scales the posterior spread, 0 =
   its mean), a stored label embedding, a blend of two styles (linear interpolation of embeddings), or a
   StyleSchedule whose per-frame embedding moves between keys with a smoothstep transition. Classifier-free
@@ -356,7 +356,8 @@ def window_tapers(n_windows: int, window: int, overlap: int) -> np.ndarray:
 
 
 def crossfade(prev_tail: np.ndarray, new_head: np.ndarray) -> np.ndarray:
-    """Blend S overlapping frames from the previous window (weight 1 -> 0) into the new one (0 -> 1)."""
+    """Blend S frames from one motion (weight 1 -> 0) into another (0 -> 1), e.g. a held first pose into the
+    generated start."""
     s = prev_tail.shape[0]
     w = _smoothstep((np.arange(s) + 1.0) / (s + 1.0))[:, None]
     return (1.0 - w) * prev_tail + w * new_head
