@@ -123,19 +123,6 @@ def dct_matrix(n: int, dtype=torch.float32, device=None) -> torch.Tensor:
     return _DCT_CACHE[key]
 
 
-def dct_gain(z: torch.Tensor, gain: torch.Tensor, rot: list[tuple[int, int, torch.Tensor]] | None = None) -> torch.Tensor:
-    """Scale each DCT-II coefficient over time of z (B, n, k) by gain (B or 1, n, k) and transform back. With rot
-    (coefficient ranges lo:hi, each with an orthonormal (k, k) rotation) the gain acts on the rotated coefficients."""
-    d = dct_matrix(z.shape[1], z.dtype, z.device)
-    coef = torch.einsum("jt,btk->bjk", d, z)
-    if rot is None:
-        coef = gain * coef
-    else:
-        coef = torch.cat([((coef[:, lo:hi] @ u.to(coef.dtype)) * gain[:, lo:hi]) @ u.to(coef.dtype).T for lo, hi, u in rot],
-                         dim=1)
-    return torch.einsum("jt,bjk->btk", d, coef)
-
-
 class TimestepEmbedder(nn.Module):
     """Sinusoidal timestep features -> MLP -> hidden."""
 
@@ -305,7 +292,7 @@ class GestureDiT(nn.Module):
             z = frames.double() @ top  # (n, W, k), feature units
             coef = torch.einsum("jt,ntk->njk", dct_matrix(n_psd, torch.float64), z)
             if self.band_prior:
-                for b, (lo, hi) in enumerate(self._band_edges(n_psd)):
+                for b, lo, hi in self.band_ranges(n_psd):
                     c = coef[:, lo:hi].reshape(-1, self.latent_dim)
                     u = torch.linalg.eigh(c.T @ c / c.shape[0])[1].flip(-1)  # descending power
                     u = u * torch.sign(u[u.abs().argmax(0), torch.arange(self.latent_dim)])
@@ -331,7 +318,7 @@ class GestureDiT(nn.Module):
         mean, log_gain = self.prior_terms(style, cond, n)
         s = s * log_gain.exp()
         z = x_t @ self.basis - ab.sqrt() * mean
-        return (dct_gain(z, ab.sqrt() * s / (ab * s + 1 - ab), self.band_rotations(n)) + mean) @ self.basis.T
+        return (self.spectral_gain(z, ab.sqrt() * s / (ab * s + 1 - ab)) + mean) @ self.basis.T
 
     def prior_terms(self, style: torch.Tensor | None, cond: torch.Tensor | None, n: int):
         """The Gaussian prior of x0's latent coordinates: (mean (B, 1 or n, k) in feature units, log spectrum gains
@@ -377,7 +364,7 @@ class GestureDiT(nn.Module):
         if not (self.latent_dim and self.output_floor > 0):
             return z
         s = self.spectra(z.shape[1], z.dtype)  # feature units; the ratio is the same for the scaled coordinates
-        return dct_gain(z, (s / (s + self.output_floor))[None], self.band_rotations(z.shape[1]))
+        return self.spectral_gain(z, (s / (s + self.output_floor))[None])
 
     def spectra(self, n: int, dtype) -> torch.Tensor:
         """Fitted spectra (n, k) for windows of n frames: same physical frequencies, so coefficient j of n frames
@@ -394,24 +381,27 @@ class GestureDiT(nn.Module):
         edges = torch.tensor(PRIOR_BANDS, device=device, dtype=torch.float64)
         return torch.bucketize(j, edges, right=True) - 1
 
-    def _band_edges(self, n: int) -> list[tuple[int, int]]:
-        """Contiguous coefficient ranges (lo, hi) of n frames, one per band that has coefficients, in band order."""
+    def band_ranges(self, n: int) -> list[tuple[int, int, int]]:
+        """(band, lo, hi) for each band that has coefficients among n frames: its contiguous coefficient range."""
         band = self.coef_bands(n).tolist()
-        return [(band.index(b), len(band) - band[::-1].index(b)) for b in sorted(set(band))]
+        return [(b, band.index(b), len(band) - band[::-1].index(b)) for b in sorted(set(band))]
 
-    def band_rotations(self, n: int) -> list[tuple[int, int, torch.Tensor]] | None:
-        """(lo, hi, rotation (k, k)) per band for n frames, or None without band_prior (see fit_basis)."""
-        if not self.band_prior:
-            return None
-        bands = self.coef_bands(n).tolist()
-        return [(lo, hi, self.band_rot[bands[lo]]) for lo, hi in self._band_edges(n)]
-
-    def dct_coefs(self, z: torch.Tensor) -> torch.Tensor:
+    def dct_coefs(self, z: torch.Tensor, inverse: bool = False) -> torch.Tensor:
         """DCT-II coefficients over time (B, n, k) of latent z (B, n, k), band-rotated with band_prior: the
-        coordinates in which the prior's spectrum is diagonal."""
-        coef = torch.einsum("jt,btk->bjk", dct_matrix(z.shape[1], z.dtype, z.device), z)
-        rot = self.band_rotations(z.shape[1])
-        return coef if rot is None else torch.cat([coef[:, lo:hi] @ u.to(z.dtype) for lo, hi, u in rot], dim=1)
+        coordinates in which the prior's spectrum is diagonal. inverse=True maps such coefficients back to z."""
+        d = dct_matrix(z.shape[1], z.dtype, z.device)
+        if inverse and self.band_prior:
+            z = torch.cat([z[:, lo:hi] @ self.band_rot[b].to(z.dtype).T for b, lo, hi in self.band_ranges(z.shape[1])], 1)
+        if inverse:
+            return torch.einsum("jt,bjk->btk", d, z)
+        coef = torch.einsum("jt,btk->bjk", d, z)
+        if not self.band_prior:
+            return coef
+        return torch.cat([coef[:, lo:hi] @ self.band_rot[b].to(z.dtype) for b, lo, hi in self.band_ranges(z.shape[1])], 1)
+
+    def spectral_gain(self, z: torch.Tensor, gain: torch.Tensor) -> torch.Tensor:
+        """Scale each coefficient of dct_coefs(z) (z (B, n, k)) by gain (B or 1, n, k) and transform back."""
+        return self.dct_coefs(gain * self.dct_coefs(z), inverse=True)
 
     def to_latent(self, x: torch.Tensor) -> torch.Tensor:
         """(…, P) normalised features -> (…, k) coordinates (identity without a basis)."""
