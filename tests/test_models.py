@@ -628,3 +628,49 @@ def test_band_prior_keeps_the_correlation_between_directions():
                        band_prior=True).eval()
     again.load_state_dict(state)
     assert torch.equal(again.wiener(x_t, ab), dits[True].wiener(x_t, ab))
+
+
+def _posture_takes(n_takes, per_take, w, seed):
+    """Windows (n, W, 2) grouped in takes, and each window's take: feature 0 is a posture, steady within a take
+    and different between takes; feature 1 moves a lot within a take (arms rising and settling) and, between
+    takes, with the posture (styles that lean also raise the arms)."""
+    g = torch.Generator().manual_seed(seed)
+    posture = 3.0 * torch.randn(n_takes, 1, generator=g).repeat_interleave(per_take, 0)  # (n, 1)
+    arms = 2.0 * torch.randn(n_takes * per_take, 1, generator=g)
+    level = torch.cat([posture + 0.1 * torch.randn_like(arms), posture + arms], -1)  # (n, 2) window means
+    wobble = 0.05 * torch.randn(n_takes * per_take, w, 2, generator=g)
+    return level[:, None] + wobble, torch.arange(n_takes).repeat_interleave(per_take)
+
+
+def test_band_axes_around_each_take_keep_the_posture_apart_from_the_arms():
+    """band_axes 'take': the lowest band's axes are fitted on the spread around each take's mean, so a prior that
+    holds the take's mean (as the style prior does) and a variance per axis keeps the posture as steady as the
+    data do; with pooled axes the arms' spread leaks into the posture."""
+    from gesture_core.models.dit import GestureDiT, dct_matrix
+
+    w = 16
+    x, takes = _posture_takes(80, 10, w, seed=0)
+    x_test, takes_test = _posture_takes(40, 10, w, seed=1)
+    drift = {}
+    for kind in ("take", "pooled"):
+        dit = GestureDiT(2, 4, hidden=16, depth=1, heads=2, patch=4, frame_dim=8, latent_dim=2, psd_frames=w,
+                         band_prior=True).eval()
+        dit.fit_basis(x, takes=takes if kind == "take" else None)
+        axes = dit.band_rot[0]  # (k, k) columns: the axes of the DC coefficient
+        dc = (dct_matrix(w)[0] @ x_test @ dit.basis)  # (n, k)
+        around = dc - torch.stack([dc[takes_test == t].mean(0) for t in takes_test])
+        var = (around @ axes).pow(2).mean(0)  # the best a per-axis variance can do
+        draws = (torch.randn(20000, 2, generator=torch.Generator().manual_seed(2)) * var.sqrt()) @ axes.T @ dit.basis.T
+        drift[kind] = float(draws[:, 0].std())
+    dc0 = (x_test[..., 0] @ dct_matrix(w)[0]).reshape(40, 10)  # feature 0's DC coefficient, take by take
+    truth = float((dc0 - dc0.mean(1, keepdim=True)).pow(2).mean().sqrt())
+    print(drift, truth)
+    assert drift["take"] < 1.5 * truth < drift["pooled"] / 2, (drift, truth)
+
+
+def test_band_axes_is_checked_and_old_checkpoints_keep_pooled_axes():
+    with pytest.raises(ConfigError, match="band_axes"):
+        ModelConfig.preset("tiny", band_axes="per_style")
+    stored = {k: v for k, v in ModelConfig.preset("fast").to_dict().items() if k != "band_axes"}
+    assert ModelConfig.from_checkpoint_dict(stored).band_axes == "pooled"
+    assert ModelConfig().band_axes == "take"

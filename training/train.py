@@ -322,9 +322,11 @@ def fit_pose_basis(model, ds, max_windows: int = 1000, seed: int = 0) -> float |
         return None
     w = model.cfg.window
     starts = np.concatenate([np.arange(t["start"], t["end"] - w + 1, w // 2) for t in ds.takes])
+    takes = np.concatenate([np.full(len(range(t["start"], t["end"] - w + 1, w // 2)), i) for i, t in enumerate(ds.takes)])
     if len(starts) > max_windows:
-        starts = np.sort(np.random.default_rng([seed, 7]).choice(starts, max_windows, replace=False))
-    return model.fit_basis(torch.stack([ds._norm(ds.motion[s : s + w]) for s in starts]))
+        keep = np.sort(np.random.default_rng([seed, 7]).choice(len(starts), max_windows, replace=False))
+        starts, takes = starts[keep], takes[keep]
+    return model.fit_basis(torch.stack([ds._norm(ds.motion[s : s + w]) for s in starts]), torch.from_numpy(takes))
 
 
 # ------------------------------------------------------------------------------------------- main

@@ -110,6 +110,14 @@ def blocked(x: torch.Tensor, block: int) -> tuple[torch.Tensor, torch.Tensor, in
 _DCT_CACHE: dict = {}
 
 
+def _group_means(x: torch.Tensor, groups: torch.Tensor) -> torch.Tensor:
+    """Each row of x (n, ...) replaced by the mean of the rows in its group (groups (n,) integer labels)."""
+    _, inv = torch.unique(groups, return_inverse=True)
+    sums = torch.zeros((int(inv.max()) + 1, *x.shape[1:]), dtype=x.dtype).index_add_(0, inv, x)
+    counts = torch.bincount(inv).to(x.dtype).view(-1, *([1] * (x.dim() - 1)))
+    return (sums / counts)[inv]
+
+
 def dct_matrix(n: int, dtype=torch.float32, device=None) -> torch.Tensor:
     """Orthonormal DCT-II matrix (n, n): coef = D @ x along time, x = D.T @ coef."""
     key = (n, dtype, str(device))
@@ -249,7 +257,8 @@ class GestureDiT(nn.Module):
         self.initialize_weights()
 
     @torch.no_grad()
-    def fit_basis(self, frames: torch.Tensor, groups: list[slice] | None = None) -> float:
+    def fit_basis(self, frames: torch.Tensor, groups: list[slice] | None = None,
+                  takes: torch.Tensor | None = None) -> float:
         """Fit the pose basis on normalised training motion; returns the share of variance it keeps.
 
         frames: (N, P) frames, or (n, W, P) windows with W = psd_frames, which also fit each direction's temporal
@@ -269,6 +278,13 @@ class GestureDiT(nn.Module):
         the synthetic corpus a Gaussian with independent directions and the fitted spectra moved the upper spine
         at 1.95 cm/s, the head at 5.7 and the feet at 1.3 (ground truth 0.36, 1.5, 0.11), band-rotated 0.35,
         1.6 and 0.63, and the generated motion had the first kind's numbers (1.9, 5.2, 1.6).
+
+        takes: (n,) take index of each window; with band_prior the axes are then those of the coefficients' spread
+        around their take's mean. Why: the style prior gives each take its mean posture, so the prior's spread is
+        what the take itself varies, and the pooled axes of the window means mix the posture that differs between
+        takes with the arm motion that differs within one; measured on the synthetic corpus with per-style
+        variances on the lowest band's axes, draws around the take's mean moved the head's mean forward lean by
+        1.52 cm (sd) with pooled axes and 0.95 with within-take axes (ground truth's windows 0.69).
         """
         if not self.latent_dim:
             raise ValueError("fit_basis needs latent_dim > 0")
@@ -292,8 +308,9 @@ class GestureDiT(nn.Module):
             z = frames.double() @ top  # (n, W, k), feature units
             coef = torch.einsum("jt,ntk->njk", dct_matrix(n_psd, torch.float64), z)
             if self.band_prior:
+                spread = coef if takes is None else coef - _group_means(coef, takes)
                 for b, lo, hi in self.band_ranges(n_psd):
-                    c = coef[:, lo:hi].reshape(-1, self.latent_dim)
+                    c = spread[:, lo:hi].reshape(-1, self.latent_dim)
                     u = torch.linalg.eigh(c.T @ c / c.shape[0])[1].flip(-1)  # descending power
                     u = u * torch.sign(u[u.abs().argmax(0), torch.arange(self.latent_dim)])
                     self.band_rot[b].copy_(u.to(self.band_rot.dtype))

@@ -78,6 +78,9 @@ class ModelConfig:
     # frequency band (GestureDiT.fit_basis's band_prior), not independent directions: what keeps the spine, head
     # and planted feet still in the data is a correlation between directions that the independent prior drops
     band_prior: bool = True
+    # with band_prior: "take" fits each band's axes on the coefficients around their take's mean (the variation the
+    # style prior leaves), "pooled" around zero over all windows (GestureDiT.fit_basis's takes)
+    band_axes: str = "take"
     # DiT
     hidden: int = 240
     depth: int = 4
@@ -146,6 +149,7 @@ class ModelConfig:
             ("window", self.window >= self.patch and self.window <= self.max_frames, "must be in [patch, max_frames]"),
             ("seed_frames", 0 <= self.seed_frames < self.window, "must be in [0, window)"),
             ("basis_fit", self.basis_fit in ("block", "joint"), "must be 'block' or 'joint'"),
+            ("band_axes", self.band_axes in ("take", "pooled"), "must be 'take' or 'pooled'"),
             ("output_floor", self.output_floor >= 0, "must be >= 0"),
             ("style_dropout", 0.0 <= self.style_dropout < 1.0, "must be in [0, 1)"),
             ("seed_prob", 0.0 <= self.seed_prob <= 1.0, "must be in [0, 1]"),
@@ -182,7 +186,8 @@ class ModelConfig:
 
     # Keys that checkpoints written before they existed lack, with the value that rebuilds those models.
     ADDED_KEYS = {"latent_dim": 0, "basis_fit": "joint", "output_floor": 0.0, "style_to_dit": False,
-                  "style_prior": False, "speech_prior": False, "band_prior": False}
+                  "style_prior": False, "speech_prior": False, "band_prior": False,
+                  "band_axes": "pooled"}
 
     @classmethod
     def from_checkpoint_dict(cls, d: dict) -> ModelConfig:
@@ -251,8 +256,9 @@ class GestureModel(nn.Module):
         """Components initialise themselves; the null style starts as a small random vector."""
         nn.init.normal_(self.null_style, std=0.02)
 
-    def fit_basis(self, windows: torch.Tensor) -> float:
-        """Fit the DiT's pose basis and spectra on normalised training windows (n, W, P), by cfg.basis_fit."""
+    def fit_basis(self, windows: torch.Tensor, takes: torch.Tensor | None = None) -> float:
+        """Fit the DiT's pose basis and spectra on normalised training windows (n, W, P), by cfg.basis_fit;
+        takes (n,): each window's take, for cfg.band_axes 'take'."""
         groups = None
         if self.cfg.basis_fit == "block":
             from gesture_core.features import feature_slices
@@ -263,7 +269,7 @@ class GestureModel(nn.Module):
                     f"basis_fit 'block' needs ZeroEGGS features (6 + 15 J); pose_dim is {self.cfg.pose_dim}"
                 )
             groups = list(feature_slices(n_joints).values())
-        return self.dit.fit_basis(windows, groups)
+        return self.dit.fit_basis(windows, groups, takes if self.cfg.band_axes == "take" else None)
 
     # -- the four stages ----------------------------------------------------------------------------------------
     def encode_audio(self, audio: dict[str, torch.Tensor]) -> torch.Tensor:
