@@ -71,8 +71,8 @@ class ModelConfig:
     # True (needs x0_wiener): the prior's mean also moves with the per-frame condition c_t (speech through the
     # fusion), GestureDiT.prior_terms, so the beats the speech implies are in the built-in estimate and the
     # audio encoder learns from a direct regression of motion on c_t; measured without it (bundled model at
-    # 1,375 steps), beat alignment with the true audio was no higher than with another take's. Off by default
-    # until a training run shows it helps (issue 4's notes)
+    # 1,375 steps), beat alignment with the true audio was no higher than with another take's. Off: a full run of
+    # the bundled config with it was no better (beat gain over shuffled audio -0.018 +- 0.011; issue 4's notes)
     speech_prior: bool = False
     # True (needs latent_dim): the x0_wiener prior is Gaussian with the covariance across basis directions kept per
     # frequency band (GestureDiT.fit_basis's band_prior), not independent directions: what keeps the spine, head
