@@ -283,8 +283,8 @@ class GestureDiT(nn.Module):
         around their take's mean. Why: the style prior gives each take its mean posture, so the prior's spread is
         what the take itself varies, and the pooled axes of the window means mix the posture that differs between
         takes with the arm motion that differs within one; measured on the synthetic corpus with per-style
-        variances on the lowest band's axes, draws around the take's mean moved the head's mean forward lean by
-        1.52 cm (sd) with pooled axes and 0.95 with within-take axes (ground truth's windows 0.69).
+        variances on the lowest band's axes, the head's mean forward position in draws around the take's mean
+        varied by 1.52 cm (sd) with pooled axes and 0.95 with within-take axes (ground truth's windows: 0.69).
         """
         if not self.latent_dim:
             raise ValueError("fit_basis needs latent_dim > 0")
