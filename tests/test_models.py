@@ -664,7 +664,6 @@ def test_band_axes_around_each_take_keep_the_posture_apart_from_the_arms():
         drift[kind] = float(draws[:, 0].std())
     dc0 = (x_test[..., 0] @ dct_matrix(w)[0]).reshape(40, 10)  # feature 0's DC coefficient, take by take
     truth = float((dc0 - dc0.mean(1, keepdim=True)).pow(2).mean().sqrt())
-    print(drift, truth)
     assert drift["take"] < 1.5 * truth < drift["pooled"] / 2, (drift, truth)
 
 

@@ -211,3 +211,30 @@ def test_ddp_two_cpu_ranks_stay_in_sync(prepared_dir, tmp_path):
     assert a == b  # bit-identical parameters on both ranks
     assert (tmp_path / "ddp" / "final.safetensors").is_file()
     print(f"DDP test took {time.time() - t0:.1f} s")
+
+
+def test_pose_basis_band_axes_are_fitted_around_each_take(prepared_dir):
+    """band_axes 'take': fit_pose_basis gives the fit each window's take, so on the lowest band's axes the windows'
+    spread around their take's mean is uncorrelated between axes; with 'pooled' it is not."""
+    from gesture_core.models.dit import dct_matrix
+    from gesture_core.models.gesture_model import GestureModel, ModelConfig
+    from training.dataset import GestureWindows
+    from training.train import fit_pose_basis
+
+    offdiag = {}
+    for kind in ("take", "pooled"):
+        cfg = ModelConfig.preset("tiny", prediction="x0_wiener", latent_dim=8, band_prior=True, band_axes=kind)
+        model = GestureModel(cfg)
+        ds = GestureWindows(prepared_dir, window=cfg.window, seed_frames=cfg.seed_frames, style_min=32, style_max=32,
+                            audio_context=30, batch_size=8)
+        fit_pose_basis(model, ds, max_windows=10**6)
+        dit, w = model.dit, cfg.window
+        spread = []
+        for t in ds.takes:
+            x = torch.stack([ds._norm(ds.motion[s : s + w]) for s in range(t["start"], t["end"] - w + 1, w // 2)])
+            dc = dct_matrix(w, torch.float64)[0] @ x.double() @ dit.basis.double()  # (windows, k)
+            spread.append(dc - dc.mean(0))
+        a = torch.cat(spread) @ dit.band_rot[0].double()
+        cov = a.T @ a
+        offdiag[kind] = float((cov - torch.diag(cov.diag())).abs().max() / cov.diag().max())
+    assert offdiag["take"] < 1e-4 < 0.01 < offdiag["pooled"], offdiag

@@ -321,8 +321,9 @@ def fit_pose_basis(model, ds, max_windows: int = 1000, seed: int = 0) -> float |
     if not model.cfg.latent_dim:
         return None
     w = model.cfg.window
-    starts = np.concatenate([np.arange(t["start"], t["end"] - w + 1, w // 2) for t in ds.takes])
-    takes = np.concatenate([np.full(len(range(t["start"], t["end"] - w + 1, w // 2)), i) for i, t in enumerate(ds.takes)])
+    per_take = [np.arange(t["start"], t["end"] - w + 1, w // 2) for t in ds.takes]
+    starts = np.concatenate(per_take)
+    takes = np.concatenate([np.full(len(s), i) for i, s in enumerate(per_take)])  # each window's take
     if len(starts) > max_windows:
         keep = np.sort(np.random.default_rng([seed, 7]).choice(len(starts), max_windows, replace=False))
         starts, takes = starts[keep], takes[keep]
