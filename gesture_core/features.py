@@ -11,10 +11,11 @@ vel             3J    velocity of ``pos``, cm/s (each joint in the frame its pos
 angvel          3J    angular velocity of the local rotations, in the parent's (root's) frame
 =============  =====  ==========================================================================
 
-The *root* is a ground-level character frame: ``ROOT_JOINT``'s world position projected on
-y = 0, turned (about +Y only) towards that joint's forward axis (+Z of its world rotation)
-projected on the ground, normalised and lightly smoothed over time (Gaussian, sigma
-``FACING_SMOOTH_SIGMA`` frames) so that chest jitter does not shake the whole body frame.
+The *root* is a ground-level character frame: the root joint's world position projected on y = 0, turned
+(about +Y only) towards that joint's forward axis (+Z of its world rotation) projected on the ground,
+normalised and lightly smoothed over time (Gaussian, sigma ``FACING_SMOOTH_SIGMA`` frames) so that jitter
+does not shake the whole body frame. The root joint is ``ROOT_JOINT`` (Hips) unless a caller passes
+another; ZeroEGGS's processed data use ``ZEGGS_ROOT_JOINT`` (Spine2), with the same layout.
 
 Velocities are **backward differences**: ``v[t] = (x[t] - x[t-1]) * fps`` for t >= 1, and frame 0
 repeats frame 1 (a lone frame gets zeros). Angular velocities are the axis-angle of
@@ -46,8 +47,18 @@ from .rotations import (
 )
 from .skeleton import Skeleton
 
-ROOT_JOINT = "Spine2"
-"""The joint whose ground projection and forward direction define the character root."""
+ROOT_JOINT = "Hips"
+"""The joint whose ground projection and forward direction define the character root (new data and models).
+
+Why not ZeroEGGS's own choice (``ZEGGS_ROOT_JOINT``): its processed features put the root under the chest, so a
+standing speaker's torso sway moves the root, and the hips and planted feet stay put only through the exact
+cancellation of an integrated root velocity and yaw rate with the Hips' local offset and rotation. Generated
+velocities never cancel exactly, and the error integrates: the bundled model trained on Spine2 features moved
+its hips at 0.41 cm/s and its toes at 0.94 (ground truth 0.00 and 0.11), foot sliding 0.80 cm/s. With the Hips
+root, hips that stay put give a root velocity of exactly zero and sway lives in bounded local rotations: the
+same training on Hips features gave hips 0.00, toes 0.22, foot sliding 0.16 (ground truth 0.08)."""
+ZEGGS_ROOT_JOINT = "Spine2"
+"""The root of ZeroEGGS's processed features (``stats.npz``); checkpoints that store no root joint used it."""
 HEAD_JOINT = "Head"
 """The joint whose forward direction defines a sequence's facing (``normalize_facing``)."""
 FACING_SMOOTH_SIGMA = 4.0
@@ -171,13 +182,13 @@ def _root_from_world(world_rot: np.ndarray, world_pos: np.ndarray, j: int) -> tu
     return pos, yaw
 
 
-def root_trajectory(motion: Motion) -> tuple[np.ndarray, np.ndarray]:
+def root_trajectory(motion: Motion, root_joint: str = ROOT_JOINT) -> tuple[np.ndarray, np.ndarray]:
     """The character root per frame: (positions (F, 3) on y = 0, unwrapped yaw (F,) rad about +Y).
 
     ``features_to_motion(motion_to_features(m), skel, start_position=pos[0], start_yaw=yaw[0])``
     puts the motion back where it was.
     """
-    j = _joint(motion.skeleton, ROOT_JOINT, "the character root")
+    j = _joint(motion.skeleton, root_joint, "the character root")
     wr, wp = forward_kinematics(quat_normalize(motion.rotations), motion.positions, motion.skeleton.parents)
     return _root_from_world(wr, wp, j)
 
@@ -185,15 +196,16 @@ def root_trajectory(motion: Motion) -> tuple[np.ndarray, np.ndarray]:
 # --- features ---------------------------------------------------------------------------------------
 
 
-def motion_to_features(motion: Motion) -> np.ndarray:
-    """(F, 6 + 15 J) float32 features of a motion (layout and difference scheme: module docstring)."""
+def motion_to_features(motion: Motion, root_joint: str = ROOT_JOINT) -> np.ndarray:
+    """(F, 6 + 15 J) float32 features of a motion (layout and difference scheme: module docstring), the root
+    defined by ``root_joint`` (a model reads features with the root it was trained on: ModelConfig.root_joint)."""
     skel, fps = motion.skeleton, float(motion.fps)
     n = motion.n_frames
     if n == 0:
         raise ValueError("cannot compute pose features of a motion with no frames")
     if not (np.isfinite(motion.positions).all() and np.isfinite(motion.rotations).all()):
         raise ValueError("motion holds non-finite positions or rotations")
-    j_root = _joint(skel, ROOT_JOINT, "the character root")
+    j_root = _joint(skel, root_joint, "the character root")
     rot = quat_normalize(motion.rotations)
     wr, wp = forward_kinematics(rot, motion.positions, skel.parents)
     root_pos, yaw = _root_from_world(wr, wp, j_root)

@@ -190,11 +190,12 @@ def load_style_motion(clip, frame_range=None, skeleton: Skeleton | None = None, 
     return normalize_facing(motion)
 
 
-def style_features(clip, frame_range=None, skeleton: Skeleton | None = None) -> np.ndarray:
-    """(Ts, D) unnormalised pose features of a style example (see load_style_motion)."""
-    from .features import motion_to_features
+def style_features(clip, frame_range=None, skeleton: Skeleton | None = None, root_joint: str | None = None) -> np.ndarray:
+    """(Ts, D) unnormalised pose features of a style example (see load_style_motion), rooted at root_joint
+    (default features.ROOT_JOINT; pass the model's ModelConfig.root_joint)."""
+    from .features import ROOT_JOINT, motion_to_features
 
-    return motion_to_features(load_style_motion(clip, frame_range, skeleton))
+    return motion_to_features(load_style_motion(clip, frame_range, skeleton), root_joint or ROOT_JOINT)
 
 
 # ---------------------------------------------------------------------------------------- embeddings
@@ -212,7 +213,7 @@ def style_embedding(loaded, style: StyleSpec, temperature: float = 1.0, generato
     if style.label is not None:
         e = loaded.label_embedding(style.label).to(_model_device(loaded.model))
     else:
-        feats = style_features(style.clip, style.frame_range, loaded.skeleton)
+        feats = style_features(style.clip, style.frame_range, loaded.skeleton, loaded.config.root_joint)
         dev = _model_device(loaded.model)
         x = torch.as_tensor(np.asarray(loaded.stats.normalize(feats), dtype=np.float32), device=dev)[None]
         t = float(temperature)
@@ -589,5 +590,5 @@ def _first_pose_seed(first_pose, loaded, S: int) -> torch.Tensor:
         np.repeat(motion.positions[:1], S, axis=0),
         np.repeat(motion.rotations[:1], S, axis=0),
     )
-    feats = motion_to_features(normalize_facing(still))
+    feats = motion_to_features(normalize_facing(still), loaded.config.root_joint)
     return torch.as_tensor(np.asarray(loaded.stats.normalize(feats), dtype=np.float32), device=_model_device(loaded.model))

@@ -72,7 +72,7 @@ def test_layout_matches_zeroeggs():
         "vel": (681, 906),
         "angvel": (906, 1131),
     }
-    assert F.ROOT_JOINT == "Spine2"
+    assert F.ROOT_JOINT == "Hips" and F.ZEGGS_ROOT_JOINT == "Spine2"
 
 
 def test_shape_dtype_and_single_frame():
@@ -101,6 +101,27 @@ def test_round_trip_world_positions_exact():
     assert np.abs(quat_to_matrix(wr1) - quat_to_matrix(wr0)).max() < 1e-5
     # the root is on the ground and follows the trajectory it was built from
     assert np.allclose(pos[:, 1], 0) and np.ptp(yaw) > 1.0
+
+
+def test_swaying_on_planted_hips_leaves_the_hips_root_still():
+    """A speaker who sways the spine over hips that stay put: rooted at the Hips every root velocity is exactly
+    zero (noise in a generated root velocity integrates into drift of the whole body, planted feet included),
+    rooted at ZeroEGGS's Spine2 the root follows the sway. Both round-trip exactly."""
+    n = 240
+    m = _standing(n)
+    t = np.arange(n) / FPS
+    for name, amp in (("Spine", 0.06), ("Spine1", 0.05), ("Spine2", 0.05)):
+        sway = np.stack([0.5 * amp * np.sin(2.1 * t), amp * np.sin(1.3 * t + 1), amp * np.sin(1.7 * t)], -1)
+        j = m.skeleton.index(name)
+        m.rotations[:, j] = quat_mul(m.rotations[:, j], axis_angle_to_quat(sway))
+    sl = F.feature_slices(J)
+    hips, chest = F.motion_to_features(m), F.motion_to_features(m, F.ZEGGS_ROOT_JOINT)
+    assert np.abs(hips[:, :6]).max() == 0.0
+    assert np.abs(chest[:, sl["root_vel"]]).max() > 1.0 and np.abs(chest[:, sl["root_angvel"]]).max() > 0.02
+    for root in (F.ROOT_JOINT, F.ZEGGS_ROOT_JOINT):
+        pos, yaw = F.root_trajectory(m, root)
+        back = F.features_to_motion(F.motion_to_features(m, root), m.skeleton, start_position=pos[0], start_yaw=yaw[0])
+        assert np.abs(_world_pos(back) - _world_pos(m)).max() < 1e-3, root
 
 
 def test_reencoding_reproduces_features_from_any_start():
@@ -317,7 +338,7 @@ def test_wrong_width_or_skeleton_is_named():
     no_root = Skeleton(["Hips", "Spine"], [-1, 0], [[0, 90, 0], [0, 20, 0]])
     m = Motion.from_root(no_root, FPS, np.zeros((3, 3)), np.tile([1.0, 0, 0, 0], (3, 2, 1)))
     with pytest.raises(SkeletonError, match="Spine2"):
-        F.motion_to_features(m)
+        F.motion_to_features(m, F.ZEGGS_ROOT_JOINT)
 
 
 # --- consistency with the real dataset's statistics ------------------------------------------------
@@ -327,7 +348,7 @@ def test_mean_pose_features_match_zeroeggs_stats(zeggs_dir):
     stats = np.load(zeggs_dir / "stats.npz")
     mean = stats["anim_input_mean"][:1131].astype(np.float64)
     assert np.allclose(stats["anim_output_mean"], mean, atol=1e-5)
-    f = F.motion_to_features(_standing(30))[15].astype(np.float64)
+    f = F.motion_to_features(_standing(30), F.ZEGGS_ROOT_JOINT)[15].astype(np.float64)
     sl = F.feature_slices(J)
     pos, mpos = f[sl["pos"]].reshape(J, 3), mean[sl["pos"]].reshape(J, 3)
     assert np.abs(pos[1:] - mpos[1:]).max() < 1e-2

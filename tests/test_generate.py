@@ -263,6 +263,27 @@ def test_style_range_and_skeleton_checks(tiny, style_clip):
     assert "73 joint(s) missing" in str(ei.value) and "Spine1" in str(ei.value)
 
 
+def test_style_example_is_read_with_the_models_root_joint(tmp_path):
+    """A model trained on features rooted at Spine2 (ZeroEGGS's, all checkpoints from before the root was stored)
+    embeds the example from Spine2-rooted features, one trained on Hips from Hips-rooted ones."""
+    from gesture_core.features import motion_to_features, normalize_facing
+    from gesture_core.generate import style_embedding
+
+    path, *_ = make_tiny(tmp_path / "t.safetensors")
+    loaded = load_checkpoint(path)
+    sway = gesture_motion(120, joint="Spine1", amp=0.2)  # the chest sways over still hips
+    want = {}
+    for root in ("Hips", "Spine2"):
+        x = torch.as_tensor(np.asarray(loaded.stats.normalize(motion_to_features(normalize_facing(sway), root)),
+                                       dtype=np.float32))[None]
+        want[root] = loaded.model.encode_style(x, sample=False)[0][0]
+    assert (want["Hips"] - want["Spine2"]).abs().max() > 1e-4  # the two roots do give different inputs
+    for root in ("Hips", "Spine2"):
+        loaded.config.root_joint = root
+        got = style_embedding(loaded, StyleSpec(clip=sway), temperature=0.0)
+        assert torch.allclose(got, want[root], atol=1e-5), root
+
+
 def test_style_clip_at_other_frame_rate_is_resampled(tiny):
     m30 = gesture_motion(60)
     m30 = Motion(m30.skeleton, 30, m30.positions, m30.rotations)

@@ -506,7 +506,7 @@ def test_style_prior_gives_the_wiener_estimate_each_styles_posture_and_energy():
     target = (pose @ m.dit.basis.T).expand_as(still)
     assert ((still - target) ** 2).mean() < 0.25 * ((marginal - target) ** 2).mean()
     assert torch.diff(still, dim=1).pow(2).mean() < 0.1 * torch.diff(marginal, dim=1).pow(2).mean()  # less motion
-    _, gains = m.dit.prior_terms(e, None, w // 2 + 3)
+    _, gains, _ = m.dit.prior_terms(e, None, w // 2 + 3)
     assert gains.shape == (3, w // 2 + 3, k)  # any window length
     # gradient reaches the prior through x0_hat
     m.train()
@@ -667,9 +667,120 @@ def test_band_axes_around_each_take_keep_the_posture_apart_from_the_arms():
     assert drift["take"] < 1.5 * truth < drift["pooled"] / 2, (drift, truth)
 
 
+def _factored_dit(k, w, rank, style_dim=3, seed=0):
+    from gesture_core.models.dit import GestureDiT
+
+    torch.manual_seed(seed)
+    return GestureDiT(k, 4, hidden=16, depth=1, heads=2, patch=4, frame_dim=8, latent_dim=k, psd_frames=w,
+                      style_dim=style_dim, band_prior=True, prior_rank=rank).eval()
+
+
+def _prior_draws(dit, style, n, count, seed):
+    """(count, n, P) exact draws from the style-conditioned prior: coefficients D^1/2 (eps + U eta)."""
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        mean, log_gain, factor = dit.prior_terms(style.expand(count, -1), None, n)
+        d = dit.spectra(n, torch.float32)[None] * log_gain.exp()
+        c = torch.randn(count, n, dit.latent_dim, generator=g)
+        if factor is not None:
+            c = c + (factor @ torch.randn(count, n, factor.shape[-1], 1, generator=g))[..., 0]
+        return (dit.dct_coefs(d.sqrt() * c, inverse=True) + mean) @ dit.basis.T
+
+
+def test_prior_factor_gives_the_full_covariance_estimate_and_likelihood():
+    """prior_rank: the Wiener estimate and the likelihood are those of the Gaussian whose covariance on each band's
+    axes is D^1/2 (I + U U^T) D^1/2, computed here with the full matrices; at rank 0 the prior is unchanged."""
+    w, k = 16, 3
+    x = torch.nn.functional.avg_pool1d(torch.randn(60 * k, 1, w + 3), 4, 1).view(60, k, w).transpose(1, 2)
+    dit = _factored_dit(k, w, rank=2)
+    dit.fit_basis(x, takes=torch.arange(60) // 6)
+    with torch.no_grad():
+        dit.prior.weight.normal_(0, 0.05)
+        dit.prior_factor.weight.normal_(0, 0.1)
+    e, ab = torch.randn(1, 3), torch.tensor([0.4])
+    x_t = torch.randn(1, w, k)
+    with torch.no_grad():
+        mean, log_gain, factor = dit.prior_terms(e, None, w)
+        d = (dit.spectra(w, torch.float32)[None] * log_gain.exp())[0]  # (n, k)
+        y = dit.dct_coefs(x_t @ dit.basis - ab.sqrt() * mean)[0]
+        est = []
+        for j in range(w):
+            cov = d[j].sqrt()[:, None] * (torch.eye(k) + factor[0, j] @ factor[0, j].T) * d[j].sqrt()[None]
+            est.append(ab.sqrt() * cov @ torch.linalg.solve(ab * cov + (1 - ab) * torch.eye(k), y[j]))
+        want = (dit.dct_coefs(torch.stack(est)[None], inverse=True) + mean) @ dit.basis.T
+        assert torch.allclose(dit.wiener(x_t, ab, e), want, atol=1e-5)
+        x0 = x[:1]
+        c, c0 = dit.dct_coefs(x0 @ dit.basis - mean)[0], dit.dct_coefs(x0 @ dit.basis)[0]
+        s = dit.spectra(w, torch.float32)
+        nll = 0.0
+        for j in range(w):
+            cov = d[j].sqrt()[:, None] * (torch.eye(k) + factor[0, j] @ factor[0, j].T) * d[j].sqrt()[None]
+            nll += c[j] @ torch.linalg.solve(cov, c[j]) + torch.logdet(cov) - (c0[j] ** 2 / s[j] + s[j].log()).sum()
+        assert abs(float(dit.prior_nll(x0, e)) - float(0.5 * nll / (w * k))) < 1e-4
+    plain = _factored_dit(k, w, rank=0)
+    assert not hasattr(plain, "prior_factor") and plain.prior_terms(e, None, w)[2] is None
+
+
+def _one_handed_takes(n_takes, per_take, w, seed):
+    """Windows (n, W, 2) of two mirrored features (a left and a right hand), and each window's take and dominant
+    side (+1: feature 1): in every take one hand gestures and the other barely moves, a smaller gesture of both
+    hands together runs through all of them, and the second half of the takes mirrors the first."""
+    g = torch.Generator().manual_seed(seed)
+    n = n_takes // 2 * per_take
+    side = torch.tensor([1.0, -1.0]).repeat(n_takes // 4).repeat_interleave(per_take)
+    motion = torch.nn.functional.avg_pool1d(torch.randn(3 * n, 1, w + 5, generator=g), 6, 1).view(n, 3, w)
+    busy, quiet, both = motion[:, 0], 0.1 * motion[:, 1], 0.3 * motion[:, 2]
+    right = (side > 0)[:, None]
+    x = torch.stack([torch.where(right, quiet, busy), torch.where(right, busy, quiet)], -1) + both[..., None]
+    return torch.cat([x, x.flip(-1)]), torch.arange(n_takes).repeat_interleave(per_take), torch.cat([side, -side])
+
+
+def test_prior_factor_lets_one_hand_gesture_while_the_other_rests():
+    """Fitted by maximum likelihood on mirrored one-handed takes (the style embedding says which hand), a rank-1
+    factor gives the resting hand a small fraction of the busy hand's variance; per-axis gains alone (rank 0)
+    cannot, since the fitted axes are the hands' sum and difference, whose variances are the same for either hand."""
+    w = 16
+    x, takes, side = _one_handed_takes(40, 8, w, seed=0)
+    e = torch.stack([side, torch.ones_like(side), torch.zeros_like(side)], -1)  # (n, style_dim)
+    ratio, nll = {}, {}
+    for rank in (0, 1):
+        dit = _factored_dit(2, w, rank)
+        dit.fit_basis(x, takes=takes)
+        axes = dit.basis @ dit.band_rot[1]  # (features, axes)
+        assert float((axes[0].abs() - axes[1].abs()).abs().max()) < 0.05  # sum and difference of the two hands
+        opt = torch.optim.Adam([p for n_, p in dit.named_parameters() if n_.startswith("prior")], lr=0.01)
+        for _ in range(300):
+            loss = dit.prior_nll(x, e)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+        draws = _prior_draws(dit, torch.tensor([[1.0, 1.0, 0.0]]), w, 400, seed=1)
+        var = (draws - draws.mean((0, 1))).pow(2).mean((0, 1))
+        ratio[rank] = float(var[0] / var[1])  # resting hand / busy hand
+        held, _, hside = _one_handed_takes(20, 8, w, seed=2)
+        he = torch.stack([hside, torch.ones_like(hside), torch.zeros_like(hside)], -1)
+        nll[rank] = float(dit.prior_nll(held, he).detach())
+    assert ratio[1] < 0.25 and ratio[0] > 0.6, ratio
+    assert nll[1] < nll[0] - 0.2, nll
+
+
 def test_band_axes_is_checked_and_old_checkpoints_keep_pooled_axes():
     with pytest.raises(ConfigError, match="band_axes"):
         ModelConfig.preset("tiny", band_axes="per_style")
     stored = {k: v for k, v in ModelConfig.preset("fast").to_dict().items() if k != "band_axes"}
     assert ModelConfig.from_checkpoint_dict(stored).band_axes == "pooled"
     assert ModelConfig().band_axes == "take"
+    with pytest.raises(ConfigError, match="prior_rank"):
+        ModelConfig.preset("tiny", prior_rank=2)  # the tiny preset has no style prior
+    stored = {k: v for k, v in ModelConfig.preset("fast").to_dict().items() if k != "prior_rank"}
+    assert ModelConfig.from_checkpoint_dict(stored).prior_rank == 0
+
+
+def test_root_joint_is_checked_and_old_checkpoints_read_the_zeggs_root():
+    """Checkpoints written before the root joint was stored read their style examples rooted at ZeroEGGS's Spine2,
+    the features they were trained on."""
+    with pytest.raises(ConfigError, match="root_joint"):
+        ModelConfig.preset("tiny", root_joint="")
+    stored = {k: v for k, v in ModelConfig.preset("fast").to_dict().items() if k != "root_joint"}
+    assert ModelConfig.from_checkpoint_dict(stored).root_joint == "Spine2"
+    assert ModelConfig().root_joint == "Hips"

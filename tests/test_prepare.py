@@ -240,3 +240,25 @@ def test_cli_reports_error(tmp_path, capsys):
 
     assert main(["--src", str(tmp_path / "nowhere"), "--out", str(tmp_path / "o")]) == 2
     assert "nowhere" in capsys.readouterr().err
+
+
+def test_root_joint_is_recorded_and_selectable(prepared, tmp_path):
+    """The features' root joint is written to index.json (default Hips); --root-joint Spine2 gives ZeroEGGS's own
+    features: the same motion (world positions agree), other root channels. An unknown joint is named."""
+    from gesture_core.errors import ConfigError
+    from gesture_core.features import ZEGGS_ROOT_JOINT, features_to_motion, motion_to_features
+    from gesture_core.skeleton import zeggs
+    from training.prepare_zeggs import main, prepare
+
+    src, out, index = prepared
+    assert index["root_joint"] == "Hips"
+    assert main(["--src", str(src), "--out", str(tmp_path / "z"), "--root-joint", ZEGGS_ROOT_JOINT]) == 0
+    other = json.loads((tmp_path / "z" / "index.json").read_text())
+    assert other["root_joint"] == ZEGGS_ROOT_JOINT
+    take = next(t for t in index["takes"] if not t["mirrored"])
+    a = np.load(out / "motion.npy")[take["start"] : take["end"]]
+    b = np.load(tmp_path / "z" / "motion.npy")[take["start"] : take["end"]]
+    assert np.abs(a[:, :6] - b[:, :6]).max() > 0.1
+    assert np.abs(motion_to_features(features_to_motion(b, zeggs())) - a).max() < 2e-3  # the same motion
+    with pytest.raises(ConfigError, match="Pelvis"):
+        prepare(src, tmp_path / "bad", root_joint="Pelvis", log=lambda *a: None)

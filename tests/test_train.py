@@ -48,6 +48,7 @@ def test_few_steps_checkpoint_loadable(prepared_dir, tmp_path):
     assert json.loads((run / "latest.json").read_text()) == {"prefix": "ckpt_0000006", "step": 6}
     loaded = load_checkpoint(run / "final.safetensors")
     assert loaded.stats.mean.shape == (1131,)
+    assert loaded.config.root_joint == "Hips"  # the corpus' root: style examples are read with it
     assert sorted(loaded.labels) == ["Happy", "Neutral", "Sad"]  # the train split's styles
     assert loaded.label_embedding("Happy").shape == (loaded.config.d_style,)
     assert set(loaded.audio_stats) == {"mel", "energy", "raw"}
@@ -170,6 +171,26 @@ def test_unknown_config_keys(tmp_path):
 
         LossWeights.from_dict(load_config(TINY, ["loss.klx=3"])["loss"])
     assert main(["--config", str(TINY), "nope=2"]) == 2
+
+
+def test_model_takes_the_root_joint_of_its_corpus(prepared_dir, tmp_path):
+    """The model's root joint comes from the prepared corpus (a corpus from before it was recorded: ZeroEGGS's
+    Spine2); a model.root_joint that contradicts the corpus is refused, naming both."""
+    from gesture_core.errors import ConfigError
+    from training.train import build_model_config, data_root_joint
+
+    cfg = _cfg(prepared_dir, tmp_path / "r")
+    assert data_root_joint(build_model_config(cfg), cfg).root_joint == "Hips"
+    old = tmp_path / "old"
+    old.mkdir()
+    index = json.loads((prepared_dir / "index.json").read_text())
+    del index["root_joint"]
+    (old / "index.json").write_text(json.dumps(index))
+    cfg = _cfg(old, tmp_path / "r")
+    assert data_root_joint(build_model_config(cfg), cfg).root_joint == "Spine2"
+    cfg = _cfg(prepared_dir, tmp_path / "r", 'model.root_joint="Spine2"')
+    with pytest.raises(ConfigError, match="root_joint = 'Spine2'.*rooted at 'Hips'"):
+        data_root_joint(build_model_config(cfg), cfg)
 
 
 def test_config_files_parse():

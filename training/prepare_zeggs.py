@@ -15,7 +15,7 @@ half-written corpus behind):
 - ``mel.npy`` (M, 80), ``energy.npy`` (M, 1), ``raw.npy`` (M, 267) float32 audio features
 - ``stats.npz``    FeatureStats arrays (mean, std) of the pose features, no pickled objects
 - ``audio_stats.npz`` per audio kind ``KIND.mean`` / ``KIND.std`` (training split)
-- ``index.json``   format version, skeleton, labels, and per take: name, source files, style,
+- ``index.json``   format version, skeleton, root joint of the features (``--root-joint``), labels, and per take: name, source files, style,
   label index, split, mirrored, motion [start, end), audio [audio_start, audio_end); plus
   per-style frame ranges per split.
 
@@ -38,7 +38,7 @@ from pathlib import Path
 
 import numpy as np
 
-from gesture_core.errors import DatasetError, GestureError
+from gesture_core.errors import ConfigError, DatasetError, GestureError
 from gesture_core.motion import Motion
 from gesture_core.skeleton import Skeleton, zeggs, zeggs_labels
 
@@ -172,7 +172,7 @@ def _check_lengths(n_motion: int, n_audio: int, path: Path, max_s: float, max_fr
     return min(n_motion, n_audio)
 
 
-def process_take(row: TakeRow, canon: Skeleton, max_s: float, max_frac: float):
+def process_take(row: TakeRow, canon: Skeleton, max_s: float, max_frac: float, root_joint: str = "Hips"):
     """(features, mirrored features, audio feature dict) for one take, trimmed to a common length."""
     from gesture_core import audio as gaudio
     from gesture_core.bvh import read_bvh
@@ -194,8 +194,8 @@ def process_take(row: TakeRow, canon: Skeleton, max_s: float, max_frac: float):
         raise DatasetError(row.bvh, f"take has only {n} frames")
     motion = motion.slice(0, n)
     motion = normalize_facing(motion)
-    feats = np.asarray(motion_to_features(motion), dtype=np.float32)
-    feats_m = np.asarray(motion_to_features(mirror(motion)), dtype=np.float32)
+    feats = np.asarray(motion_to_features(motion, root_joint), dtype=np.float32)
+    feats_m = np.asarray(motion_to_features(mirror(motion), root_joint), dtype=np.float32)
     af = gaudio.compute_features(wave, sr=gaudio.SAMPLE_RATE, fps=FPS, n_frames=n)
     audio = {k: np.asarray(af.as_array(k), dtype=np.float32).reshape(n, -1) for k in AUDIO_KINDS}
     for name, arr in [("motion", feats), ("mirrored motion", feats_m)] + list(audio.items()):
@@ -221,14 +221,21 @@ def _concat_to_npy(path: Path, parts: list[Path]) -> int:
 
 
 def prepare(src, out, max_mismatch_s: float = MAX_MISMATCH_S, max_mismatch_frac: float = MAX_MISMATCH_FRAC,
-            log=print) -> dict:
-    """Prepare the dataset at ``src`` into ``out`` (replaced atomically); returns the index dict."""
-    from gesture_core.features import FeatureStats, feature_size
+            log=print, root_joint: str | None = None) -> dict:
+    """Prepare the dataset at ``src`` into ``out`` (replaced atomically); returns the index dict.
+
+    root_joint: the joint that defines the features' root (default features.ROOT_JOINT, Hips; "Spine2" gives
+    ZeroEGGS's own processed features)."""
+    from gesture_core.features import ROOT_JOINT, FeatureStats, feature_size
+
+    root_joint = root_joint or ROOT_JOINT
 
     src, out = Path(src), Path(out)
     info, clean = find_layout(src)
     rows = read_info(info, clean)
     canon = zeggs()
+    if root_joint not in canon.names:
+        raise ConfigError(f"--root-joint {root_joint!r} is not a joint of the ZeroEGGS skeleton")
     labels = zeggs_labels()
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.parent / f".{out.name}.tmp-{os.getpid()}"
@@ -241,7 +248,7 @@ def prepare(src, out, max_mismatch_s: float = MAX_MISMATCH_S, max_mismatch_frac:
         m_at = a_at = 0
         t0 = time.time()
         for i, row in enumerate(rows):
-            feats, feats_m, audio = process_take(row, canon, max_mismatch_s, max_mismatch_frac)
+            feats, feats_m, audio = process_take(row, canon, max_mismatch_s, max_mismatch_frac, root_joint)
             n = len(feats)
             for k in AUDIO_KINDS:
                 p = parts_dir / f"{k}_{i:04d}.npy"
@@ -303,6 +310,7 @@ def prepare(src, out, max_mismatch_s: float = MAX_MISMATCH_S, max_mismatch_frac:
             "n_audio_frames": a_at,
             "labels": labels,
             "skeleton": canon.to_dict(),
+            "root_joint": root_joint,
             "source": str(src.resolve()),
             "takes": takes,
             "style_ranges": styles,
@@ -326,9 +334,12 @@ def main(argv=None) -> int:
     ap.add_argument("--out", required=True, help="output folder (replaced atomically)")
     ap.add_argument("--max-mismatch-s", type=float, default=MAX_MISMATCH_S)
     ap.add_argument("--max-mismatch-frac", type=float, default=MAX_MISMATCH_FRAC)
+    ap.add_argument("--root-joint", default=None,
+                    help="joint whose ground projection and facing define the features' root (default Hips; "
+                    "Spine2 = ZeroEGGS's processed features)")
     args = ap.parse_args(argv)
     try:
-        index = prepare(args.src, args.out, args.max_mismatch_s, args.max_mismatch_frac)
+        index = prepare(args.src, args.out, args.max_mismatch_s, args.max_mismatch_frac, root_joint=args.root_joint)
     except GestureError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

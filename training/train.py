@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import copy
 import csv
+import dataclasses
 import json
 import math
 import os
@@ -117,6 +118,20 @@ def load_config(path, overrides=()) -> dict:
         if not isinstance(cfg[k], int) or cfg[k] < 1:
             raise ConfigError(f"{k} must be a positive integer, got {cfg[k]!r}")
     return cfg
+
+
+def data_root_joint(mcfg, cfg: dict):
+    """mcfg with the root joint of the prepared corpus' features (index.json; older corpora: ZeroEGGS's Spine2), so
+    the checkpoint reads style examples as the model saw its data; a contradicting model.root_joint is an error."""
+    from gesture_core.features import ZEGGS_ROOT_JOINT
+    from training.dataset import load_index
+
+    root = load_index(cfg["data"]).get("root_joint", ZEGGS_ROOT_JOINT)
+    asked = cfg["model"].get("root_joint")
+    if asked is not None and asked != root:
+        raise ConfigError(f"model.root_joint = {asked!r}, but the features in {cfg['data']} are rooted at {root!r} "
+                          "(prepare the corpus with --root-joint to change it)")
+    return dataclasses.replace(mcfg, root_joint=root)
 
 
 def build_model_config(cfg: dict):
@@ -370,7 +385,7 @@ def train(cfg: dict, resume: bool = False, command: list[str] | None = None) -> 
         out.mkdir(parents=True, exist_ok=True)
 
     # --- model, diffusion, data
-    mcfg = build_model_config(cfg)
+    mcfg = data_root_joint(build_model_config(cfg), cfg)
     weights = LossWeights.from_dict(cfg["loss"])
     torch.manual_seed(cfg["seed"])
     model = GestureModel(mcfg).to(device)

@@ -182,6 +182,9 @@ PRIOR_GAIN_BOUND = 4.0  # |log gain| <= 4: a style's power per band between 1/55
 # The prior's linear output is multiplied by this, i.e. the head learns 10x faster than the rest under Adam: at
 # the model's rate the gains moved 0.002 per step, measured, where a still style needs about -3
 PRIOR_RATE = 10.0
+# With prior_rank r: the factor U (k, r) per band is bounded to +-4 per entry; initial entries ~0.01 * PRIOR_RATE
+PRIOR_FACTOR_BOUND = 4.0
+PRIOR_FACTOR_INIT = 0.01
 # Frames (odd) of the per-direction kernel that smooths the speech prior's mean: 1 s at 60 fps, the span of a
 # beat stroke from its rise to the end of its fall
 SPEECH_KERNEL = 61
@@ -220,6 +223,7 @@ class GestureDiT(nn.Module):
         style_dim: int = 0,
         speech_prior: bool = False,
         band_prior: bool = False,
+        prior_rank: int = 0,
     ):
         super().__init__()
         self.pose_dim, self.patch, self.hidden, self.pos_kind = pose_dim, patch, hidden, pos_embed
@@ -250,6 +254,9 @@ class GestureDiT(nn.Module):
         self.style_dim, self.speech_prior = style_dim, bool(speech_prior)
         if style_dim:  # style -> (mean, one log gain per band) per basis direction, see prior_terms()
             self.prior = nn.Linear(style_dim, latent_dim * (1 + len(PRIOR_BANDS)))
+        self.prior_rank = int(prior_rank) if (style_dim and self.band_prior) else 0
+        if self.prior_rank:  # style -> a low-rank correlation between each band's axes, see prior_terms()
+            self.prior_factor = nn.Linear(style_dim, len(PRIOR_BANDS) * latent_dim * self.prior_rank)
         if speech_prior:  # c_t -> a mean that moves with the speech, see prior_terms()
             self.prior_speech = nn.Linear(cond_dim, latent_dim)
             self.speech_kernel = nn.Conv1d(latent_dim, latent_dim, SPEECH_KERNEL, padding=SPEECH_KERNEL // 2,
@@ -328,37 +335,59 @@ class GestureDiT(nn.Module):
         directions are each band's principal axes (fit_basis), orthonormal, so the noise stays white there too. So slow,
         large motion passes, and jitter the data never show is removed. Given a style (B, style_dim) and/or
         the per-frame condition (B, T, cond_dim), the prior is theirs (see `prior_terms`): the filter works on
-        x0 - m around the prior's mean, with S scaled per band."""
+        x0 - m around the prior's mean, with S scaled per band, and with prior_rank the axes of a band are
+        correlated through the style's factor (the same estimate with the full covariance, solved in r x r)."""
         n = x_t.shape[1]
         s = self.spectra(n, x_t.dtype)[None]  # (1, n, k)
         ab = ab.to(x_t.dtype).view(-1, 1, 1)
-        mean, log_gain = self.prior_terms(style, cond, n)
+        mean, log_gain, factor = self.prior_terms(style, cond, n)
         s = s * log_gain.exp()
         z = x_t @ self.basis - ab.sqrt() * mean
-        return (self.spectral_gain(z, ab.sqrt() * s / (ab * s + 1 - ab)) + mean) @ self.basis.T
+        if factor is None:
+            return (self.spectral_gain(z, ab.sqrt() * s / (ab * s + 1 - ab)) + mean) @ self.basis.T
+        # coefficients y = sqrt(ab) x + sqrt(1-ab) n with x ~ N(0, D^1/2 (I + U U^T) D^1/2), D = diag(s):
+        # E[x | y] = sqrt(ab) D^1/2 (I + U U^T) A^-1 D^-1/2 y, A = L + ab U U^T, L = ab + (1 - ab) / s (Woodbury)
+        s = s.clamp_min(1e-12)
+        v = self.dct_coefs(z) / s.sqrt()
+        lam = ab + (1 - ab) / s
+        p = factor / lam[..., None]  # (B, n, k, r)
+        g = torch.eye(self.prior_rank, dtype=z.dtype, device=z.device) + ab[..., None] * (factor.transpose(-1, -2) @ p)
+        w = v / lam - ab * (p @ torch.linalg.solve(g, (p.transpose(-1, -2) @ v[..., None])))[..., 0]
+        est = ab.sqrt() * s.sqrt() * (w + (factor @ (factor.transpose(-1, -2) @ w[..., None]))[..., 0])
+        return (self.dct_coefs(est, inverse=True) + mean) @ self.basis.T
 
     def prior_terms(self, style: torch.Tensor | None, cond: torch.Tensor | None, n: int):
         """The Gaussian prior of x0's latent coordinates: (mean (B, 1 or n, k) in feature units, log spectrum gains
-        (B or 1, n, k) for the DCT coefficients of n frames). Zero-initialised parts give the marginal prior.
+        (B or 1, n, k) for the DCT coefficients of n frames, factor (B, n, k, r) or None). Zero-initialised parts
+        give the marginal prior.
 
         style (style_dim > 0): a mean posture and one gain per band of PRIOR_BANDS and direction (with band_prior:
         per axis of the band), linear in the style embedding, gains bounded to +-4 so one step cannot empty or
-        flood the filter. cond (speech_prior):
-        a mean that moves with the per-frame condition c_t, a linear map per frame smoothed over
-        SPEECH_KERNEL frames per direction, so the beats the speech implies are in the estimate itself."""
+        flood the filter. With prior_rank r, also a factor U (k, r) per band: the coefficients' covariance on the
+        band's axes is D^1/2 (I + U U^T) D^1/2 (D the scaled spectrum), a correlation between axes that follows
+        the style. Why: with mirrored training data every band's axes are symmetric and antisymmetric left/right
+        combinations, and per-axis gains cannot make one hand quiet and the other busy; that takes a covariance
+        between the two kinds of axes whose sign is the example's dominant hand.
+        cond (speech_prior): a mean that moves with the per-frame condition c_t, a linear map per frame smoothed
+        over SPEECH_KERNEL frames per direction, so the beats the speech implies are in the estimate itself."""
         k = self.latent_dim
         mean = torch.zeros((), device=self.basis.device)
         log_gain = torch.zeros(1, n, k, device=self.basis.device)
+        factor = None
         if style is not None and self.style_dim:
             b = style.shape[0]
-            out = PRIOR_RATE * self.prior(style.to(self.prior.weight.dtype)).view(b, 1 + len(PRIOR_BANDS), k)
+            style = style.to(self.prior.weight.dtype)
+            out = PRIOR_RATE * self.prior(style).view(b, 1 + len(PRIOR_BANDS), k)
             mean = out[:, :1] * self.basis_scale
             band = self.coef_bands(n, style.device)
             log_gain = (PRIOR_GAIN_BOUND * torch.tanh(out[:, 1:] / PRIOR_GAIN_BOUND))[:, band]
+            if self.prior_rank:
+                u = PRIOR_RATE * self.prior_factor(style).view(b, len(PRIOR_BANDS), k, self.prior_rank)
+                factor = (PRIOR_FACTOR_BOUND * torch.tanh(u / PRIOR_FACTOR_BOUND))[:, band]
         if cond is not None and self.speech_prior:
             h = self.prior_speech(cond.to(self.prior_speech.weight.dtype)).transpose(1, 2)  # (B, k, T)
             mean = mean + PRIOR_RATE * self.speech_kernel(h).transpose(1, 2) * self.basis_scale
-        return mean, log_gain
+        return mean, log_gain, factor
 
     def prior_nll(self, x0: torch.Tensor, style: torch.Tensor | None, cond: torch.Tensor | None = None) -> torch.Tensor:
         """Gaussian negative log-likelihood per coefficient of x0's (B, T, P) latent DCT coefficients under the
@@ -368,10 +397,19 @@ class GestureDiT(nn.Module):
         n = x0.shape[1]
         s = self.spectra(n, x0.dtype)[None].clamp_min(1e-8)  # float16 checkpoints store the smallest powers as 0
         z = x0 @ self.basis
-        mean, log_gain = self.prior_terms(style, cond, n)
+        mean, log_gain, factor = self.prior_terms(style, cond, n)
         coef, coef0 = self.dct_coefs(z - mean), self.dct_coefs(z)
         fitted = coef.pow(2) / (s * log_gain.exp()) + log_gain
-        return 0.5 * (fitted - coef0.pow(2) / s).mean()
+        nll = 0.5 * (fitted - coef0.pow(2) / s).mean()
+        if factor is None:
+            return nll
+        # covariance D^1/2 (I + U U^T) D^1/2: the quadratic form loses q^T U (I + U^T U)^-1 U^T q (q = D^-1/2 c),
+        # the log-determinant gains log det(I + U^T U), per coefficient vector of k values
+        q = coef / (s * log_gain.exp()).sqrt()
+        g = torch.eye(self.prior_rank, dtype=q.dtype, device=q.device) + factor.transpose(-1, -2) @ factor
+        uq = factor.transpose(-1, -2) @ q[..., None]  # (B, n, r, 1)
+        corr = (uq.transpose(-1, -2) @ torch.linalg.solve(g, uq))[..., 0, 0]
+        return nll + 0.5 * (torch.logdet(g) - corr).mean() / self.latent_dim
 
     def output_filter(self, z: torch.Tensor) -> torch.Tensor:
         """Keep the network's latent output (B, T, k) out of the frequencies the data never show: each
@@ -454,6 +492,9 @@ class GestureDiT(nn.Module):
         nn.init.zeros_(self.c_embedder[-1].weight)
         if self.style_dim:
             nn.init.zeros_(self.prior.weight)
+        if self.prior_rank:  # small, not zero: the likelihood is quadratic in the factor, so 0 is a saddle
+            nn.init.normal_(self.prior_factor.weight, std=PRIOR_FACTOR_INIT / math.sqrt(self.style_dim))
+            nn.init.zeros_(self.prior_factor.bias)
         if self.speech_prior:
             # the linear starts at zero (the marginal prior), the kernel as a normalised Gaussian (sigma 4 frames):
             # a zero kernel behind a zero linear would give neither a gradient

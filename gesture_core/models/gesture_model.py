@@ -31,6 +31,9 @@ class ModelConfig:
     """Every size and switch of the model; to_dict()/from_dict() round-trip it through checkpoint JSON."""
 
     pose_dim: int = 1131  # 6 + 15 * 75 ZeroEGGS features
+    # the joint that defines the features' character root (gesture_core.features.ROOT_JOINT: why Hips, not
+    # ZeroEGGS's Spine2); set by training from the prepared data, and style examples are read with it
+    root_joint: str = "Hips"
     # audio encoder
     audio_input: str = "mel_energy"  # time stream input: "raw" (267 samples / frame) or "mel_energy" (1 + n_mels)
     n_mels: int = 80
@@ -81,6 +84,9 @@ class ModelConfig:
     # with band_prior: "take" fits each band's axes on the coefficients around their take's mean (the variation the
     # style prior leaves), "pooled" around zero over all windows (GestureDiT.fit_basis's takes)
     band_axes: str = "take"
+    # > 0 (needs style_prior and band_prior): the style prior also reads a rank-r correlation between each band's
+    # axes from e (GestureDiT.prior_terms): what one-handed gesturing needs, which per-axis gains cannot give
+    prior_rank: int = 0
     # DiT
     hidden: int = 240
     depth: int = 4
@@ -150,6 +156,7 @@ class ModelConfig:
             ("seed_frames", 0 <= self.seed_frames < self.window, "must be in [0, window)"),
             ("basis_fit", self.basis_fit in ("block", "joint"), "must be 'block' or 'joint'"),
             ("band_axes", self.band_axes in ("take", "pooled"), "must be 'take' or 'pooled'"),
+            ("root_joint", isinstance(self.root_joint, str) and bool(self.root_joint), "must be a joint name"),
             ("output_floor", self.output_floor >= 0, "must be >= 0"),
             ("style_dropout", 0.0 <= self.style_dropout < 1.0, "must be in [0, 1)"),
             ("seed_prob", 0.0 <= self.seed_prob <= 1.0, "must be in [0, 1]"),
@@ -162,6 +169,8 @@ class ModelConfig:
              "needs prediction 'x0_wiener' and style_to_dit"),
             ("speech_prior", not self.speech_prior or self.prediction == "x0_wiener", "needs prediction 'x0_wiener'"),
             ("band_prior", not self.band_prior or self.latent_dim > 0, "needs latent_dim > 0"),
+            ("prior_rank", self.prior_rank >= 0 and (not self.prior_rank or (self.style_prior and self.band_prior)),
+             "must be >= 0, and > 0 needs style_prior and band_prior"),
         ]
         for name, ok, why in checks:
             if not ok:
@@ -187,7 +196,7 @@ class ModelConfig:
     # Keys that checkpoints written before they existed lack, with the value that rebuilds those models.
     ADDED_KEYS = {"latent_dim": 0, "basis_fit": "joint", "output_floor": 0.0, "style_to_dit": False,
                   "style_prior": False, "speech_prior": False, "band_prior": False,
-                  "band_axes": "pooled"}
+                  "band_axes": "pooled", "root_joint": "Spine2", "prior_rank": 0}
 
     @classmethod
     def from_checkpoint_dict(cls, d: dict) -> ModelConfig:
@@ -246,7 +255,7 @@ class GestureModel(nn.Module):
         self.dit = GestureDiT(
             cfg.pose_dim, cfg.c_dim, cfg.hidden, cfg.depth, cfg.heads, cfg.patch, cfg.frame_dim, cfg.mlp_ratio,
             cfg.dropout, cfg.pos_embed, cfg.max_frames, cfg.latent_dim, cfg.window, cfg.output_floor,
-            cfg.d_style if cfg.style_prior else 0, cfg.speech_prior, cfg.band_prior,
+            cfg.d_style if cfg.style_prior else 0, cfg.speech_prior, cfg.band_prior, cfg.prior_rank,
         )  # fmt: skip
         self.null_style = nn.Parameter(torch.zeros(cfg.d_style))
         self.diffusion = GaussianDiffusion(cfg.diffusion_steps, cfg.beta_start, cfg.beta_end, cfg.schedule)
