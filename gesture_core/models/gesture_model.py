@@ -85,7 +85,8 @@ class ModelConfig:
     # style prior leaves), "pooled" around zero over all windows (GestureDiT.fit_basis's takes)
     band_axes: str = "take"
     # > 0 (needs style_prior and band_prior): the style prior also reads a rank-r correlation between each band's
-    # axes from e (GestureDiT.prior_terms): what one-handed gesturing needs, which per-axis gains cannot give
+    # axes from e (GestureDiT.prior_terms): what one-handed gesturing needs, which per-axis gains cannot give.
+    # Bundled config: 4 (jitter -15%, style +2 of 52 clips; the hand asymmetry itself did not appear, issue 4)
     prior_rank: int = 0
     # DiT
     hidden: int = 240
