@@ -172,7 +172,7 @@ def _check_lengths(n_motion: int, n_audio: int, path: Path, max_s: float, max_fr
     return min(n_motion, n_audio)
 
 
-def process_take(row: TakeRow, canon: Skeleton, max_s: float, max_frac: float, root_joint: str = "Hips"):
+def process_take(row: TakeRow, canon: Skeleton, max_s: float, max_frac: float, root_joint: str):
     """(features, mirrored features, audio feature dict) for one take, trimmed to a common length."""
     from gesture_core import audio as gaudio
     from gesture_core.bvh import read_bvh
