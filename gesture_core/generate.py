@@ -15,7 +15,10 @@ How a clip is generated:
 - Style: an example clip (encoded by the model's style VAE; temperature scales the posterior spread, 0 =
   its mean), a stored label embedding, a blend of two styles (linear interpolation of embeddings), or a
   StyleSchedule whose per-frame embedding moves between keys with a smoothstep transition. Classifier-free
-  guidance mixes the noise predictions with the style and with the model's null style.
+  guidance mixes the noise predictions with the style and with the model's null style (`guidance`), and, for
+  models trained with audio dropout, with the speech and the model's null audio (`audio_guidance`):
+  eps = eps_c + (g_s - 1)(eps_c - eps_no_style) + (g_a - 1)(eps_c - eps_no_audio), one batched network
+  call per step for all the branches.
 - Determinism: one torch.Generator seeded from `seed` drives the diffusion noise, a second one the style
   sampling; on CPU the same seed gives the same motion bit for bit.
 """
@@ -432,6 +435,7 @@ def generate_result(
     cancel: Callable[[], bool] | None = None,
     device=None,
     eta: float = 0.0,
+    audio_guidance: float = 1.0,
 ) -> GenerationResult:
     """generate() plus the per-frame features and window layout (see the module docstring)."""
     from .features import features_to_motion
@@ -443,6 +447,9 @@ def generate_result(
     n_steps = check_steps(sampler, steps, int(diffusion.steps))
     if temperature < 0:
         raise ConfigError(f"temperature must be >= 0, got {temperature}")
+    if audio_guidance != 1.0 and not model.has_null_audio:
+        raise ConfigError(f"audio guidance {audio_guidance} needs a model trained with audio dropout; "
+                          f"{loaded.path or 'the given model'} was trained without it (ModelConfig.audio_dropout = 0)")
     W, S, kinds = _model_geometry(loaded.config)
     if style is None:
         raise ConfigError("a style is required (an example clip, a label, or a schedule)")
@@ -469,9 +476,11 @@ def generate_result(
     L = starts[-1] + W  # frames covered by the windows, cut to F at the end
     if cancel is not None and cancel():
         raise Cancelled("generation cancelled")
-    conds = [_window_condition(loaded, src, a, W, keys, schedule, dev, with_null=guidance != 1.0) for a in starts]
+    scales = [float(guidance), float(audio_guidance)]  # per null branch: no style, no audio
+    branches = [i for i, g in enumerate(scales) if g != 1.0]
+    conds = [_window_condition(loaded, src, a, W, keys, schedule, dev, nulls=branches) for a in starts]
     c_all = torch.cat([c for c, _ in conds])  # (n_windows, W, D_c)
-    c_null = torch.cat([cn for _, cn in conds]) if guidance != 1.0 else None
+    c_nulls = [torch.cat([cn[j] for _, cn in conds]) for j in range(len(branches))]  # per branch (n_windows, W, D_c)
     taper = torch.as_tensor(window_tapers(len(starts), W, J), dtype=c_all.dtype, device=dev)  # (n, W, 1)
     pin = None
     if seed_first is not None:  # the first pose is frame 0 of the clean estimate at every step
@@ -480,12 +489,15 @@ def generate_result(
         seed_full = torch.zeros(1, L, D, device=dev)
         seed_full[0, :S] = seed_first
 
-    def denoise(xs, t, c, cn):
-        """eps (B, W, D) for windows xs, with classifier-free guidance when cn is given."""
-        if cn is None:
+    def denoise(xs, t, c, cns):
+        """eps (B, W, D) for windows xs, guided against each null branch's condition in cns."""
+        if not cns:
             return model.denoise(xs, t, c)
-        eps_c, eps_u = model.denoise(torch.cat([xs, xs]), torch.cat([t, t]), torch.cat([c, cn])).chunk(2)
-        return cfg_mix(eps_u, eps_c, float(guidance))
+        k = 1 + len(cns)
+        eps_c, *eps_n = model.denoise(torch.cat([xs] * k), torch.cat([t] * k), torch.cat([c, *cns])).chunk(k)
+        if k == 2:
+            return cfg_mix(eps_n[0], eps_c, scales[branches[0]])
+        return eps_c + sum(cfg_mix(e_n, eps_c, scales[j]) - eps_c for j, e_n in zip(branches, eps_n))
 
     def model_fn(x_t, t):
         """eps for the whole clip (1, L, D): every window denoised (JOINT_BATCH at a time), the clean estimates
@@ -497,7 +509,7 @@ def generate_result(
                 raise Cancelled("generation cancelled")
             sl = slice(i, i + JOINT_BATCH)
             tt = t[:1].expand(xs[sl].shape[0])
-            est = diffusion.predict_x0(xs[sl], tt, denoise(xs[sl], tt, c_all[sl], None if c_null is None else c_null[sl]))
+            est = diffusion.predict_x0(xs[sl], tt, denoise(xs[sl], tt, c_all[sl], [cn[sl] for cn in c_nulls]))
             for a, w, e in zip(starts[sl], taper[sl], est):
                 x0[a : a + W] += w * e
         x0 = x0[None]
@@ -523,28 +535,29 @@ def generate_result(
 
 
 def generate(audio, style=None, checkpoint=None, seed=0, sampler="dpmpp", steps=None, guidance=1.0, temperature=1.0,
-             first_pose=None, progress=None, cancel=None, device=None, eta=0.0) -> Motion:
+             first_pose=None, progress=None, cancel=None, device=None, eta=0.0, audio_guidance=1.0) -> Motion:
     """Motion (75 joints, 60 fps, round(duration * 60) frames) for speech audio in a given style.
 
     audio: a file path, a 16 kHz waveform array or AudioFeatures. style: StyleSpec, StyleSchedule or a raw
     (D_s,) embedding. checkpoint: path, LoadedModel or None (bundled). sampler: ddpm | ddim | dpmpp;
-    steps: None = the sampler's default. guidance: classifier-free guidance scale on style (1 = none).
+    steps: None = the sampler's default. guidance: classifier-free guidance scale on style (1 = none);
+    audio_guidance: the same on the speech (models trained with audio dropout only).
     temperature: scales the style posterior's spread (0 = its mean). first_pose: BVH path or Motion whose
     first frame seeds window 0. progress(done, total) is called with increasing done; cancel() -> True
     raises Cancelled.
     """
     return generate_result(audio, style, checkpoint, seed, sampler, steps, guidance, temperature, first_pose,
-                           progress, cancel, device, eta).motion
+                           progress, cancel, device, eta, audio_guidance).motion
 
 
 # ------------------------------------------------------------------------------------------- helpers
 
 
 
-def _window_condition(loaded, src: _AudioSource, a: int, W: int, keys, schedule, dev, with_null=False):
-    """(c, c_null) (1, W, D_c) for frames a..a+W: audio encoded with context on both sides, then fused with the
-    style; a schedule mixes the conditions of its keys per frame. c_null (None unless with_null) uses the null
-    style, the unconditional branch of classifier-free guidance."""
+def _window_condition(loaded, src: _AudioSource, a: int, W: int, keys, schedule, dev, nulls=()):
+    """(c, c_nulls) (1, W, D_c) for frames a..a+W: audio encoded with context on both sides, then fused with the
+    style; a schedule mixes the conditions of its keys per frame. c_nulls: one condition per entry of nulls,
+    0 = the null style (same audio), 1 = the null audio (same style): the branches of classifier-free guidance."""
     m = AUDIO_CONTEXT
     feats = {}
     for kind, arr in src.window(a - m, a + W + m).items():
@@ -553,12 +566,19 @@ def _window_condition(loaded, src: _AudioSource, a: int, W: int, keys, schedule,
         feats[kind] = torch.as_tensor(np.asarray(arr, dtype=np.float32), device=dev)[None]
     model = loaded.model
     a_emb = model.encode_audio(feats)[:, m : m + W]
-    c_null = model.condition(a_emb, None) if with_null else None
+    c = _fused(model, a_emb, keys, schedule, a, W, dev)
+    nulls = [model.condition(a_emb, None) if j == 0 else _fused(model, model.drop_audio(a_emb, None), keys,
+                                                                  schedule, a, W, dev) for j in nulls]
+    return c, nulls
+
+
+def _fused(model, a_emb, keys, schedule, a: int, W: int, dev):
+    """The condition (1, W, D_c) of audio embedding a_emb (1, W, D_a) with the style of keys / schedule."""
     if schedule is None:
-        return model.condition(a_emb, keys[:1]), c_null
+        return model.condition(a_emb, keys[:1])
     w = schedule.weights(np.arange(a, a + W))  # (W, K)
     if np.allclose(w, w[:1]):
-        return model.condition(a_emb, torch.as_tensor(w[:1], dtype=keys.dtype, device=dev) @ keys), c_null
+        return model.condition(a_emb, torch.as_tensor(w[:1], dtype=keys.dtype, device=dev) @ keys)
     # Per-frame style embedding w(f) @ keys, fused exactly at anchor frames every SCHEDULE_ANCHOR frames and
     # interpolated linearly in between (the fusion takes one style vector per window, so each anchor's
     # embedding is fused over the whole window and only the frames near the anchor are kept).
@@ -573,7 +593,7 @@ def _window_condition(loaded, src: _AudioSource, a: int, W: int, keys, schedule,
     fi = torch.arange(W, device=dev)
     lo_t, hi_t = torch.as_tensor(lo, device=dev), torch.as_tensor(hi, device=dev)
     c = (1 - t) * cs[lo_t, fi] + t * cs[hi_t, fi]
-    return c[None], c_null
+    return c[None]
 
 
 def _first_pose_seed(first_pose, loaded, S: int) -> torch.Tensor:

@@ -318,6 +318,28 @@ def test_guidance(tiny, style_clip):
     np.testing.assert_allclose(other.features, g0.features, rtol=1e-4, atol=1e-3)
 
 
+def test_audio_guidance_guides_on_the_speech(tmp_path, style_clip, tiny):
+    path, *_ = make_tiny(tmp_path / "drop.safetensors", audio_dropout=0.2)
+    model = load_checkpoint(path)
+    wave, spec = speech_like(0.5), StyleSpec(clip=style_clip)
+    a1 = _gen(model, wave, spec, audio_guidance=1.0, temperature=0.0)
+    a0 = _gen(model, wave, spec, audio_guidance=0.0, temperature=0.0)
+    a3 = _gen(model, wave, spec, audio_guidance=3.0, temperature=0.0)
+    assert np.abs(a1.features - a0.features).mean() > 1e-3
+    assert np.abs(a3.features - a1.features).mean() > 1e-3
+    # audio guidance 0 is the model without speech: other speech gives the same motion
+    other = _gen(model, speech_like(0.5, seed=5, f0=120.0), spec, audio_guidance=0.0, temperature=0.0)
+    np.testing.assert_allclose(other.features, a0.features, rtol=1e-4, atol=1e-3)
+    # both guidances at once: one network call per window batch, the two corrections add up
+    both = _gen(model, wave, spec, audio_guidance=3.0, guidance=2.0, temperature=0.0)
+    style_only = _gen(model, wave, spec, guidance=2.0, temperature=0.0)
+    assert np.abs(both.features - style_only.features).mean() > 1e-3
+    assert np.abs(both.features - a3.features).mean() > 1e-3
+    # a model trained without audio dropout has no null audio: a clear error, not silent guidance
+    with pytest.raises(ConfigError, match="audio dropout"):
+        _gen(tiny, wave, spec, audio_guidance=2.0)
+
+
 def test_first_pose_seeds_the_start(tiny):
     from gesture_core.features import motion_to_features
 

@@ -153,6 +153,40 @@ def test_style_drop_uses_null(tiny):
     assert torch.allclose(tiny.condition(a, dropped)[0], tiny.condition(a[:1], None)[0], atol=1e-6)
 
 
+def test_audio_drop_uses_the_null_audio_frame():
+    torch.manual_seed(0)
+    m = GestureModel(ModelConfig.preset("tiny", audio_dropout=0.2)).eval()
+    for p in m.dit.parameters():  # make the output depend on c
+        if p.detach().abs().max() == 0:
+            p.data.normal_(0, 0.02)
+    batch = _batch(m.cfg)
+    batch["audio_drop"] = torch.tensor([True, False])
+    batch["t"], batch["noise"] = torch.tensor([300, 300]), torch.randn_like(batch["x0"])
+    batch["seed_mask"] = torch.zeros(2, m.cfg.window, 1)
+    other = dict(batch, audio=_audio(2, m.cfg.window, g=torch.Generator().manual_seed(9)))
+    outs = []
+    with torch.no_grad():
+        for b in (batch, other):
+            torch.manual_seed(2)  # the same style sample
+            outs.append(m.forward_train(b))
+    o1, o2 = outs
+    # the dropped row ignores its audio, the kept one does not
+    assert torch.allclose(o1["x0_hat"][0], o2["x0_hat"][0], atol=1e-6)
+    assert (o1["x0_hat"][1] - o2["x0_hat"][1]).abs().mean() > 1e-4
+    a = m.encode_audio(_audio(2, 16))
+    assert torch.equal(m.drop_audio(a, None), m.null_audio.expand_as(a))
+    # without audio dropout there is no null audio, and no silent stand-in for it
+    plain = GestureModel(ModelConfig.preset("tiny"))
+    assert "null_audio" not in plain.state_dict()
+    with pytest.raises(ConfigError, match="audio dropout"):
+        plain.drop_audio(a, None)
+    with pytest.raises(ConfigError, match="audio_dropout"):
+        ModelConfig.preset("tiny", audio_dropout=1.0)
+    assert ModelConfig.from_checkpoint_dict(plain.cfg.to_dict() | {"audio_dropout": 0.3}).audio_dropout == 0.3
+    old = {k: v for k, v in plain.cfg.to_dict().items() if k != "audio_dropout"}
+    assert ModelConfig.from_checkpoint_dict(old).audio_dropout == 0.0
+
+
 def test_cfg_model_fn_and_sampling_deterministic(tiny):
     tiny.eval()
     for p in tiny.dit.parameters():  # make the output depend on c

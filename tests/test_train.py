@@ -141,6 +141,40 @@ def test_loss_decreases_on_repeated_batch(prepared_dir):
     assert losses[-1] < 0.92 * losses[0], losses
 
 
+def test_audio_dropout_trains_a_null_audio_for_guidance(prepared_dir, tmp_path):
+    import numpy as np
+
+    from gesture_core.checkpoint import load_checkpoint
+    from gesture_core.generate import StyleSpec, generate
+    from gesture_core.models.gesture_model import GestureModel, ModelConfig
+    from training.dataset import GestureWindows, collate
+    from training.train import TrainStep, train
+
+    # the training pass drops the audio at the configured rate: at ~1 the speech makes no difference
+    torch.manual_seed(0)
+    model = GestureModel(ModelConfig.preset("tiny", dropout=0.0, audio_dropout=0.999)).train()
+    for p in model.dit.parameters():  # zero-initialised output layers would hide any difference
+        if p.detach().abs().max() == 0:
+            p.data.normal_(0, 0.02)
+    ds = GestureWindows(prepared_dir, window=model.cfg.window, seed_frames=model.cfg.seed_frames, style_min=32,
+                        style_max=32, audio_context=30, batch_size=4)
+    batch = collate([ds[i] for i in range(4)])
+    other = dict(batch, **{k: torch.randn_like(batch[k]) for k in ("mel", "energy", "raw")})
+    step = TrainStep(model, 30, ("mel", "energy", "raw"))
+    outs = []
+    for b in (batch, other):
+        torch.manual_seed(3)
+        outs.append(step(b)["x0_hat"].detach())
+    assert torch.allclose(outs[0], outs[1], atol=1e-5)
+    # a run with it saves the null audio, and the checkpoint then takes audio guidance
+    train(_cfg(prepared_dir, tmp_path / "run", "steps=3", "ckpt_every=100", "model.audio_dropout=0.5"))
+    loaded = load_checkpoint(tmp_path / "run" / "final.safetensors")
+    assert loaded.config.audio_dropout == 0.5 and loaded.model.has_null_audio
+    wave = np.sin(np.arange(16000) / 16000 * 2 * np.pi * 200).astype(np.float32) * 0.1
+    m = generate(wave, style=StyleSpec.from_label("Happy"), checkpoint=loaded, steps=2, audio_guidance=2.0)
+    assert m.n_frames == 60 and np.isfinite(m.positions).all()
+
+
 def test_resume_is_exact(prepared_dir, tmp_path):
     from training.train import train
 

@@ -155,6 +155,7 @@ class TrainStep(nn.Module):
         self.model = model
         self.diffusion = model.diffusion
         self.style_dropout = float(model.cfg.style_dropout)
+        self.audio_dropout = float(model.cfg.audio_dropout)
         self.c = audio_context
         self.kinds = tuple(audio_kinds)
 
@@ -168,6 +169,8 @@ class TrainStep(nn.Module):
         e, mu, logvar = self.model.encode_style(batch["style"], sample=True)
         if self.style_dropout > 0 and self.training:
             e = self.model.drop_style(e, torch.rand(b, device=x0.device) < self.style_dropout)
+        if self.audio_dropout > 0 and self.training:
+            a_emb = self.model.drop_audio(a_emb, torch.rand(b, device=x0.device) < self.audio_dropout)
         c = self.model.condition(a_emb, e)
         eps_hat, x0_hat = self.model.predict(x_t, t, c, seed=x0 * seed_mask, seed_mask=seed_mask)
         abar = self.diffusion.alphas_cumprod.to(x0.device)[t].float()

@@ -3,6 +3,8 @@ ModelConfig (with named size presets) that builds it.
 
 Classifier-free guidance: a learned `null_style` vector replaces the style embedding e where a drop mask is set
 (training: batch["style_drop"], else drawn with p = cfg.style_dropout); at sampling c_uncond = condition(A, None).
+With cfg.audio_dropout > 0 a learned `null_audio` frame likewise replaces every frame of the audio embedding A
+(batch["audio_drop"]), so sampling can also guide on the speech: condition(null_audio(A), e).
 Seed frames: the first `seed_frames` frames of a window may be given (values + mask channels into the DiT);
 training shows them with probability cfg.seed_prob so the model learns both the first window and continuation.
 """
@@ -108,6 +110,11 @@ class ModelConfig:
     # regularisation
     dropout: float = 0.1
     style_dropout: float = 0.1  # classifier-free guidance drop rate
+    # > 0: the audio embedding is replaced by a learned null frame at this rate (drawn apart from style_dropout),
+    # so generation can guide on the speech as on the style (generate's audio_guidance). Why: with the true audio
+    # against the same audio rolled in time as the null, guidance 3 on the bundled model raised beat alignment
+    # over another clip's onsets from -0.02 to +0.05 (52 clips); the model's speech-timed motion is there but weak
+    audio_dropout: float = 0.0
     seed_prob: float = 0.5
     # diffusion
     diffusion_steps: int = 1000
@@ -160,6 +167,7 @@ class ModelConfig:
             ("root_joint", isinstance(self.root_joint, str) and bool(self.root_joint), "must be a joint name"),
             ("output_floor", self.output_floor >= 0, "must be >= 0"),
             ("style_dropout", 0.0 <= self.style_dropout < 1.0, "must be in [0, 1)"),
+            ("audio_dropout", 0.0 <= self.audio_dropout < 1.0, "must be in [0, 1)"),
             ("seed_prob", 0.0 <= self.seed_prob <= 1.0, "must be in [0, 1]"),
             ("schedule", self.schedule in ("linear", "cosine"), "must be 'linear' or 'cosine'"),
             ("beta_end", 0 < self.beta_start <= self.beta_end < 1, "need 0 < beta_start <= beta_end < 1"),
@@ -197,7 +205,8 @@ class ModelConfig:
     # Keys that checkpoints written before they existed lack, with the value that rebuilds those models.
     ADDED_KEYS = {"latent_dim": 0, "basis_fit": "joint", "output_floor": 0.0, "style_to_dit": False,
                   "style_prior": False, "speech_prior": False, "band_prior": False,
-                  "band_axes": "pooled", "root_joint": "Spine2", "prior_rank": 0}
+                  "band_axes": "pooled", "root_joint": "Spine2", "prior_rank": 0,
+                  "audio_dropout": 0.0}
 
     @classmethod
     def from_checkpoint_dict(cls, d: dict) -> ModelConfig:
@@ -259,12 +268,21 @@ class GestureModel(nn.Module):
             cfg.d_style if cfg.style_prior else 0, cfg.speech_prior, cfg.band_prior, cfg.prior_rank,
         )  # fmt: skip
         self.null_style = nn.Parameter(torch.zeros(cfg.d_style))
+        if cfg.audio_dropout > 0:  # only then: checkpoints without it load strictly
+            self.null_audio = nn.Parameter(torch.zeros(cfg.d_audio))
         self.diffusion = GaussianDiffusion(cfg.diffusion_steps, cfg.beta_start, cfg.beta_end, cfg.schedule)
         self.initialize_weights()
 
     def initialize_weights(self):
-        """Components initialise themselves; the null style starts as a small random vector."""
+        """Components initialise themselves; the null style (and null audio) start as small random vectors."""
         nn.init.normal_(self.null_style, std=0.02)
+        if self.has_null_audio:
+            nn.init.normal_(self.null_audio, std=0.02)
+
+    @property
+    def has_null_audio(self) -> bool:
+        """Whether the model learned a null audio frame, which guidance on the speech needs."""
+        return self.cfg.audio_dropout > 0
 
     def fit_basis(self, windows: torch.Tensor, takes: torch.Tensor | None = None) -> float:
         """Fit the DiT's pose basis and spectra on normalised training windows (n, W, P), by cfg.basis_fit;
@@ -295,6 +313,15 @@ class GestureModel(nn.Module):
         if drop is None:
             return e
         return torch.where(drop.bool().view(-1, 1), self.null_style.to(e.dtype).expand_as(e), e)
+
+    def drop_audio(self, a: torch.Tensor, drop: torch.Tensor | None) -> torch.Tensor:
+        """Replace every frame of the rows of A (B, T, Da) where drop (B,) is True (all rows if drop is None) by the
+        learned null audio frame."""
+        if not self.has_null_audio:
+            raise ConfigError("this model was trained without audio dropout (ModelConfig.audio_dropout = 0), so it "
+                              "has no null audio to guide against")
+        null = self.null_audio.to(a.dtype).expand_as(a)
+        return null if drop is None else torch.where(drop.bool().view(-1, 1, 1), null, a)
 
     def condition(self, audio_emb: torch.Tensor, style_emb: torch.Tensor | None) -> torch.Tensor:
         """A (B,T,Da), e (B,Ds) or None (= null style, unconditional for CFG) -> c (B, T, cfg.c_dim)."""
@@ -363,6 +390,11 @@ class GestureModel(nn.Module):
         drop = batch.get("style_drop")
         if drop is None and self.training and self.cfg.style_dropout > 0:
             drop = torch.rand(b, device=x0.device) < self.cfg.style_dropout
+        audio_drop = batch.get("audio_drop")
+        if audio_drop is None and self.training and self.cfg.audio_dropout > 0:
+            audio_drop = torch.rand(b, device=x0.device) < self.cfg.audio_dropout
+        if audio_drop is not None:
+            a = self.drop_audio(a, audio_drop)
         c = self.condition(a, self.drop_style(e, drop))
         seed_mask = batch.get("seed_mask")
         if seed_mask is None:
