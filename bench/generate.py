@@ -1,9 +1,12 @@
-"""Generation speed: preset x sampler x steps -> seconds per 60 s of audio, real-time factor, peak memory.
+"""Generation speed: preset x sampler x steps x guidance -> seconds per 60 s of audio, real-time factor, peak memory.
 
 Run: .venv/bin/python bench/generate.py [--quick] [--threads N]   (N torch threads per row, default 1: on a
 2-core machine shared with anything else, 2 OpenMP threads spin at barriers and run several times slower)
 
-Random-weight models (speed does not depend on training), style from a stored label embedding, CPU.
+Random-weight models (speed does not depend on training), style from a stored label embedding, CPU. Preset
+"bundled" is the architecture of the bundled model (the config in its checkpoint JSON; with audio dropout
+switched on for rows with audio guidance, which adds only the null frame). cfg = style guidance, acfg = audio
+guidance: each one != 1 is one more denoiser pass per step.
 Every row runs in a fresh process: one warm-up window first (imports, allocator, mel basis), then the timed
 clip. Peak memory = increase of the process's peak RSS (resource.getrusage ru_maxrss, after minus before the
 timed run), i.e. what the timed generation needed beyond the warm-up. Rows marked "scaled" were timed on a
@@ -28,33 +31,51 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 SECONDS = 60.0
-# (preset, sampler, steps, guidance, seconds actually generated; < 60 = scaled by windows)
+# (preset, sampler, steps, style guidance, audio guidance, seconds actually generated; < 60 = scaled by windows)
 ROWS = [
-    ("fast", "dpmpp", 8, 1.0, 60.0),
-    ("fast", "dpmpp", 12, 1.0, 60.0),
-    ("fast", "dpmpp", 20, 1.0, 60.0),
-    ("fast", "dpmpp", 12, 2.0, 60.0),
-    ("fast", "ddim", 50, 1.0, 60.0),
-    ("fast", "ddpm", 1000, 1.0, 5.0),
-    ("paper", "dpmpp", 12, 1.0, 10.0),
-    ("paper", "dpmpp", 20, 1.0, 10.0),
+    ("fast", "dpmpp", 8, 1.0, 1.0, 60.0),
+    ("fast", "dpmpp", 12, 1.0, 1.0, 60.0),
+    ("fast", "dpmpp", 20, 1.0, 1.0, 60.0),
+    ("fast", "dpmpp", 12, 2.0, 1.0, 60.0),
+    ("fast", "ddim", 50, 1.0, 1.0, 60.0),
+    ("fast", "ddpm", 1000, 1.0, 1.0, 5.0),
+    ("bundled", "dpmpp", 12, 1.0, 1.0, 60.0),
+    ("bundled", "dpmpp", 8, 2.0, 1.0, 60.0),
+    ("bundled", "dpmpp", 8, 1.0, 2.0, 60.0),
+    ("bundled", "dpmpp", 6, 2.0, 2.0, 60.0),
+    ("bundled", "dpmpp", 12, 2.0, 2.0, 60.0),
+    ("paper", "dpmpp", 12, 1.0, 1.0, 10.0),
+    ("paper", "dpmpp", 20, 1.0, 1.0, 10.0),
 ]
-QUICK_ROWS = [("fast", "dpmpp", 12, 1.0, 60.0), ("fast", "ddpm", 1000, 1.0, 3.0)]
+QUICK_ROWS = [("fast", "dpmpp", 12, 1.0, 1.0, 60.0), ("fast", "ddpm", 1000, 1.0, 1.0, 3.0)]
 
 
-def child(preset: str, sampler: str, steps: int, guidance: float, seconds: float) -> dict:
+def model_config(preset: str, audio_guidance: float):
+    """ModelConfig of a named preset, or of the bundled model ("bundled", read from its checkpoint JSON)."""
+    from gesture_core.checkpoint import DEFAULT_CHECKPOINT
+    from gesture_core.models.gesture_model import ModelConfig
+
+    if preset != "bundled":
+        return ModelConfig.preset(preset)
+    d = json.loads(DEFAULT_CHECKPOINT.with_suffix(".json").read_text())["config"]
+    if audio_guidance != 1.0 and not d.get("audio_dropout"):
+        d["audio_dropout"] = 0.15
+    return ModelConfig.from_checkpoint_dict(d)
+
+
+def child(preset: str, sampler: str, steps: int, guidance: float, audio_guidance: float, seconds: float) -> dict:
     import numpy as np
     import torch
 
     from gesture_core.checkpoint import LoadedModel
     from gesture_core.features import FeatureStats
     from gesture_core.generate import StyleSpec, generate_result, join_frames, window_starts
-    from gesture_core.models.gesture_model import GestureModel, ModelConfig
+    from gesture_core.models.gesture_model import GestureModel
     from gesture_core.skeleton import zeggs
 
     torch.set_num_threads(int(os.environ.get("BENCH_THREADS", "1")))
     torch.manual_seed(0)
-    cfg = ModelConfig.preset(preset)
+    cfg = model_config(preset, audio_guidance)
     model = GestureModel(cfg)
     with torch.no_grad():  # adaLN-Zero starts at zero; perturb so the network does real work
         for p in model.parameters():
@@ -71,18 +92,20 @@ def child(preset: str, sampler: str, steps: int, guidance: float, seconds: float
         return (0.1 * rng.standard_normal(int(sec * 16000))).astype(np.float32)
 
     generate_result(wave(cfg.window / 60), style, checkpoint=loaded, sampler=sampler, steps=min(steps, 20),
-                    guidance=guidance)  # fmt: skip
+                    guidance=guidance, audio_guidance=audio_guidance)  # fmt: skip
     before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     w = wave(seconds)
     t0 = time.perf_counter()
-    r = generate_result(w, style, checkpoint=loaded, sampler=sampler, steps=steps, guidance=guidance)
+    r = generate_result(w, style, checkpoint=loaded, sampler=sampler, steps=steps, guidance=guidance,
+                        audio_guidance=audio_guidance)
     dt = time.perf_counter() - t0
     after = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     n_win = len(r.windows)
     n_win_60 = len(window_starts(round(SECONDS * 60), cfg.window, join_frames(cfg.window)))
     per60 = dt / n_win * n_win_60 if seconds < SECONDS else dt * SECONDS / seconds
     return {
-        "preset": preset, "sampler": sampler, "steps": steps, "guidance": guidance, "seconds": seconds,
+        "preset": preset, "sampler": sampler, "steps": steps, "guidance": guidance, "audio_guidance": audio_guidance,
+        "seconds": seconds,
         "windows": n_win, "windows_60": n_win_60, "time": dt, "per60": per60, "rss_mib": (after - before) / 1024,
         "params": sum(p.numel() for p in model.parameters()), "threads": torch.get_num_threads(),
     }  # fmt: skip
@@ -90,8 +113,8 @@ def child(preset: str, sampler: str, steps: int, guidance: float, seconds: float
 
 def main() -> int:
     if len(sys.argv) > 1 and sys.argv[1] == "--child":
-        p, s, k, g, sec = sys.argv[2:7]
-        print("RESULT " + json.dumps(child(p, s, int(k), float(g), float(sec))))
+        p, s, k, g, ag, sec = sys.argv[2:8]
+        print("RESULT " + json.dumps(child(p, s, int(k), float(g), float(ag), float(sec))))
         return 0
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="a few rows only")
@@ -100,8 +123,9 @@ def main() -> int:
     rows = QUICK_ROWS if args.quick else ROWS
     threads = str(args.threads)
     results = []
-    for preset, sampler, steps, guidance, seconds in rows:
-        cmd = [sys.executable, __file__, "--child", preset, sampler, str(steps), str(guidance), str(seconds)]
+    for preset, sampler, steps, guidance, audio_guidance, seconds in rows:
+        cmd = [sys.executable, __file__, "--child", preset, sampler, str(steps), str(guidance), str(audio_guidance),
+               str(seconds)]  # fmt: skip
         out = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, "PYTHONPATH": str(REPO), "BENCH_THREADS": threads})
         line = next((x for x in out.stdout.splitlines() if x.startswith("RESULT ")), None)
         if line is None:
@@ -116,7 +140,7 @@ def main() -> int:
           f"load average now {load}: other processes share these cores, so times are upper bounds),")
     print("random-weight models, one label style, seconds per 60 s of audio (RTF = generation time / audio time)")
     print("peak mem = ru_maxrss increase during the timed run (fresh process, after one warm-up window)\n")
-    hdr = f"{'preset':<6} {'params':>7} {'sampler':<7} {'steps':>5} {'cfg':>4} {'s/60s audio':>11} {'RTF':>6} " \
+    hdr = f"{'preset':<7} {'params':>7} {'sampler':<7} {'steps':>5} {'cfg':>4} {'acfg':>4} {'s/60s audio':>11} {'RTF':>6} " \
           f"{'peak mem':>9} {'vs DDPM-1000':>12}  note"  # fmt: skip
     print(hdr)
     print("-" * len(hdr))
@@ -128,9 +152,11 @@ def main() -> int:
             note = f"scaled: {r['seconds']:g} s = {r['windows']} windows timed, x {r['windows_60']}/{r['windows']}"
         if r["preset"] not in ref and base:
             note += (", " if note else "") + "speed-up vs fast DDPM-1000"
-        print(f"{r['preset']:<6} {r['params'] / 1e6:>6.1f}M {r['sampler']:<7} {r['steps']:>5} {r['guidance']:>4g} "
+        print(f"{r['preset']:<7} {r['params'] / 1e6:>6.1f}M {r['sampler']:<7} {r['steps']:>5} {r['guidance']:>4g} "
+              f"{r['audio_guidance']:>4g} "
               f"{r['per60']:>11.2f} {r['per60'] / SECONDS:>6.3f} {r['rss_mib']:>7.0f}Mi {speed:>11.0f}x  {note}")  # fmt: skip
-    fast_few = [r for r in results if r["preset"] == "fast" and r["sampler"] == "dpmpp" and r["steps"] == 12 and r["guidance"] == 1]
+    fast_few = [r for r in results if r["preset"] == "fast" and r["sampler"] == "dpmpp" and r["steps"] == 12
+                and r["guidance"] == 1 and r["audio_guidance"] == 1]
     if fast_few:
         ok = fast_few[0]["per60"] <= 6.0
         print(f"\nfloor (fast + dpmpp-12, 60 s of audio in <= 6 s): {'PASS' if ok else 'FAIL'} ({fast_few[0]['per60']:.2f} s)")

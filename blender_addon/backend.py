@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from gesture_core.errors import AudioError, Cancelled, ConfigError, GestureError
+from gesture_core.errors import AudioError, Cancelled, CheckpointError, ConfigError, GestureError
 
 REQUIRED_MODULES = ("torch", "numpy", "soundfile", "librosa", "safetensors")
 PIP_HINT = "pip install torch numpy soundfile librosa safetensors"
@@ -74,6 +74,7 @@ class Job:
     sampler: str = "dpmpp"
     steps: int | None = None
     guidance: float = 1.0
+    audio_guidance: float = 1.0
     temperature: float = 1.0
     first_pose: str | None = None
     checkpoint: str | None = None
@@ -174,6 +175,7 @@ def run_job(job: Job, progress=None, cancel=None) -> list:
             sampler=job.sampler,
             steps=steps,
             guidance=job.guidance,
+            audio_guidance=job.audio_guidance,
             temperature=job.temperature,
             first_pose=first,
             progress=take_progress,
@@ -241,7 +243,7 @@ def job_to_files(job: Job, folder) -> Path:
     d = {
         k: getattr(job, k)
         for k in ("audio_path", "seeds", "audio_offset", "audio_duration", "blend_weight", "sampler", "steps",
-                  "guidance", "temperature", "first_pose", "checkpoint", "device", "audio_name")
+                  "guidance", "audio_guidance", "temperature", "first_pose", "checkpoint", "device", "audio_name")
     }  # fmt: skip
     d["style"] = style(job.style, "style")
     d["blend"] = style(job.blend, "blend")
@@ -284,8 +286,6 @@ def default_checkpoint() -> Path:
 
 def check_checkpoint(path) -> Path:
     """The checkpoint path if both of its files exist; CheckpointError naming the missing one otherwise."""
-    from gesture_core.errors import CheckpointError
-
     p = Path(path) if path else default_checkpoint()
     if not p.is_file():
         if p.resolve() == default_checkpoint():
@@ -297,6 +297,21 @@ def check_checkpoint(path) -> Path:
     if not sidecar.is_file():
         raise CheckpointError(sidecar, f"checkpoint JSON missing (expected beside {p.name})")
     return p
+
+
+def check_audio_guidance(path, scale: float) -> None:
+    """ConfigError when guidance on the speech is asked of a checkpoint trained without audio dropout (read from
+    its JSON, so the error comes before any work starts)."""
+    if float(scale) == 1.0:
+        return
+    sidecar = Path(path).with_suffix(".json")
+    try:
+        rate = float(json.loads(sidecar.read_text()).get("config", {}).get("audio_dropout", 0.0))
+    except (OSError, ValueError, AttributeError, TypeError) as e:
+        raise CheckpointError(sidecar, f"checkpoint JSON unreadable: {e}") from None
+    if rate <= 0:
+        raise ConfigError(f"audio guidance {scale:g} needs a model trained with audio dropout; {Path(path).name} "
+                          "was trained without it (set Audio Guidance to 1)")
 
 
 _LABELS: dict = {}

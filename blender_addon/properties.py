@@ -87,6 +87,10 @@ class GESTURE_PG_settings(bpy.types.PropertyGroup):
     sampler: EnumProperty(name="Sampler", items=SAMPLER_ITEMS, default="dpmpp")
     steps: IntProperty(name="Steps", default=0, min=0, description="Sampling steps (0: the sampler's default)")
     guidance: FloatProperty(name="Guidance", default=1.0, min=0.0, soft_max=5.0, description="Style guidance (1: off)")
+    audio_guidance: FloatProperty(
+        name="Audio Guidance", default=1.0, min=0.0, soft_max=5.0,
+        description="Guidance on the speech (1: off); needs a model trained with audio dropout",
+    )
     temperature: FloatProperty(
         name="Temperature", default=1.0, min=0.0, soft_max=2.0, description="Style spread (0: mean)"
     )
@@ -131,6 +135,7 @@ def keywords(settings) -> dict:
         "sampler": settings.sampler,
         "steps": settings.steps or None,
         "guidance": settings.guidance,
+        "audio_guidance": settings.audio_guidance,
         "temperature": settings.temperature,
         "push_to_nla": settings.push_to_nla,
     }

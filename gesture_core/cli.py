@@ -33,6 +33,7 @@ CSV_COLUMNS = {
     "sampler": "ddpm | ddim | dpmpp (default dpmpp)",
     "steps": "sampling steps (default: 12 for dpmpp, 50 for ddim, all for ddpm)",
     "guidance": "classifier-free guidance scale on style (default 1 = off)",
+    "audio_guidance": "classifier-free guidance scale on the speech (default 1 = off; models trained with audio dropout)",
     "temperature": "style posterior temperature, 0 = the example's mean embedding (default 1)",
     "first_pose": "BVH whose first frame is the starting pose (optional)",
 }
@@ -67,6 +68,7 @@ class Job:
     sampler: str = "dpmpp"
     steps: int | None = None
     guidance: float = 1.0
+    audio_guidance: float = 1.0
     temperature: float = 1.0
     first_pose: str | None = None
 
@@ -95,6 +97,8 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--sampler", default="dpmpp", help="ddpm (every step, as the paper) | ddim | dpmpp (fast, default)")
     g.add_argument("--steps", help="sampling steps (default: 12 dpmpp, 50 ddim, all for ddpm)")
     g.add_argument("--guidance", type=float, default=1.0, help="classifier-free guidance scale on style (1 = off)")
+    g.add_argument("--audio-guidance", type=float, default=1.0,
+                   help="classifier-free guidance scale on the speech (1 = off; needs a model trained with audio dropout)")
     g.add_argument("--temperature", type=float, default=1.0, help="style posterior temperature (0 = mean)")
     g.add_argument("--first-pose", help="BVH whose first frame is the starting pose")
     g.add_argument("--device", default="cpu", help="cpu | cuda")
@@ -184,6 +188,9 @@ def prepare(job: Job, loaded) -> Prepared:
     steps = check_steps(job.sampler, job.steps, int(_diffusion_for(loaded).steps))
     if job.temperature < 0:
         raise UsageError(f"--temperature must be >= 0, got {job.temperature:g}")
+    if job.audio_guidance != 1.0 and not loaded.model.has_null_audio:
+        raise UsageError(f"--audio-guidance needs a model trained with audio dropout; {loaded.path} was trained "
+                         "without it")
     first = None
     if job.first_pose is not None:
         if not Path(job.first_pose).exists():
@@ -248,6 +255,7 @@ def run_job(p: Prepared, loaded, device, quiet: bool) -> None:
             sampler=j.sampler,
             steps=p.steps,
             guidance=j.guidance,
+            audio_guidance=j.audio_guidance,
             temperature=j.temperature,
             first_pose=p.first_pose,
             progress=progress,
@@ -314,6 +322,7 @@ def read_jobs(csv_path: str, out_dir: str) -> list[Job]:
                 sampler=cell.get("sampler") or "dpmpp",
                 steps=_int(cell["steps"], "steps") if cell.get("steps") else None,
                 guidance=_float(cell["guidance"], "guidance") if cell.get("guidance") else 1.0,
+                audio_guidance=_float(cell["audio_guidance"], "audio_guidance") if cell.get("audio_guidance") else 1.0,
                 temperature=_float(cell["temperature"], "temperature") if cell.get("temperature") else 1.0,
                 first_pose=rel(cell["first_pose"]) if cell.get("first_pose") else None,
             )
@@ -359,6 +368,7 @@ def cmd_generate(args) -> int:
                 sampler=args.sampler,
                 steps=_int(args.steps, "--steps") if args.steps is not None else None,
                 guidance=args.guidance,
+                audio_guidance=args.audio_guidance,
                 temperature=args.temperature,
                 first_pose=args.first_pose,
             )

@@ -100,6 +100,7 @@ BAD = {
     "neither style nor label": (lambda f, d: ["--style", None], "required"),
     "bad first pose": (lambda f, d: ["--first-pose", f["dir"] / "small.bvh"], "missing"),
     "negative temperature": (lambda f, d: ["--temperature", "-1"], "temperature"),
+    "audio guidance, no null audio": (lambda f, d: ["--audio-guidance", "2"], "trained with audio dropout"),
 }
 
 
@@ -182,6 +183,24 @@ def test_batch_csv(files, capsys, tmp_path):
     assert rc == 2 and "unknown column" in err
     rc, _, err = run(capsys, "generate", "--csv", csv, "--out-dir", tmp_path / "nodir", "--checkpoint", files["ckpt"])
     assert rc == 2 and "does not exist" in err
+
+
+def test_audio_guidance_flag_and_column(files, capsys, tmp_path):
+    ckpt, *_ = make_tiny(tmp_path / "drop.safetensors", audio_dropout=0.2)
+    outs = {}
+    for g in ("1", "3"):
+        out = tmp_path / f"g{g}.npz"
+        rc, _, err = run(capsys, *_apply(gen_args(files, out), ["--checkpoint", str(ckpt), "--audio-guidance", g]))
+        assert rc == 0, err
+        outs[g] = np.load(out)["features"]
+    assert np.abs(outs["3"] - outs["1"]).mean() > 1e-3
+    csv = files["dir"] / "jobs_ag.csv"
+    csv.write_text("audio,style,out,steps,audio_guidance\nspeech.wav,style.bvh,ag.npz,2,3\n")
+    out_dir = tmp_path / "outs"
+    out_dir.mkdir()
+    rc, _, err = run(capsys, "generate", "--csv", csv, "--out-dir", out_dir, "--checkpoint", ckpt, "--quiet")
+    assert rc == 0, err
+    np.testing.assert_array_equal(np.load(out_dir / "ag.npz")["features"], outs["3"])
 
 
 def test_help_documents_csv_columns(capsys):

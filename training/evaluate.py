@@ -124,7 +124,7 @@ def _joint_ids(skeleton, names) -> list[int]:
 
 def evaluate(checkpoint, data, out, seconds: float = 10.0, max_clips: int | None = None, seeds: int = 3,
              sampler: str = "dpmpp", steps: int | None = None, guidance: float = 1.0, fgd_steps: int = 1500,
-             log=print) -> dict:
+             log=print, audio_guidance: float = 1.0) -> dict:
     """Run the whole protocol; writes the report files into ``out`` and returns the report dict."""
     from gesture_core.checkpoint import load_checkpoint
     from gesture_core.generate import StyleSpec, generate
@@ -190,7 +190,8 @@ def evaluate(checkpoint, data, out, seconds: float = 10.0, max_clips: int | None
             rows[name]["take_label"].append(t["label"])
             rows[name]["onsets"].append(clip_onsets)
         for name, (aud, ex, ex_take) in jobs.items():
-            m = generate(aud, StyleSpec(clip=ex), loaded, seed=i, sampler=sampler, steps=steps, guidance=guidance)
+            m = generate(aud, StyleSpec(clip=ex), loaded, seed=i, sampler=sampler, steps=steps, guidance=guidance,
+                         audio_guidance=audio_guidance)
             pos = m.world()[1][: b - a]
             rows[name]["positions"].append(pos)
             rows[name]["example_label"].append(ex_take["label"])
@@ -201,12 +202,12 @@ def evaluate(checkpoint, data, out, seconds: float = 10.0, max_clips: int | None
         if i < 3 and seeds > 1:
             samples = [rows["model"]["positions"][-1]] + [
                 generate(audio, StyleSpec(clip=example), loaded, seed=1000 + s, sampler=sampler, steps=steps,
-                         guidance=guidance).world()[1][: b - a] for s in range(seeds - 1)]
+                         guidance=guidance, audio_guidance=audio_guidance).world()[1][: b - a] for s in range(seeds - 1)]
             diversity_scores.append(metrics.diversity(samples))
 
     valid_gt = rows["ground truth"]["positions"]
     report = {"checkpoint": str(checkpoint), "data": str(folder), "n_clips": n, "seconds_per_clip": seconds,
-              "sampler": sampler, "steps": steps, "guidance": guidance, "beat_sigma_s": metrics.BEAT_SIGMA_S,
+              "sampler": sampler, "steps": steps, "guidance": guidance, "audio_guidance": audio_guidance, "beat_sigma_s": metrics.BEAT_SIGMA_S,
               "fgd_floor_valid_vs_train": metrics.frechet_distance(train_lat, fgd.latents(valid_gt)), "rows": {}}
     for name, r in rows.items():
         pos = r["positions"]
@@ -260,7 +261,7 @@ def _write(report: dict, per_clip: list, labels: list, out: Path, hand_ids: list
     lines = ["# Evaluation report", "",
              f"Checkpoint `{report['checkpoint']}` on `{report['data']}`: {report['n_clips']} validation clips of "
              f"{report['seconds_per_clip']:.0f} s, sampler {report['sampler']} ({report['steps'] or 'default'} steps), "
-             f"guidance {report['guidance']}.", "",
+             f"guidance {report['guidance']} (style), {report.get('audio_guidance', 1.0)} (speech).", "",
              "| condition | " + " | ".join(c[1] for c in cols) + " |",
              "| --- | " + " | ".join("---" for _ in cols) + " |"]
     for name, r in report["rows"].items():
@@ -339,12 +340,14 @@ def main(argv=None) -> int:
     ap.add_argument("--seeds", type=int, default=3, help="samples per clip for the diversity score")
     ap.add_argument("--sampler", default="dpmpp", choices=("ddpm", "ddim", "dpmpp"))
     ap.add_argument("--steps", type=int, default=None)
-    ap.add_argument("--guidance", type=float, default=1.0)
+    ap.add_argument("--guidance", type=float, default=1.0, help="classifier-free guidance on style")
+    ap.add_argument("--audio-guidance", type=float, default=1.0,
+                    help="classifier-free guidance on the speech (models trained with audio dropout)")
     ap.add_argument("--fgd-steps", type=int, default=1500)
     args = ap.parse_args(argv)
     try:
         report = evaluate(args.checkpoint, args.data, args.out, args.seconds, args.max_clips, args.seeds,
-                          args.sampler, args.steps, args.guidance, args.fgd_steps)
+                          args.sampler, args.steps, args.guidance, args.fgd_steps, audio_guidance=args.audio_guidance)
     except GestureError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -111,9 +111,10 @@ class ModelConfig:
     dropout: float = 0.1
     style_dropout: float = 0.1  # classifier-free guidance drop rate
     # > 0: the audio embedding is replaced by a learned null frame at this rate (drawn apart from style_dropout),
-    # so generation can guide on the speech as on the style (generate's audio_guidance). Why: with the true audio
-    # against the same audio rolled in time as the null, guidance 3 on the bundled model raised beat alignment
-    # over another clip's onsets from -0.02 to +0.05 (52 clips); the model's speech-timed motion is there but weak
+    # so generation can guide on the speech as on the style (generate's audio_guidance). Off in the bundled
+    # config: trained with 0.15 (issue 4's notes, runs/s9_A) the model was as good unguided, but audio guidance 3
+    # left beat alignment at chance (+0.006 +- 0.016 over shuffled audio), sped the hands up 1.5x and cut style
+    # accuracy 0.74x -> 0.48x of ground truth
     audio_dropout: float = 0.0
     seed_prob: float = 0.5
     # diffusion

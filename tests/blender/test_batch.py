@@ -124,6 +124,7 @@ emit({"code": code})
         (["--audio", "{wav}", "--label", "no_such_label"], "no_such_label"),
         (["--audio", "{wav}", "--style", "{bvh}", "--style-range", "100", "400"], "outside"),
         (["--audio", "{broken}", "--style", "{bvh}"], "broken.wav"),
+        (["--audio", "{wav}", "--style", "{bvh}", "--audio-guidance", "2"], "trained with audio dropout"),
     ],
 )
 def test_batch_errors_are_one_line(assets, tmp_path, extra, needle):  # noqa: F811

@@ -355,6 +355,8 @@ def short(): s.style_use_range, s.style_frame_start, s.style_frame_end = True, 1
 case("range_too_short", short, lambda: setattr(s, "style_use_range", False))
 def nock(): os.environ["SPEECH_GESTURES_CHECKPOINT"] = PARAMS["ckpt"] + ".nothere.safetensors"
 case("missing_checkpoint", nock, lambda: os.environ.__setitem__("SPEECH_GESTURES_CHECKPOINT", PARAMS["ckpt"]))
+case("audio_guidance_without_null_audio", lambda: setattr(s, "audio_guidance", 2.0),
+     lambda: setattr(s, "audio_guidance", 1.0))
 def label(): s.style_source = "LABEL"
 case("label_ok_check", label, lambda: setattr(s, "style_source", "ACTION"))
 emit(cases)
@@ -374,6 +376,7 @@ emit(cases)
         "range_outside": "outside",
         "range_too_short": "need at least 60",
         "missing_checkpoint": "nothere",
+        "audio_guidance_without_null_audio": "trained with audio dropout",
     }
     assert set(out) == set(want) | {"label_ok_check"}
     for name, needle in want.items():
@@ -431,9 +434,11 @@ def test_job_files_round_trip(tmp_path):
 
     job = backend.Job(audio_path="a.wav", style=backend.StyleSource(motion=gesture_motion(70), name="take"),
                       blend=backend.StyleSource(label="calm", name="calm"), seeds=[4, 5], audio_offset=0.25,
-                      audio_duration=1.5, steps=7, guidance=2.0, checkpoint="c.safetensors")  # fmt: skip
+                      audio_duration=1.5, steps=7, guidance=2.0, audio_guidance=2.5,
+                      checkpoint="c.safetensors")  # fmt: skip
     back = backend.job_from_file(backend.job_to_files(job, tmp_path))
     assert back.seeds == [4, 5] and back.audio_offset == 0.25 and back.audio_duration == 1.5 and back.steps == 7
+    assert back.guidance == 2.0 and back.audio_guidance == 2.5
     assert back.blend.label == "calm" and back.style.name == "take"
     assert np.array_equal(back.style.motion.rotations, job.style.motion.rotations)
     assert back.style.motion.skeleton.names == job.style.motion.skeleton.names
