@@ -6,6 +6,8 @@ import numpy as np
 import pytest
 import torch
 
+from gesture_core.errors import ConfigError
+
 
 @pytest.fixture(scope="module")
 def prepared(tmp_path_factory):
@@ -65,6 +67,28 @@ def test_report_has_every_row_metric_and_plot(prepared, tmp_path):
     assert json.loads((tmp_path / "report" / "report.json").read_text())["n_clips"] == 2
     md = (tmp_path / "report" / "report.md").read_text()
     assert "| shuffled style |" in md and "| ground truth, other audio |" in md and "FGD floor" in md
+
+
+def test_style_accuracy_can_average_several_samples_per_clip(prepared, tmp_path):
+    from training.evaluate import evaluate
+
+    ckpt = _tiny_checkpoint(tmp_path / "tiny.safetensors", prepared)
+    kw = dict(seconds=3.0, max_clips=2, seeds=1, steps=2, fgd_steps=20, log=lambda *a: None)
+    one = evaluate(ckpt, prepared, tmp_path / "one", **kw)
+    three = evaluate(ckpt, prepared, tmp_path / "three", style_samples=3, **kw)
+    row = three["rows"]["model"]
+    accs = row["style_accuracy_per_sample"]
+    assert len(accs) == 3 and all(0.0 <= a <= 1.0 for a in accs)
+    # the first sample is the one-sample evaluation's, the reported accuracy the mean of all
+    assert accs[0] == row["style_accuracy_first_sample"] == one["rows"]["model"]["style_accuracy"]
+    assert abs(row["style_accuracy"] - np.mean(accs)) < 1e-12
+    if three["style_accuracy_ratio"] is not None:
+        gt = three["rows"]["ground truth"]["style_accuracy"]
+        assert abs(three["style_accuracy_ratio"] * gt - np.mean(accs)) < 1e-12
+    assert row["beat_alignment"] == one["rows"]["model"]["beat_alignment"]  # other metrics: the first sample
+    assert "over 3 samples per clip" in (tmp_path / "three" / "report.md").read_text()
+    with pytest.raises(ConfigError, match="style_samples"):
+        evaluate(ckpt, prepared, tmp_path / "bad", style_samples=0, **kw)
 
 
 class _Takes:

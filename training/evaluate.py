@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from gesture_core.errors import GestureError
+from gesture_core.errors import ConfigError, GestureError
 from training import metrics
 
 STYLE_WINDOW = 300  # frames per classified clip (5 s)
@@ -124,8 +124,14 @@ def _joint_ids(skeleton, names) -> list[int]:
 
 def evaluate(checkpoint, data, out, seconds: float = 10.0, max_clips: int | None = None, seeds: int = 3,
              sampler: str = "dpmpp", steps: int | None = None, guidance: float = 1.0, fgd_steps: int = 1500,
-             log=print, audio_guidance: float = 1.0) -> dict:
-    """Run the whole protocol; writes the report files into ``out`` and returns the report dict."""
+             log=print, audio_guidance: float = 1.0, style_samples: int = 1) -> dict:
+    """Run the whole protocol; writes the report files into ``out`` and returns the report dict.
+
+    style_samples > 1: the model row's style accuracy is the mean over that many samples per clip (seeds
+    i, i + 10000, ...), since one sample per clip leaves a seed-to-seed spread of ~0.08 on 52 clips; the
+    other metrics use the first sample."""
+    if style_samples < 1:
+        raise ConfigError(f"style_samples must be >= 1, got {style_samples}")
     from gesture_core.checkpoint import load_checkpoint
     from gesture_core.generate import StyleSpec, generate
 
@@ -173,6 +179,7 @@ def evaluate(checkpoint, data, out, seconds: float = 10.0, max_clips: int | None
     onsets = [metrics.onset_times_from_mel(corpus.audio_of(t, a, b).mel) for t, (a, b), _ in segs]
     per_clip = []
     diversity_scores = []
+    extra_preds: list[list[int]] = [[] for _ in range(style_samples - 1)]  # model row, samples 2..K
     for i, (t, (a, b), (c, d)) in enumerate(segs):
         log(f"[{i + 1}/{n}] {t['name']} ({t['style']}), {time.time() - t0:.0f} s elapsed")
         gt = corpus.positions(t, a, b)
@@ -199,6 +206,10 @@ def evaluate(checkpoint, data, out, seconds: float = 10.0, max_clips: int | None
             rows[name]["onsets"].append(onsets[i])  # shuffled audio: scored against the segment's own audio
             if name == "model":
                 per_clip.append({"take": t["name"], "style": t["style"], "gt": gt, "model": pos, "onsets": onsets[i]})
+        for s, preds_s in enumerate(extra_preds, start=1):
+            m = generate(audio, StyleSpec(clip=example), loaded, seed=i + 10000 * s, sampler=sampler, steps=steps,
+                         guidance=guidance, audio_guidance=audio_guidance)
+            preds_s.append(classify(m.world()[1][: b - a]))
         if i < 3 and seeds > 1:
             samples = [rows["model"]["positions"][-1]] + [
                 generate(audio, StyleSpec(clip=example), loaded, seed=1000 + s, sampler=sampler, steps=steps,
@@ -227,6 +238,15 @@ def evaluate(checkpoint, data, out, seconds: float = 10.0, max_clips: int | None
     report["beat_gain_over_shuffled_audio"] = _paired_gain(report["rows"], "model", "shuffled audio")
     report["beat_gain_over_other_audio_gt"] = _paired_gain(report["rows"], "ground truth", "ground truth, other audio")
     report["rows"]["model"]["diversity"] = float(np.mean(diversity_scores)) if diversity_scores else None
+    if extra_preds:
+        target = rows["model"]["example_label"]
+        accs = [report["rows"]["model"]["style_accuracy"]] + [
+            float(np.mean([p == e for p, e in zip(preds_s, target)])) for preds_s in extra_preds]
+        report["rows"]["model"]["style_accuracy_first_sample"] = accs[0]
+        report["rows"]["model"]["style_accuracy_per_sample"] = accs
+        # the model row's example is its own take's, so both accuracies are this one
+        report["rows"]["model"]["style_accuracy"] = report["rows"]["model"]["style_accuracy_vs_take"] = float(np.mean(accs))
+    report["style_samples"] = style_samples
     gt_acc = report["rows"]["ground truth"]["style_accuracy"]
     report["style_accuracy_ratio"] = report["rows"]["model"]["style_accuracy"] / gt_acc if gt_acc > 0 else None
     report["seconds"] = time.time() - t0
@@ -273,6 +293,7 @@ def _write(report: dict, per_clip: list, labels: list, out: Path, hand_ids: list
               _gain_line("ground truth", "ground truth, other audio", report["beat_gain_over_other_audio_gt"]),
               f"- Style accuracy of the model relative to ground truth: {ratio:.2f}x" if ratio is not None else
               "- Style accuracy of ground truth is 0: ratio undefined",
+              *_samples_line(report["rows"]["model"]),
               f"- Diversity across seeds (model, cm per joint per frame): {report['rows']['model']['diversity']}",
               f"- Beat alignment: mean over kinematic beats (stroke ends: minima of mean hand/forearm speed reached by a sudden stop, training.metrics.kinematic_beats) of "
               f"exp(-d^2 / 2 sigma^2), sigma = {report['beat_sigma_s']} s, d = distance to the nearest audio onset "
@@ -285,6 +306,15 @@ def _write(report: dict, per_clip: list, labels: list, out: Path, hand_ids: list
     (out / "report.md").write_text("\n".join(lines))
     (out / "report.json").write_text(json.dumps(report, indent=1))
     _plots(report, per_clip, out, hand_ids)
+
+
+def _samples_line(row: dict) -> list[str]:
+    accs = row.get("style_accuracy_per_sample")
+    if not accs:
+        return []
+    return [f"- Model style accuracy over {len(accs)} samples per clip: {np.mean(accs):.3f} (per sample: "
+            f"{', '.join(f'{a:.3f}' for a in accs)}; sd {np.std(accs, ddof=1):.3f}); the table's other model "
+            "metrics are from the first sample"]
 
 
 def _gain_line(a: str, b: str, gain: dict) -> str:
@@ -344,10 +374,13 @@ def main(argv=None) -> int:
     ap.add_argument("--audio-guidance", type=float, default=1.0,
                     help="classifier-free guidance on the speech (models trained with audio dropout)")
     ap.add_argument("--fgd-steps", type=int, default=1500)
+    ap.add_argument("--style-samples", type=int, default=1,
+                    help="samples per clip for the model's style accuracy (its seed-to-seed spread is large)")
     args = ap.parse_args(argv)
     try:
         report = evaluate(args.checkpoint, args.data, args.out, args.seconds, args.max_clips, args.seeds,
-                          args.sampler, args.steps, args.guidance, args.fgd_steps, audio_guidance=args.audio_guidance)
+                          args.sampler, args.steps, args.guidance, args.fgd_steps, audio_guidance=args.audio_guidance,
+                          style_samples=args.style_samples)
     except GestureError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
