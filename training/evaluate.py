@@ -159,6 +159,12 @@ def evaluate(checkpoint, data, out, seconds: float = 10.0, max_clips: int | None
     remap = {lbl: i for i, lbl in enumerate(present)}
     clf = metrics.train_style_classifier(np.stack(desc), np.array([remap[v] for v in lab]), len(present))
 
+    def sample(audio, example, seed: int, n_frames: int) -> np.ndarray:
+        """World joint positions (n_frames, J, 3) generated with the evaluation's sampling settings."""
+        m = generate(audio, StyleSpec(clip=example), loaded, seed=seed, sampler=sampler, steps=steps,
+                     guidance=guidance, audio_guidance=audio_guidance)
+        return m.world()[1][:n_frames]
+
     def classify(pos: np.ndarray) -> int:
         wins = metrics.clip_windows(pos, STYLE_WINDOW, STYLE_WINDOW // 2) or [pos]
         votes = clf.predict(np.stack([metrics.style_descriptor(w) for w in wins]))
@@ -197,9 +203,7 @@ def evaluate(checkpoint, data, out, seconds: float = 10.0, max_clips: int | None
             rows[name]["take_label"].append(t["label"])
             rows[name]["onsets"].append(clip_onsets)
         for name, (aud, ex, ex_take) in jobs.items():
-            m = generate(aud, StyleSpec(clip=ex), loaded, seed=i, sampler=sampler, steps=steps, guidance=guidance,
-                         audio_guidance=audio_guidance)
-            pos = m.world()[1][: b - a]
+            pos = sample(aud, ex, i, b - a)
             rows[name]["positions"].append(pos)
             rows[name]["example_label"].append(ex_take["label"])
             rows[name]["take_label"].append(t["label"])
@@ -207,18 +211,16 @@ def evaluate(checkpoint, data, out, seconds: float = 10.0, max_clips: int | None
             if name == "model":
                 per_clip.append({"take": t["name"], "style": t["style"], "gt": gt, "model": pos, "onsets": onsets[i]})
         for s, preds_s in enumerate(extra_preds, start=1):
-            m = generate(audio, StyleSpec(clip=example), loaded, seed=i + 10000 * s, sampler=sampler, steps=steps,
-                         guidance=guidance, audio_guidance=audio_guidance)
-            preds_s.append(classify(m.world()[1][: b - a]))
+            preds_s.append(classify(sample(audio, example, i + 10000 * s, b - a)))
         if i < 3 and seeds > 1:
-            samples = [rows["model"]["positions"][-1]] + [
-                generate(audio, StyleSpec(clip=example), loaded, seed=1000 + s, sampler=sampler, steps=steps,
-                         guidance=guidance, audio_guidance=audio_guidance).world()[1][: b - a] for s in range(seeds - 1)]
+            samples = [rows["model"]["positions"][-1]] + [sample(audio, example, 1000 + s, b - a)
+                                                          for s in range(seeds - 1)]
             diversity_scores.append(metrics.diversity(samples))
 
     valid_gt = rows["ground truth"]["positions"]
     report = {"checkpoint": str(checkpoint), "data": str(folder), "n_clips": n, "seconds_per_clip": seconds,
-              "sampler": sampler, "steps": steps, "guidance": guidance, "audio_guidance": audio_guidance, "beat_sigma_s": metrics.BEAT_SIGMA_S,
+              "sampler": sampler, "steps": steps, "guidance": guidance, "audio_guidance": audio_guidance,
+              "beat_sigma_s": metrics.BEAT_SIGMA_S,
               "fgd_floor_valid_vs_train": metrics.frechet_distance(train_lat, fgd.latents(valid_gt)), "rows": {}}
     for name, r in rows.items():
         pos = r["positions"]
@@ -281,7 +283,7 @@ def _write(report: dict, per_clip: list, labels: list, out: Path, hand_ids: list
     lines = ["# Evaluation report", "",
              f"Checkpoint `{report['checkpoint']}` on `{report['data']}`: {report['n_clips']} validation clips of "
              f"{report['seconds_per_clip']:.0f} s, sampler {report['sampler']} ({report['steps'] or 'default'} steps), "
-             f"guidance {report['guidance']} (style), {report.get('audio_guidance', 1.0)} (speech).", "",
+             f"guidance {report['guidance']} (style), {report['audio_guidance']} (speech).", "",
              "| condition | " + " | ".join(c[1] for c in cols) + " |",
              "| --- | " + " | ".join("---" for _ in cols) + " |"]
     for name, r in report["rows"].items():
