@@ -91,6 +91,31 @@ def test_style_accuracy_can_average_several_samples_per_clip(prepared, tmp_path)
         evaluate(ckpt, prepared, tmp_path / "bad", style_samples=0, **kw)
 
 
+def test_style_temperature_reaches_every_generation_and_the_report(prepared, tmp_path, monkeypatch):
+    """--temperature is the style posterior's, as in gesture generate: every clip is generated with it, and the
+    report says which was used."""
+    import gesture_core.generate as gen
+    from training.evaluate import evaluate, main
+
+    seen = []
+    real = gen.generate
+
+    def spy(*args, **kwargs):
+        seen.append(kwargs["temperature"])
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(gen, "generate", spy)
+    ckpt = _tiny_checkpoint(tmp_path / "tiny.safetensors", prepared)
+    report = evaluate(ckpt, prepared, tmp_path / "t0", seconds=3.0, max_clips=2, seeds=1, steps=2, fgd_steps=20,
+                      log=lambda *a: None, temperature=0.0)
+    assert seen and set(seen) == {0.0} and report["temperature"] == 0.0
+    assert "style temperature 0.0" in (tmp_path / "t0" / "report.md").read_text()
+    seen.clear()
+    assert main(["--checkpoint", str(ckpt), "--data", str(prepared), "--out", str(tmp_path / "t5"), "--seconds", "3",
+                 "--max-clips", "2", "--seeds", "1", "--steps", "2", "--fgd-steps", "20", "--temperature", "0.5"]) == 0
+    assert set(seen) == {0.5}
+
+
 class _Takes:
     """The two things _segments reads from a Corpus."""
 

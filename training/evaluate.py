@@ -124,12 +124,12 @@ def _joint_ids(skeleton, names) -> list[int]:
 
 def evaluate(checkpoint, data, out, seconds: float = 10.0, max_clips: int | None = None, seeds: int = 3,
              sampler: str = "dpmpp", steps: int | None = None, guidance: float = 1.0, fgd_steps: int = 1500,
-             log=print, audio_guidance: float = 1.0, style_samples: int = 1) -> dict:
+             log=print, audio_guidance: float = 1.0, style_samples: int = 1, temperature: float = 1.0) -> dict:
     """Run the whole protocol; writes the report files into ``out`` and returns the report dict.
 
     style_samples > 1: the model row's style accuracy is the mean over that many samples per clip (seeds
     i, i + 10000, ...), since one sample per clip leaves a seed-to-seed spread of ~0.08 on 52 clips; the
-    other metrics use the first sample."""
+    other metrics use the first sample. temperature: the style posterior's (generate's), 0 = its mean."""
     if style_samples < 1:
         raise ConfigError(f"style_samples must be >= 1, got {style_samples}")
     from gesture_core.checkpoint import load_checkpoint
@@ -162,7 +162,7 @@ def evaluate(checkpoint, data, out, seconds: float = 10.0, max_clips: int | None
     def sample(audio, example, seed: int, n_frames: int) -> np.ndarray:
         """World joint positions (n_frames, J, 3) generated with the evaluation's sampling settings."""
         m = generate(audio, StyleSpec(clip=example), loaded, seed=seed, sampler=sampler, steps=steps,
-                     guidance=guidance, audio_guidance=audio_guidance)
+                     guidance=guidance, audio_guidance=audio_guidance, temperature=temperature)
         return m.world()[1][:n_frames]
 
     def classify(pos: np.ndarray) -> int:
@@ -220,6 +220,7 @@ def evaluate(checkpoint, data, out, seconds: float = 10.0, max_clips: int | None
     valid_gt = rows["ground truth"]["positions"]
     report = {"checkpoint": str(checkpoint), "data": str(folder), "n_clips": n, "seconds_per_clip": seconds,
               "sampler": sampler, "steps": steps, "guidance": guidance, "audio_guidance": audio_guidance,
+              "temperature": temperature,
               "beat_sigma_s": metrics.BEAT_SIGMA_S,
               "fgd_floor_valid_vs_train": metrics.frechet_distance(train_lat, fgd.latents(valid_gt)), "rows": {}}
     for name, r in rows.items():
@@ -283,7 +284,8 @@ def _write(report: dict, per_clip: list, labels: list, out: Path, hand_ids: list
     lines = ["# Evaluation report", "",
              f"Checkpoint `{report['checkpoint']}` on `{report['data']}`: {report['n_clips']} validation clips of "
              f"{report['seconds_per_clip']:.0f} s, sampler {report['sampler']} ({report['steps'] or 'default'} steps), "
-             f"guidance {report['guidance']} (style), {report['audio_guidance']} (speech).", "",
+             f"guidance {report['guidance']} (style), {report['audio_guidance']} (speech), style temperature "
+             f"{report.get('temperature', 1.0)}.", "",
              "| condition | " + " | ".join(c[1] for c in cols) + " |",
              "| --- | " + " | ".join("---" for _ in cols) + " |"]
     for name, r in report["rows"].items():
@@ -375,6 +377,8 @@ def main(argv=None) -> int:
     ap.add_argument("--guidance", type=float, default=1.0, help="classifier-free guidance on style")
     ap.add_argument("--audio-guidance", type=float, default=1.0,
                     help="classifier-free guidance on the speech (models trained with audio dropout)")
+    ap.add_argument("--temperature", type=float, default=1.0,
+                    help="style posterior temperature, as gesture generate's (0 = the example's mean embedding)")
     ap.add_argument("--fgd-steps", type=int, default=1500)
     ap.add_argument("--style-samples", type=int, default=1,
                     help="samples per clip for the model's style accuracy (its seed-to-seed spread is large)")
@@ -382,7 +386,7 @@ def main(argv=None) -> int:
     try:
         report = evaluate(args.checkpoint, args.data, args.out, args.seconds, args.max_clips, args.seeds,
                           args.sampler, args.steps, args.guidance, args.fgd_steps, audio_guidance=args.audio_guidance,
-                          style_samples=args.style_samples)
+                          style_samples=args.style_samples, temperature=args.temperature)
     except GestureError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
