@@ -620,6 +620,52 @@ def test_speech_prior_puts_the_beats_the_condition_implies_into_the_estimate():
         ModelConfig.preset("tiny", speech_prior=True)  # x0_skip
 
 
+def test_speech_envelope_puts_the_motion_where_the_speech_has_accents():
+    """speech_envelope: the prior's amplitude follows c_t in time. Fitted by maximum likelihood on windows that move
+    in bursts where c_t marks speech accents and hold still between, the envelope is high in the bursts and low in
+    the holds, the likelihood beats the stationary prior's, and the Wiener estimate with it denoises better; from
+    noise, its estimate moves where the bursts are. Zero-initialised it is the stationary filter exactly."""
+    torch.manual_seed(0)
+    cfg = ModelConfig.preset("tiny", prediction="x0_wiener", latent_dim=8, beta_end=0.02, speech_envelope=True)
+    m = GestureModel(cfg)
+    w, n = cfg.window * 4, 256
+    g = torch.Generator().manual_seed(0)
+    active = (torch.rand(n, w // 16, generator=g) < 0.4).float().repeat_interleave(16, 1)  # bursts of 16 frames
+    smooth = torch.nn.functional.avg_pool1d(torch.randn(n, 8, w, generator=g), 5, 1, 2).transpose(1, 2) * 2
+    direction = torch.linalg.qr(torch.randn(cfg.pose_dim, 8, generator=g))[0]
+    x0 = ((0.15 + 1.5 * active)[..., None] * smooth) @ direction.T
+    cond = torch.randn(n, w, cfg.c_dim, generator=g) * 0.1
+    cond[..., 0] = active
+    m.dit.fit_basis(x0)
+    ab = m.diffusion.alphas_cumprod[[100]].float().expand(56)
+    noisy = ab.sqrt().view(-1, 1, 1) * x0[200:] + (1 - ab).sqrt().view(-1, 1, 1) * torch.randn(56, w, cfg.pose_dim, generator=g)
+    stationary = m.dit.wiener(noisy, ab)
+    assert torch.allclose(m.dit.wiener(noisy, ab, None, cond[200:]), stationary, atol=1e-6)  # zero init
+    assert abs(float(m.dit.prior_nll(x0[200:], None, cond[200:]).detach())) < 1e-6
+    opt = torch.optim.Adam(m.dit.prior_envelope_head.parameters(), lr=3e-3)
+    for _ in range(200):
+        idx = torch.randint(0, 200, (32,), generator=g)
+        loss = m.dit.prior_nll(x0[idx], None, cond[idx])
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    with torch.no_grad():
+        assert float(m.dit.prior_nll(x0[200:], None, cond[200:])) < -0.5  # held-out windows fit far better
+        env = m.dit.prior_envelope(cond[200:], w)
+        burst, hold = env[active[200:] > 0].mean(), env[active[200:] == 0].mean()
+        assert burst > 0 > hold and burst - hold > 1.5  # true log ratio: log(1.65 / 0.15) = 2.4
+        err = lambda est: float((est - x0[200:]).pow(2).mean())  # noqa: E731
+        assert err(m.dit.wiener(noisy, ab, None, cond[200:])) < 0.8 * err(stationary)
+        ab_heavy = m.diffusion.alphas_cumprod[[700]].float().expand(56)
+        est = m.dit.wiener(torch.randn(56, w, cfg.pose_dim, generator=g), ab_heavy, None, cond[200:])
+        moving = est.diff(dim=1).pow(2).sum(-1)
+        assert moving[active[200:, 1:] > 0].mean() > 5 * moving[active[200:, 1:] == 0].mean()
+    with pytest.raises(ConfigError, match="speech_envelope"):
+        ModelConfig.preset("tiny", speech_envelope=True)  # x0_skip
+    assert not ModelConfig.from_checkpoint_dict({k: v for k, v in cfg.to_dict().items()
+                                                 if k != "speech_envelope"}).speech_envelope
+
+
 def _two_speed_windows(n, w, seed):
     """Three features (n, W, 3): a slow signal, a fast one, and minus their sum (a joint that the other two keep
     still, as leg rotations keep a planted foot): the frame-level principal directions mix the slow and the fast

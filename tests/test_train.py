@@ -94,19 +94,25 @@ def test_pose_basis_is_fitted_saved_and_resumed(prepared_dir, tmp_path):
 
 
 def test_priors_are_trained_and_logged(prepared_dir, tmp_path):
-    """style_prior, speech_prior: the loop adds the prior's likelihood term (logged as 'prior') and the prior leaves its
-    zero init; the checkpoint rebuilds a model that has it."""
+    """style_prior, speech_prior, speech_envelope: the loop adds the prior's likelihood term (logged as 'prior') and the
+    priors leave their zero init; the checkpoint rebuilds a model that has them."""
     from gesture_core.checkpoint import load_checkpoint
     from training.train import train
 
     ov = ("model.latent_dim=8", 'model.prediction="x0_wiener"', "model.style_prior=true", "model.speech_prior=true",
-          "lr=0.01")
+          "model.speech_envelope=true", "lr=0.01")
     train(_cfg(prepared_dir, tmp_path / "run", *ov, "steps=4", "log_every=1"))
     rows = list(csv.DictReader((tmp_path / "run" / "log.csv").open()))
     assert rows and all(math.isfinite(float(r["prior"])) for r in rows)
     loaded = load_checkpoint(tmp_path / "run" / "final.safetensors")
     assert loaded.config.style_prior and loaded.model.dit.prior.weight.abs().sum() > 0
     assert loaded.config.speech_prior and loaded.model.dit.prior_speech.weight.abs().sum() > 0
+    assert loaded.config.speech_envelope and loaded.model.dit.prior_envelope_head.weight.abs().sum() > 0
+    from gesture_core.generate import StyleSpec, generate
+
+    wave = (0.1 * torch.sin(torch.arange(16000) / 16000 * 2 * math.pi * 200)).numpy()
+    motion = generate(wave, style=StyleSpec.from_label("Happy"), checkpoint=loaded, steps=2)  # samples with them
+    assert motion.n_frames == 60 and math.isfinite(float(abs(motion.rotations).max()))
 
 
 def test_loss_decreases_on_repeated_batch(prepared_dir):

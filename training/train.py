@@ -148,53 +148,31 @@ def build_model_config(cfg: dict):
 
 
 class TrainStep(nn.Module):
-    """One diffusion training forward pass; a module so DDP sees (and syncs) every parameter use."""
+    """One diffusion training forward pass (GestureModel.forward_train) and the targets the loss compares; a module
+    so DDP sees (and syncs) every parameter use."""
 
     def __init__(self, model, audio_context: int, audio_kinds):
         super().__init__()
         self.model = model
-        self.diffusion = model.diffusion
-        self.style_dropout = float(model.cfg.style_dropout)
-        self.audio_dropout = float(model.cfg.audio_dropout)
         self.c = audio_context
         self.kinds = tuple(audio_kinds)
 
     def forward(self, batch: dict) -> dict:
-        x0, seed_mask = batch["motion"], batch["seed_mask"]
-        b, w = x0.shape[:2]
-        t = torch.randint(0, self.diffusion.steps, (b,), device=x0.device)
-        noise = torch.randn_like(x0)
-        x_t = self.diffusion.q_sample(x0, t, noise)
-        a_emb = self.model.encode_audio({k: batch[k] for k in self.kinds})[:, self.c : self.c + w]
-        e, mu, logvar = self.model.encode_style(batch["style"], sample=True)
-        if self.style_dropout > 0 and self.training:
-            e = self.model.drop_style(e, torch.rand(b, device=x0.device) < self.style_dropout)
-        if self.audio_dropout > 0 and self.training:
-            a_emb = self.model.drop_audio(a_emb, torch.rand(b, device=x0.device) < self.audio_dropout)
-        c = self.model.condition(a_emb, e)
-        eps_hat, x0_hat = self.model.predict(x_t, t, c, seed=x0 * seed_mask, seed_mask=seed_mask)
-        abar = self.diffusion.alphas_cumprod.to(x0.device)[t].float()
-        cfg = self.model.cfg
-        extra = {"prior_nll": self.model.dit.prior_nll(x0, *self.model.prior_inputs(c))} if (
-            cfg.style_prior or cfg.speech_prior) else {}
+        x0 = batch["motion"]
+        out = self.model.forward_train({"x0": x0, "audio": {k: batch[k] for k in self.kinds}, "style": batch["style"],
+                                        "seed_mask": batch["seed_mask"]}, audio_context=self.c)
+        extra = {"prior_nll": out["prior_nll"]} if "prior_nll" in out else {}
+        terms = {"x0_hat": out["x0_hat"], "mu": out["mu"], "logvar": out["logvar"], **extra}
         if self.model.cfg.prediction != "eps":
             # the DiT outputs x0: the diffusion term is MSE on x0 (eps-MSE would weight it by the SNR, up to 1e4;
             # with the x0_skip preconditioning it is divided by c_out^2, i.e. MSE of what the DiT itself must
             # output, as EDM does), and x0_hat is bounded at every t, so the reconstruction terms apply everywhere
             scale = 1.0
             if self.model.cfg.prediction == "x0_skip":
-                scale = 1.0 / self.model.preconditioning(t, x0)[1]
-            return {"eps_hat": x0_hat * scale, "eps": x0 * scale, "x0_hat": x0_hat, "abar": torch.ones_like(abar),
-                    "mu": mu, "logvar": logvar, **extra}
-        return {
-            "eps_hat": eps_hat,
-            "eps": noise,
-            "x0_hat": x0_hat,
-            "abar": abar,
-            "mu": mu,
-            "logvar": logvar,
-            **extra,
-        }
+                scale = 1.0 / self.model.preconditioning(out["t"], x0)[1]
+            return {"eps_hat": out["x0_hat"] * scale, "eps": x0 * scale, "abar": torch.ones_like(out["recon_weight"]),
+                    **terms}
+        return {"eps_hat": out["eps_hat"], "eps": out["eps"], "abar": out["recon_weight"], **terms}
 
 
 class EMA:

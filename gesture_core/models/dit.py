@@ -188,6 +188,11 @@ PRIOR_FACTOR_INIT = 0.01
 # Frames (odd) of the per-direction kernel that smooths the speech prior's mean: 1 s at 60 fps, the span of a
 # beat stroke from its rise to the end of its fall
 SPEECH_KERNEL = 61
+# speech_envelope: |log g| <= 2 (the prior's amplitude between 0.14 and 7.4 times its stationary value), and the
+# per-frame log g is smoothed by a Gaussian of this many frames (sd) so the envelope cannot add jitter of its own
+ENVELOPE_BOUND = 2.0
+ENVELOPE_SMOOTH = 3.0
+ENVELOPE_LEVELS = 5  # noise levels the Wiener filter is evaluated at (log g = -2, -1, 0, 1, 2)
 
 
 class GestureDiT(nn.Module):
@@ -224,6 +229,7 @@ class GestureDiT(nn.Module):
         speech_prior: bool = False,
         band_prior: bool = False,
         prior_rank: int = 0,
+        speech_envelope: bool = False,
     ):
         super().__init__()
         self.pose_dim, self.patch, self.hidden, self.pos_kind = pose_dim, patch, hidden, pos_embed
@@ -261,6 +267,9 @@ class GestureDiT(nn.Module):
             self.prior_speech = nn.Linear(cond_dim, latent_dim)
             self.speech_kernel = nn.Conv1d(latent_dim, latent_dim, SPEECH_KERNEL, padding=SPEECH_KERNEL // 2,
                                            groups=latent_dim, bias=False)
+        self.speech_envelope = bool(speech_envelope and latent_dim)
+        if self.speech_envelope:  # c_t -> how much each direction moves at each frame, see prior_envelope()
+            self.prior_envelope_head = nn.Linear(cond_dim, latent_dim)
         self.initialize_weights()
 
     @torch.no_grad()
@@ -343,18 +352,57 @@ class GestureDiT(nn.Module):
         mean, log_gain, factor = self.prior_terms(style, cond, n)
         s = s * log_gain.exp()
         z = x_t @ self.basis - ab.sqrt() * mean
+        env = self.prior_envelope(cond, n)
+        if env is None:
+            return (self.dct_coefs(self.stationary_filter(self.dct_coefs(z), ab, 1 - ab, s, factor), inverse=True)
+                    + mean) @ self.basis.T
+        # with an envelope g (speech_envelope) the prior is x0 = mean + g * y, y stationary, so z / g = sqrt(ab) y plus
+        # noise of variance (1 - ab) / g^2 that varies in time. Where g is steady over the filter's reach, the
+        # stationary filter at that local noise level is the least-squares estimate: filter at ENVELOPE_LEVELS noise
+        # levels and take, per frame and direction, the one of its own g (linear in log g between levels)
+        levels = torch.linspace(-ENVELOPE_BOUND, ENVELOPE_BOUND, ENVELOPE_LEVELS, dtype=z.dtype, device=z.device)
+        v = self.dct_coefs(z * torch.exp(-env))
+        est = torch.cat([self.stationary_filter(v, ab, (1 - ab) * torch.exp(-2 * lv), s, factor) for lv in levels])
+        ys = self.dct_coefs(est, inverse=True).view(ENVELOPE_LEVELS, *z.shape)  # one inverse for every level
+        pos = ((env + ENVELOPE_BOUND) / (2 * ENVELOPE_BOUND) * (ENVELOPE_LEVELS - 1)).clamp(0, ENVELOPE_LEVELS - 1)
+        lo = pos.floor().clamp(max=ENVELOPE_LEVELS - 2).long()
+        frac = pos - lo
+        y = (1 - frac) * ys.gather(0, lo[None])[0] + frac * ys.gather(0, lo[None] + 1)[0]
+        return (y * torch.exp(env) + mean) @ self.basis.T
+
+    def stationary_filter(self, v, ab, noise, s, factor):
+        """E[coefficients of y | v] for v = sqrt(ab) y + sqrt(noise) n in dct_coefs coordinates ((B, n, k)), y ~ the
+        stationary prior of spectrum s (scaled, (B or 1, n, k)) and low-rank factor (or None); ab, noise (B, 1, 1)."""
         if factor is None:
-            return (self.spectral_gain(z, ab.sqrt() * s / (ab * s + 1 - ab)) + mean) @ self.basis.T
-        # coefficients y = sqrt(ab) x + sqrt(1-ab) n with x ~ N(0, D^1/2 (I + U U^T) D^1/2), D = diag(s):
-        # E[x | y] = sqrt(ab) D^1/2 (I + U U^T) A^-1 D^-1/2 y, A = L + ab U U^T, L = ab + (1 - ab) / s (Woodbury)
+            return ab.sqrt() * s / (ab * s + noise) * v
+        # coefficients v = sqrt(ab) x + sqrt(noise) n with x ~ N(0, D^1/2 (I + U U^T) D^1/2), D = diag(s):
+        # E[x | v] = sqrt(ab) D^1/2 (I + U U^T) A^-1 D^-1/2 v, A = L + ab U U^T, L = ab + noise / s (Woodbury)
         s = s.clamp_min(1e-12)
-        v = self.dct_coefs(z) / s.sqrt()
-        lam = ab + (1 - ab) / s
+        v = v / s.sqrt()
+        lam = ab + noise / s
         p = factor / lam[..., None]  # (B, n, k, r)
-        g = torch.eye(self.prior_rank, dtype=z.dtype, device=z.device) + ab[..., None] * (factor.transpose(-1, -2) @ p)
+        g = torch.eye(self.prior_rank, dtype=v.dtype, device=v.device) + ab[..., None] * (factor.transpose(-1, -2) @ p)
         w = v / lam - ab * (p @ torch.linalg.solve(g, (p.transpose(-1, -2) @ v[..., None])))[..., 0]
-        est = ab.sqrt() * s.sqrt() * (w + (factor @ (factor.transpose(-1, -2) @ w[..., None]))[..., 0])
-        return (self.dct_coefs(est, inverse=True) + mean) @ self.basis.T
+        return ab.sqrt() * s.sqrt() * (w + (factor @ (factor.transpose(-1, -2) @ w[..., None]))[..., 0])
+
+    def prior_envelope(self, cond: torch.Tensor | None, n: int) -> torch.Tensor | None:
+        """log g (B, n, k): how far each latent direction's prior amplitude is raised or lowered at each frame, linear in
+        the per-frame condition c_t (B, n, cond_dim), bounded and smoothed over time; None without speech_envelope.
+        Why: the stationary prior spreads the motion evenly over the window, so generated hands wandered all the time
+        (2.7 speed minima per second against ground truth's 1.1, issue 4) where real beat gesture is bursts of
+        strokes around the speech's accents with holds between; the envelope puts the prior's motion where the
+        speech says strokes are, and its likelihood term teaches the audio path when they are."""
+        if cond is None or not self.speech_envelope:
+            return None
+        h = PRIOR_RATE * self.prior_envelope_head(cond.to(self.prior_envelope_head.weight.dtype))  # (B, n, k)
+        half = int(3 * ENVELOPE_SMOOTH)
+        x = torch.arange(-half, half + 1, device=h.device, dtype=h.dtype)
+        kernel = torch.exp(-0.5 * (x / ENVELOPE_SMOOTH) ** 2)
+        kernel = (kernel / kernel.sum()).view(1, 1, -1)
+        b, t, k = h.shape
+        h = F.pad(h.transpose(1, 2).reshape(b * k, 1, t), (half, half), mode="replicate")
+        h = F.conv1d(h, kernel).view(b, k, t).transpose(1, 2)
+        return ENVELOPE_BOUND * torch.tanh(h / ENVELOPE_BOUND)
 
     def prior_terms(self, style: torch.Tensor | None, cond: torch.Tensor | None, n: int):
         """The Gaussian prior of x0's latent coordinates: (mean (B, 1 or n, k) in feature units, log spectrum gains
@@ -398,9 +446,11 @@ class GestureDiT(nn.Module):
         s = self.spectra(n, x0.dtype)[None].clamp_min(1e-8)  # float16 checkpoints store the smallest powers as 0
         z = x0 @ self.basis
         mean, log_gain, factor = self.prior_terms(style, cond, n)
-        coef, coef0 = self.dct_coefs(z - mean), self.dct_coefs(z)
+        env = self.prior_envelope(cond, n)
+        y = z - mean if env is None else (z - mean) * torch.exp(-env)  # with an envelope: x0 = mean + g * y
+        coef, coef0 = self.dct_coefs(y), self.dct_coefs(z)
         fitted = coef.pow(2) / (s * log_gain.exp()) + log_gain
-        nll = 0.5 * (fitted - coef0.pow(2) / s).mean()
+        nll = 0.5 * (fitted - coef0.pow(2) / s).mean() + (0.0 if env is None else env.mean())  # + log |dz/dy|
         if factor is None:
             return nll
         # covariance D^1/2 (I + U U^T) D^1/2: the quadratic form loses q^T U (I + U^T U)^-1 U^T q (q = D^-1/2 c),
@@ -495,6 +545,9 @@ class GestureDiT(nn.Module):
         if self.prior_rank:  # small, not zero: the likelihood is quadratic in the factor, so 0 is a saddle
             nn.init.normal_(self.prior_factor.weight, std=PRIOR_FACTOR_INIT / math.sqrt(self.style_dim))
             nn.init.zeros_(self.prior_factor.bias)
+        if self.speech_envelope:  # zero: the stationary prior
+            nn.init.zeros_(self.prior_envelope_head.weight)
+            nn.init.zeros_(self.prior_envelope_head.bias)
         if self.speech_prior:
             # the linear starts at zero (the marginal prior), the kernel as a normalised Gaussian (sigma 4 frames):
             # a zero kernel behind a zero linear would give neither a gradient

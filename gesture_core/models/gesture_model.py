@@ -79,6 +79,12 @@ class ModelConfig:
     # 1,375 steps), beat alignment with the true audio was no higher than with another take's. Off: a full run of
     # the bundled config with it was no better (beat gain over shuffled audio -0.018 +- 0.011; issue 4's notes)
     speech_prior: bool = False
+    # True (needs x0_wiener): the prior's amplitude also follows c_t in time, per latent direction (x0 = mean + g_t * y,
+    # GestureDiT.prior_envelope), fitted by the prior's likelihood: motion in bursts where the speech has accents and
+    # holds between, instead of the stationary prior's even wandering. Off: the bundled config with it (runs/s10_E,
+    # 2,675 steps in the 62-minute cap, 1.31 s per step against 0.99) held the hands still around onsets instead of
+    # striking into them: beat gain over shuffled audio -0.032 +- 0.015, style 0.69x, FGD 73.7 (issue 4's notes)
+    speech_envelope: bool = False
     # True (needs latent_dim): the x0_wiener prior is Gaussian with the covariance across basis directions kept per
     # frequency band (GestureDiT.fit_basis's band_prior), not independent directions: what keeps the spine, head
     # and planted feet still in the data is a correlation between directions that the independent prior drops
@@ -178,6 +184,8 @@ class ModelConfig:
             ("style_prior", not self.style_prior or (self.prediction == "x0_wiener" and self.style_to_dit),
              "needs prediction 'x0_wiener' and style_to_dit"),
             ("speech_prior", not self.speech_prior or self.prediction == "x0_wiener", "needs prediction 'x0_wiener'"),
+            ("speech_envelope", not self.speech_envelope or self.prediction == "x0_wiener",
+             "needs prediction 'x0_wiener'"),
             ("band_prior", not self.band_prior or self.latent_dim > 0, "needs latent_dim > 0"),
             ("prior_rank", self.prior_rank >= 0 and (not self.prior_rank or (self.style_prior and self.band_prior)),
              "must be >= 0, and > 0 needs style_prior and band_prior"),
@@ -207,7 +215,7 @@ class ModelConfig:
     ADDED_KEYS = {"latent_dim": 0, "basis_fit": "joint", "output_floor": 0.0, "style_to_dit": False,
                   "style_prior": False, "speech_prior": False, "band_prior": False,
                   "band_axes": "pooled", "root_joint": "Spine2", "prior_rank": 0,
-                  "audio_dropout": 0.0}
+                  "audio_dropout": 0.0, "speech_envelope": False}
 
     @classmethod
     def from_checkpoint_dict(cls, d: dict) -> ModelConfig:
@@ -266,7 +274,7 @@ class GestureModel(nn.Module):
         self.dit = GestureDiT(
             cfg.pose_dim, cfg.c_dim, cfg.hidden, cfg.depth, cfg.heads, cfg.patch, cfg.frame_dim, cfg.mlp_ratio,
             cfg.dropout, cfg.pos_embed, cfg.max_frames, cfg.latent_dim, cfg.window, cfg.output_floor,
-            cfg.d_style if cfg.style_prior else 0, cfg.speech_prior, cfg.band_prior, cfg.prior_rank,
+            cfg.d_style if cfg.style_prior else 0, cfg.speech_prior, cfg.band_prior, cfg.prior_rank, cfg.speech_envelope,
         )  # fmt: skip
         self.null_style = nn.Parameter(torch.zeros(cfg.d_style))
         if cfg.audio_dropout > 0:  # only then: checkpoints without it load strictly
@@ -340,7 +348,8 @@ class GestureModel(nn.Module):
 
     def prior_inputs(self, c: torch.Tensor) -> tuple[torch.Tensor | None, torch.Tensor | None]:
         """(style, cond) for GestureDiT.wiener / prior_nll: what the configured priors read from c."""
-        return (self.style_of(c) if self.cfg.style_prior else None), (c if self.cfg.speech_prior else None)
+        speech = self.cfg.speech_prior or self.cfg.speech_envelope
+        return (self.style_of(c) if self.cfg.style_prior else None), (c if speech else None)
 
     def denoise(self, x_t, t, c, seed=None, seed_mask=None) -> torch.Tensor:
         """eps_theta(x_t (B,T,P), t (B,), c (B,T,Dc), seed (B,T,P), seed_mask (B,T,1)) -> eps_hat (B,T,P)."""
@@ -376,17 +385,29 @@ class GestureModel(nn.Module):
         first = torch.arange(n_frames, device=device) < self.cfg.seed_frames
         return (use[:, None] & first[None]).float()[..., None]
 
-    def forward_train(self, batch: dict) -> dict[str, torch.Tensor]:
-        """One diffusion training pass. batch: 'x0' (B,T,P) normalised motion, 'audio' dict, 'style' (B,Ts,P);
-        optional 'style_drop' (B,) bool, 'seed_mask' (B,T,1) (seed values are x0's), 't' (B,), 'noise' (B,T,P).
+    def forward_train(self, batch: dict, audio_context: int = 0) -> dict[str, torch.Tensor]:
+        """One diffusion training pass (the training loop's, training.train.TrainStep, and the tests').
 
-        Returns eps_hat, eps, x_t, t, x0_hat, x0, mu, logvar, style_drop, seed_mask and recon_weight (B,) = ab_t:
-        losses on x0_hat should be weighted by it, since x0_hat is (x_t - sqrt(1-ab) eps_hat)/sqrt(ab) and
-        sqrt(ab_t) reaches ~1e-11 at t = 999 with the paper's schedule.
+        batch: 'x0' (B,T,P) normalised motion, 'audio' dict of (B, T + 2 audio_context, .) features (context frames
+        either side are encoded, then cut off), 'style' (B,Ts,P); optional 't' (B,), 'noise' (B,T,P), 'style_drop' and
+        'audio_drop' (B,) bool (else drawn at the configured rates in training mode), 'seed_mask' (B,T,1) (seed
+        values are x0's). Random draws in this order: t, noise, style sample, style drop, audio drop, seed mask.
+
+        Returns eps_hat, eps, x_t, t, x0_hat, x0, mu, logvar, style_drop, seed_mask, c (the condition),
+        recon_weight (B,) = ab_t (losses on an eps-model's x0_hat should be weighted by it: x0_hat is
+        (x_t - sqrt(1-ab) eps_hat)/sqrt(ab), and sqrt(ab_t) reaches ~1e-11 at t = 999 with the paper's schedule) and,
+        for a model with a conditioned prior, prior_nll (GestureDiT.prior_nll of x0).
         """
         x0 = batch["x0"]
         b, n_frames, _ = x0.shape
-        a = self.encode_audio(batch["audio"])
+        t = batch.get("t")
+        if t is None:
+            t = self.diffusion.sample_t(b, x0.device)
+        noise = batch.get("noise")
+        if noise is None:
+            noise = torch.randn_like(x0)
+        x_t = self.diffusion.q_sample(x0, t, noise)
+        a = self.encode_audio(batch["audio"])[:, audio_context : audio_context + n_frames]
         e, mu, logvar = self.encode_style(batch["style"], sample=True)
         drop = batch.get("style_drop")
         if drop is None and self.training and self.cfg.style_dropout > 0:
@@ -400,15 +421,8 @@ class GestureModel(nn.Module):
         seed_mask = batch.get("seed_mask")
         if seed_mask is None:
             seed_mask = self.default_seed_mask(b, n_frames, x0.device)
-        t = batch.get("t")
-        if t is None:
-            t = self.diffusion.sample_t(b, x0.device)
-        noise = batch.get("noise")
-        if noise is None:
-            noise = torch.randn_like(x0)
-        x_t = self.diffusion.q_sample(x0, t, noise)
-        eps_hat, x0_hat = self.predict(x_t, t, c, x0, seed_mask)
-        return {
+        eps_hat, x0_hat = self.predict(x_t, t, c, x0 * seed_mask, seed_mask)
+        out = {
             "eps_hat": eps_hat,
             "eps": noise,
             "x_t": x_t,
@@ -419,8 +433,17 @@ class GestureModel(nn.Module):
             "logvar": logvar,
             "style_drop": drop if drop is not None else torch.zeros(b, dtype=torch.bool, device=x0.device),
             "seed_mask": seed_mask,
+            "c": c,
             "recon_weight": self.diffusion.recon_weight(t),
         }
+        if self.has_prior:
+            out["prior_nll"] = self.dit.prior_nll(x0, *self.prior_inputs(c))
+        return out
+
+    @property
+    def has_prior(self) -> bool:
+        """Whether the x0_wiener prior is conditioned (and so has a likelihood term to train)."""
+        return self.cfg.style_prior or self.cfg.speech_prior or self.cfg.speech_envelope
 
     # -- sampling -----------------------------------------------------------------------------------------------
     def make_model_fn(self, c, c_uncond=None, guidance_scale: float = 1.0, seed=None, seed_mask=None):
