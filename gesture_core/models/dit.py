@@ -391,7 +391,9 @@ class GestureDiT(nn.Module):
         Why: the stationary prior spreads the motion evenly over the window, so generated hands wandered all the time
         (2.7 speed minima per second against ground truth's 1.1, issue 4) where real beat gesture is bursts of
         strokes around the speech's accents with holds between; the envelope puts the prior's motion where the
-        speech says strokes are, and its likelihood term teaches the audio path when they are."""
+        speech says strokes are, and its likelihood term teaches the audio path when they are. Measured (bundled
+        config): it learned the broad hold around onsets, the speech's conditional mean, and flattened the brief
+        strokes before them, so it is off (ModelConfig.speech_envelope)."""
         if cond is None or not self.speech_envelope:
             return None
         h = PRIOR_RATE * self.prior_envelope_head(cond.to(self.prior_envelope_head.weight.dtype))  # (B, n, k)
