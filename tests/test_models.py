@@ -581,6 +581,18 @@ def test_style_prior_is_fitted_by_maximum_likelihood():
         assert est[0].pow(2).mean() < 0.2 * est[1].pow(2).mean()
 
 
+def _fit_speech_prior(dit, params, x0, cond, g, steps=200):
+    """Maximum-likelihood fit of the given prior parameters on training windows x0 with their conditions (Adam,
+    batches of 32 drawn with generator g)."""
+    opt = torch.optim.Adam(params, lr=3e-3)
+    for _ in range(steps):
+        idx = torch.randint(0, len(x0), (32,), generator=g)
+        loss = dit.prior_nll(x0[idx], None, cond[idx])
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+
+
 def test_speech_prior_puts_the_beats_the_condition_implies_into_the_estimate():
     """speech_prior: the prior's mean follows the per-frame condition. Fitted by maximum likelihood on windows
     whose motion has a stroke after every onset marked in c_t, the Wiener estimate from pure noise already
@@ -602,14 +614,8 @@ def test_speech_prior_puts_the_beats_the_condition_implies_into_the_estimate():
     ab = m.diffusion.alphas_cumprod[[999]].float().expand(8)
     noise = torch.randn(8, w, cfg.pose_dim, generator=g)
     assert torch.equal(m.dit.wiener(noise, ab, None, cond[:8]), m.dit.wiener(noise, ab))  # zero init
-    params = [p for name, p in m.dit.named_parameters() if name.startswith(("prior_speech", "speech_kernel"))]
-    opt = torch.optim.Adam(params, lr=3e-3)
-    for _ in range(200):
-        idx = torch.randint(0, 200, (32,), generator=g)
-        loss = m.dit.prior_nll(x0[idx], None, cond[idx])
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
+    _fit_speech_prior(m.dit, [p for name, p in m.dit.named_parameters() if name.startswith(("prior_speech", "speech_kernel"))],
+                      x0[:200], cond[:200], g)
     with torch.no_grad():
         assert float(m.dit.prior_nll(x0[200:], None, cond[200:])) < -0.03  # held-out windows fit better (one of 8 directions moves)
         est = m.dit.wiener(noise, ab, None, cond[200:208]) @ direction[:, 0]  # heavy noise: ~the prior mean
@@ -642,13 +648,7 @@ def test_speech_envelope_puts_the_motion_where_the_speech_has_accents():
     stationary = m.dit.wiener(noisy, ab)
     assert torch.allclose(m.dit.wiener(noisy, ab, None, cond[200:]), stationary, atol=1e-6)  # zero init
     assert abs(float(m.dit.prior_nll(x0[200:], None, cond[200:]).detach())) < 1e-6
-    opt = torch.optim.Adam(m.dit.prior_envelope_head.parameters(), lr=3e-3)
-    for _ in range(200):
-        idx = torch.randint(0, 200, (32,), generator=g)
-        loss = m.dit.prior_nll(x0[idx], None, cond[idx])
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
+    _fit_speech_prior(m.dit, list(m.dit.prior_envelope_head.parameters()), x0[:200], cond[:200], g)
     with torch.no_grad():
         assert float(m.dit.prior_nll(x0[200:], None, cond[200:])) < -0.5  # held-out windows fit far better
         env = m.dit.prior_envelope(cond[200:], w)
