@@ -285,7 +285,7 @@ def _write(report: dict, per_clip: list, labels: list, out: Path, hand_ids: list
              f"Checkpoint `{report['checkpoint']}` on `{report['data']}`: {report['n_clips']} validation clips of "
              f"{report['seconds_per_clip']:.0f} s, sampler {report['sampler']} ({report['steps'] or 'default'} steps), "
              f"guidance {report['guidance']} (style), {report['audio_guidance']} (speech), style temperature "
-             f"{report.get('temperature', 1.0)}.", "",
+             f"{report['temperature']}.", "",
              "| condition | " + " | ".join(c[1] for c in cols) + " |",
              "| --- | " + " | ".join("---" for _ in cols) + " |"]
     for name, r in report["rows"].items():
