@@ -34,6 +34,7 @@ CSV_COLUMNS = {
     "steps": "sampling steps (default: 12 for dpmpp, 50 for ddim, all for ddpm)",
     "guidance": "classifier-free guidance scale on style (default 1 = off)",
     "audio_guidance": "classifier-free guidance scale on the speech (default 1 = off; models trained with audio dropout)",
+    "beat_guidance": "classifier-free guidance scale on the drawn stroke ends (default 1 = off; models with beat events)",
     "temperature": "style posterior temperature, 0 = the example's mean embedding (default 1)",
     "first_pose": "BVH whose first frame is the starting pose (optional)",
 }
@@ -69,6 +70,7 @@ class Job:
     steps: int | None = None
     guidance: float = 1.0
     audio_guidance: float = 1.0
+    beat_guidance: float = 1.0
     temperature: float = 1.0
     first_pose: str | None = None
 
@@ -99,6 +101,8 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--guidance", type=float, default=1.0, help="classifier-free guidance scale on style (1 = off)")
     g.add_argument("--audio-guidance", type=float, default=1.0,
                    help="classifier-free guidance scale on the speech (1 = off; needs a model trained with audio dropout)")
+    g.add_argument("--beat-guidance", type=float, default=1.0,
+                   help="classifier-free guidance scale on the drawn stroke ends (1 = off; needs a model with beat events)")
     g.add_argument("--temperature", type=float, default=1.0, help="style posterior temperature (0 = mean)")
     g.add_argument("--first-pose", help="BVH whose first frame is the starting pose")
     g.add_argument("--device", default="cpu", help="cpu | cuda")
@@ -191,6 +195,8 @@ def prepare(job: Job, loaded) -> Prepared:
     if job.audio_guidance != 1.0 and not loaded.model.has_null_audio:
         raise UsageError(f"--audio-guidance needs a model trained with audio dropout; {loaded.path} was trained "
                          "without it")
+    if job.beat_guidance != 1.0 and not loaded.config.beat_events:
+        raise UsageError(f"--beat-guidance needs a model with beat events; {loaded.path} has none")
     first = None
     if job.first_pose is not None:
         if not Path(job.first_pose).exists():
@@ -226,6 +232,7 @@ def write_output(result, out: Path) -> None:
                     parents=m.skeleton.parents,
                     offsets=m.skeleton.offsets.astype(np.float32),
                     features=result.features.astype(np.float32),
+                    beats=np.asarray(result.beats, dtype=np.int64),
                 )
         os.replace(tmp, out)
     finally:
@@ -256,6 +263,7 @@ def run_job(p: Prepared, loaded, device, quiet: bool) -> None:
             steps=p.steps,
             guidance=j.guidance,
             audio_guidance=j.audio_guidance,
+            beat_guidance=j.beat_guidance,
             temperature=j.temperature,
             first_pose=p.first_pose,
             progress=progress,
@@ -323,6 +331,7 @@ def read_jobs(csv_path: str, out_dir: str) -> list[Job]:
                 steps=_int(cell["steps"], "steps") if cell.get("steps") else None,
                 guidance=_float(cell["guidance"], "guidance") if cell.get("guidance") else 1.0,
                 audio_guidance=_float(cell["audio_guidance"], "audio_guidance") if cell.get("audio_guidance") else 1.0,
+                beat_guidance=_float(cell["beat_guidance"], "beat_guidance") if cell.get("beat_guidance") else 1.0,
                 temperature=_float(cell["temperature"], "temperature") if cell.get("temperature") else 1.0,
                 first_pose=rel(cell["first_pose"]) if cell.get("first_pose") else None,
             )
@@ -369,6 +378,7 @@ def cmd_generate(args) -> int:
                 steps=_int(args.steps, "--steps") if args.steps is not None else None,
                 guidance=args.guidance,
                 audio_guidance=args.audio_guidance,
+                beat_guidance=args.beat_guidance,
                 temperature=args.temperature,
                 first_pose=args.first_pose,
             )

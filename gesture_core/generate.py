@@ -19,6 +19,10 @@ How a clip is generated:
   models trained with audio dropout, with the speech and the model's null audio (`audio_guidance`):
   eps = eps_c + (g_s - 1)(eps_c - eps_no_style) + (g_a - 1)(eps_c - eps_no_audio), one batched network
   call per step for all the branches.
+- Beats (models with ModelConfig.beat_events): the beat head's stroke-end probabilities of every window are
+  joined over the overlaps, stroke ends are drawn once for the whole clip (a third generator, from `seed`), and
+  every window and guidance branch reads them; `beat_guidance` adds a branch without them (the same speech and
+  style), g_b as above. GenerationResult.beats lists the frames.
 - Determinism: one torch.Generator seeded from `seed` drives the diffusion noise, a second one the style
   sampling; on CPU the same seed gives the same motion bit for bit.
 """
@@ -331,6 +335,8 @@ class GenerationResult:
     features: np.ndarray  # (F, D) unnormalised pose features, the ones the motion was integrated from
     windows: list[tuple[int, int]] = field(default_factory=list)  # [start, stop) of each window, in frames
     overlap: int = 0  # frames that consecutive windows share
+    # frames of the stroke ends the motion was drawn to (models with ModelConfig.beat_events; else empty)
+    beats: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
 
 
 def window_starts(n_frames: int, window: int, overlap: int) -> list[int]:
@@ -436,6 +442,7 @@ def generate_result(
     device=None,
     eta: float = 0.0,
     audio_guidance: float = 1.0,
+    beat_guidance: float = 1.0,
 ) -> GenerationResult:
     """generate() plus the per-frame features and window layout (see the module docstring)."""
     from .features import features_to_motion
@@ -447,6 +454,9 @@ def generate_result(
     n_steps = check_steps(sampler, steps, int(diffusion.steps))
     if temperature < 0:
         raise ConfigError(f"temperature must be >= 0, got {temperature}")
+    if beat_guidance != 1.0 and not loaded.config.beat_events:
+        raise ConfigError(f"beat guidance {beat_guidance} needs a model with beat events; {loaded.path or 'the given model'} "
+                          "has none (ModelConfig.beat_events = false)")
     if audio_guidance != 1.0 and not model.has_null_audio:
         raise ConfigError(f"audio guidance {audio_guidance} needs a model trained with audio dropout; "
                           f"{loaded.path or 'the given model'} was trained without it (ModelConfig.audio_dropout = 0)")
@@ -476,12 +486,22 @@ def generate_result(
     L = starts[-1] + W  # frames covered by the windows, cut to F at the end
     if cancel is not None and cancel():
         raise Cancelled("generation cancelled")
-    scales = [float(guidance), float(audio_guidance)]  # per null branch: no style, no audio
+    scales = [float(guidance), float(audio_guidance), float(beat_guidance)]  # per null branch: no style, audio, beats
     branches = [i for i, g in enumerate(scales) if g != 1.0]
-    conds = [_window_condition(loaded, src, a, W, keys, schedule, dev, nulls=branches) for a in starts]
+    conds = [_window_condition(loaded, src, a, W, keys, schedule, dev, nulls=[j for j in branches if j < 2])
+             for a in starts]
     c_all = torch.cat([c for c, _ in conds])  # (n_windows, W, D_c)
-    c_nulls = [torch.cat([cn[j] for _, cn in conds]) for j in range(len(branches))]  # per branch (n_windows, W, D_c)
+    c_nulls = [torch.cat([cn[j] for _, cn in conds]) for j in range(len(conds[0][1]))]  # per branch (n_windows, W, D_c)
     taper = torch.as_tensor(window_tapers(len(starts), W, J), dtype=c_all.dtype, device=dev)  # (n, W, 1)
+    beats = None
+    if loaded.config.beat_events:  # stroke ends drawn once over the whole clip, then every branch reads them
+        gen_beats = torch.Generator(device=dev).manual_seed(int(seed) + 0xBEA7)
+        beat_logits = torch.cat([_window_beat_logits(loaded, src, a, W, dev) for a in starts])  # (n, W)
+        beats, channels = _draw_beats(beat_logits, starts, taper, L, gen_beats)
+        c_nulls = [model.with_beats(cn, channels) for cn in c_nulls]
+        if beat_guidance != 1.0:  # the same speech and style without stroke ends
+            c_nulls.append(model.with_beats(c_all, torch.zeros_like(channels)))
+        c_all = model.with_beats(c_all, channels)
     pin = None
     if seed_first is not None:  # the first pose is frame 0 of the clean estimate at every step
         pin = torch.zeros(1, L, 1, device=dev)
@@ -531,23 +551,26 @@ def generate_result(
     feats = np.asarray(loaded.stats.denormalize(out[:F]), dtype=np.float32)
     motion = features_to_motion(feats, loaded.skeleton, fps=FPS)
     windows = [(a, min(a + W, F)) for a in starts]
-    return GenerationResult(motion=motion, features=feats, windows=windows, overlap=J)
+    beat_frames = np.flatnonzero(beats.cpu().numpy()[:F]) if beats is not None else np.zeros(0, np.int64)
+    return GenerationResult(motion=motion, features=feats, windows=windows, overlap=J, beats=beat_frames)
 
 
 def generate(audio, style=None, checkpoint=None, seed=0, sampler="dpmpp", steps=None, guidance=1.0, temperature=1.0,
-             first_pose=None, progress=None, cancel=None, device=None, eta=0.0, audio_guidance=1.0) -> Motion:
+             first_pose=None, progress=None, cancel=None, device=None, eta=0.0, audio_guidance=1.0,
+             beat_guidance=1.0) -> Motion:
     """Motion (75 joints, 60 fps, round(duration * 60) frames) for speech audio in a given style.
 
     audio: a file path, a 16 kHz waveform array or AudioFeatures. style: StyleSpec, StyleSchedule or a raw
     (D_s,) embedding. checkpoint: path, LoadedModel or None (bundled). sampler: ddpm | ddim | dpmpp;
     steps: None = the sampler's default. guidance: classifier-free guidance scale on style (1 = none);
-    audio_guidance: the same on the speech (models trained with audio dropout only).
+    audio_guidance: the same on the speech (models trained with audio dropout only); beat_guidance: the same on
+    the drawn stroke ends (models with ModelConfig.beat_events only).
     temperature: scales the style posterior's spread (0 = its mean). first_pose: BVH path or Motion whose
     first frame seeds window 0. progress(done, total) is called with increasing done; cancel() -> True
     raises Cancelled.
     """
     return generate_result(audio, style, checkpoint, seed, sampler, steps, guidance, temperature, first_pose,
-                           progress, cancel, device, eta, audio_guidance).motion
+                           progress, cancel, device, eta, audio_guidance, beat_guidance).motion
 
 
 # ------------------------------------------------------------------------------------------- helpers
@@ -559,17 +582,45 @@ def _window_condition(loaded, src: _AudioSource, a: int, W: int, keys, schedule,
     style; a schedule mixes the conditions of its keys per frame. c_nulls: one condition per entry of nulls,
     0 = the null style (same audio), 1 = the null audio (same style): the branches of classifier-free guidance."""
     m = AUDIO_CONTEXT
+    model = loaded.model
+    a_emb = model.encode_audio(_window_audio(loaded, src, a, W, dev))[:, m : m + W]
+    c = _fused(model, a_emb, keys, schedule, a, W, dev)
+    nulls = [model.condition(a_emb, None) if j == 0 else _fused(model, model.drop_audio(a_emb, None), keys,
+                                                                  schedule, a, W, dev) for j in nulls]
+    return c, nulls
+
+
+def _window_audio(loaded, src: _AudioSource, a: int, W: int, dev) -> dict[str, torch.Tensor]:
+    """Normalised audio features (1, W + 2 AUDIO_CONTEXT, .) of frames a..a+W with context on both sides."""
+    m = AUDIO_CONTEXT
     feats = {}
     for kind, arr in src.window(a - m, a + W + m).items():
         st = loaded.audio_stats.get(kind)
         arr = st.normalize(arr) if st is not None else arr
         feats[kind] = torch.as_tensor(np.asarray(arr, dtype=np.float32), device=dev)[None]
-    model = loaded.model
-    a_emb = model.encode_audio(feats)[:, m : m + W]
-    c = _fused(model, a_emb, keys, schedule, a, W, dev)
-    nulls = [model.condition(a_emb, None) if j == 0 else _fused(model, model.drop_audio(a_emb, None), keys,
-                                                                  schedule, a, W, dev) for j in nulls]
-    return c, nulls
+    return feats
+
+
+def _window_beat_logits(loaded, src: _AudioSource, a: int, W: int, dev) -> torch.Tensor:
+    """The beat head's stroke-end logits (1, W) for frames a..a+W (it reads the context frames too)."""
+    m = AUDIO_CONTEXT
+    return loaded.model.beat_logits(_window_audio(loaded, src, a, W, dev))[:, m : m + W]
+
+
+def _draw_beats(logits, starts, taper, L: int, generator) -> tuple[torch.Tensor, torch.Tensor]:
+    """(events (L,), channels (n_windows, W, BEAT_CHANNELS)): the windows' stroke-end probabilities (from logits
+    (n, W)) joined over the overlaps with the tapers, stroke ends drawn on the whole clip, each window's slice of
+    their channels (built on the clip, so an event just outside a window still shows in its edge frames)."""
+    from .models.beats import beat_channels, sample_beats
+
+    W = logits.shape[1]
+    prob = torch.sigmoid(logits)
+    p = torch.zeros(L, dtype=prob.dtype, device=prob.device)
+    for a, w, pr in zip(starts, taper[..., 0], prob):
+        p[a : a + W] += w * pr
+    events = sample_beats(p[None], generator)[0]
+    ch = beat_channels(events[None])[0]  # (L, BEAT_CHANNELS)
+    return events, torch.stack([ch[a : a + W] for a in starts])
 
 
 def _fused(model, a_emb, keys, schedule, a: int, W: int, dev):

@@ -101,6 +101,7 @@ BAD = {
     "bad first pose": (lambda f, d: ["--first-pose", f["dir"] / "small.bvh"], "missing"),
     "negative temperature": (lambda f, d: ["--temperature", "-1"], "temperature"),
     "audio guidance, no null audio": (lambda f, d: ["--audio-guidance", "2"], "trained with audio dropout"),
+    "beat guidance, no beat events": (lambda f, d: ["--beat-guidance", "2"], "beat events"),
 }
 
 
@@ -201,6 +202,28 @@ def test_audio_guidance_flag_and_column(files, capsys, tmp_path):
     rc, _, err = run(capsys, "generate", "--csv", csv, "--out-dir", out_dir, "--checkpoint", ckpt, "--quiet")
     assert rc == 0, err
     np.testing.assert_array_equal(np.load(out_dir / "ag.npz")["features"], outs["3"])
+
+
+def test_beat_guidance_flag_column_and_the_beats_in_the_npz(files, capsys, tmp_path):
+    ckpt, model, *_ = make_tiny(tmp_path / "beats.safetensors", beat_events=True)
+    outs = {}
+    for g in ("1", "3"):
+        out = tmp_path / f"b{g}.npz"
+        rc, _, err = run(capsys, *_apply(gen_args(files, out), ["--checkpoint", str(ckpt), "--beat-guidance", g]))
+        assert rc == 0, err
+        outs[g] = np.load(out)
+    beats = outs["1"]["beats"]
+    assert beats.dtype == np.int64 and np.array_equal(beats, outs["3"]["beats"])  # same seed, same stroke ends
+    assert np.all(np.diff(beats) > 0) and (len(beats) == 0 or beats.max() < len(outs["1"]["features"]))
+    csv = files["dir"] / "jobs_bg.csv"
+    csv.write_text("audio,style,out,steps,beat_guidance\nspeech.wav,style.bvh,bg.npz,2,3\n")
+    out_dir = tmp_path / "outs"
+    out_dir.mkdir()
+    rc, _, err = run(capsys, "generate", "--csv", csv, "--out-dir", out_dir, "--checkpoint", ckpt, "--quiet")
+    assert rc == 0, err
+    plain = tmp_path / "plain.npz"
+    run(capsys, *_apply(gen_args(files, plain), ["--checkpoint", str(ckpt), "--steps", "2"]))
+    assert np.abs(np.load(out_dir / "bg.npz")["features"] - np.load(plain)["features"]).mean() > 1e-4
 
 
 def test_help_documents_csv_columns(capsys):

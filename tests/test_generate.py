@@ -340,6 +340,28 @@ def test_audio_guidance_guides_on_the_speech(tmp_path, style_clip, tiny):
         _gen(tiny, wave, spec, audio_guidance=2.0)
 
 
+def test_beat_guidance_guides_on_the_drawn_stroke_ends(tmp_path, style_clip, tiny):
+    """A beat-events model draws stroke ends; beat guidance 0 is the model without them (exactly the motion it
+    makes when its head draws none), other scales move the motion; models without beat events refuse it."""
+    path, *_ = make_tiny(tmp_path / "beats.safetensors", beat_events=True)
+    model = load_checkpoint(path)
+    with torch.no_grad():
+        model.model.beat_head.net[-1].bias.fill_(-1.0)  # ~ one stroke end per 10 frames: something to draw
+    wave, spec = speech_like(1.0), StyleSpec(clip=style_clip)
+    b1 = _gen(model, wave, spec, temperature=0.0)
+    assert len(b1.beats) >= 3 and b1.beats.max() < b1.motion.n_frames
+    b0 = _gen(model, wave, spec, beat_guidance=0.0, temperature=0.0)
+    b3 = _gen(model, wave, spec, beat_guidance=3.0, temperature=0.0)
+    assert np.abs(b1.features - b0.features).mean() > 1e-3 and np.abs(b3.features - b1.features).mean() > 1e-3
+    with torch.no_grad():
+        model.model.beat_head.net[-1].bias.fill_(-40.0)  # a head that draws no stroke end
+    none = _gen(model, wave, spec, temperature=0.0)
+    assert len(none.beats) == 0
+    np.testing.assert_allclose(none.features, b0.features, rtol=1e-4, atol=1e-4)
+    with pytest.raises(ConfigError, match="beat events"):
+        _gen(tiny, wave, spec, beat_guidance=2.0)
+
+
 def test_first_pose_seeds_the_start(tiny):
     from gesture_core.features import motion_to_features
 

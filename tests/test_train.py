@@ -115,6 +115,43 @@ def test_priors_are_trained_and_logged(prepared_dir, tmp_path):
     assert motion.n_frames == 60 and math.isfinite(float(abs(motion.rotations).max()))
 
 
+def test_beat_events_are_trained_logged_and_drawn_at_generation(prepared_dir, tmp_path):
+    """beat_events: the loop feeds the motion's stroke ends, logs the head's cross-entropy as 'beat'; the checkpoint
+    rebuilds the head, and generation draws stroke ends (seeded) and says where they are."""
+    import numpy as np
+
+    from gesture_core.checkpoint import load_checkpoint
+    from gesture_core.generate import StyleSpec, generate_result
+    from training.train import train
+
+    train(_cfg(prepared_dir, tmp_path / "run", "model.beat_events=true", "steps=3", "log_every=1"))
+    rows = list(csv.DictReader((tmp_path / "run" / "log.csv").open()))
+    assert rows and all(0 < float(r["beat"]) < 1 for r in rows if r["beat"])
+    loaded = load_checkpoint(tmp_path / "run" / "final.safetensors")
+    assert loaded.config.beat_events and hasattr(loaded.model, "beat_head")
+    wave = (0.1 * torch.sin(torch.arange(48000) / 16000 * 2 * math.pi * 200)).numpy()
+    style = StyleSpec.from_label("Happy")
+    first = generate_result(wave, style, checkpoint=loaded, steps=2, seed=4)
+    again = generate_result(wave, style, checkpoint=loaded, steps=2, seed=4)
+    np.testing.assert_array_equal(again.beats, first.beats)  # drawn from the seed
+    np.testing.assert_array_equal(again.features, first.features)
+    # a head sure of a stroke end at every 30th frame of the clip and of nothing else: exactly those are drawn
+    from gesture_core.generate import AUDIO_CONTEXT, join_frames, window_starts
+
+    W = loaded.config.window
+    starts = iter(window_starts(180, W, join_frames(W)))
+
+    def every_30(audio):  # called once per window, in order, with AUDIO_CONTEXT frames either side
+        frame = next(starts) - AUDIO_CONTEXT + torch.arange(audio["mel"].shape[1])
+        return torch.where(frame % 30 == 0, 20.0, -20.0)[None]
+
+    loaded.model.beat_logits = every_30
+    r = generate_result(wave, style, checkpoint=loaded, steps=2, seed=4)
+    assert r.motion.n_frames == 180 and r.beats.tolist() == list(range(0, 180, 30))
+    if r.beats.tolist() != first.beats.tolist():
+        assert not np.array_equal(r.features, first.features)  # the denoiser reads the events
+
+
 def test_loss_decreases_on_repeated_batch(prepared_dir):
     from gesture_core.models.gesture_model import GestureModel, ModelConfig
     from gesture_core.skeleton import zeggs

@@ -124,7 +124,8 @@ def _joint_ids(skeleton, names) -> list[int]:
 
 def evaluate(checkpoint, data, out, seconds: float = 10.0, max_clips: int | None = None, seeds: int = 3,
              sampler: str = "dpmpp", steps: int | None = None, guidance: float = 1.0, fgd_steps: int = 1500,
-             log=print, audio_guidance: float = 1.0, style_samples: int = 1, temperature: float = 1.0) -> dict:
+             log=print, audio_guidance: float = 1.0, style_samples: int = 1, temperature: float = 1.0,
+             beat_guidance: float = 1.0) -> dict:
     """Run the whole protocol; writes the report files into ``out`` and returns the report dict.
 
     style_samples > 1: the model row's style accuracy is the mean over that many samples per clip (seeds
@@ -162,7 +163,8 @@ def evaluate(checkpoint, data, out, seconds: float = 10.0, max_clips: int | None
     def sample(audio, example, seed: int, n_frames: int) -> np.ndarray:
         """World joint positions (n_frames, J, 3) generated with the evaluation's sampling settings."""
         m = generate(audio, StyleSpec(clip=example), loaded, seed=seed, sampler=sampler, steps=steps,
-                     guidance=guidance, audio_guidance=audio_guidance, temperature=temperature)
+                     guidance=guidance, audio_guidance=audio_guidance, temperature=temperature,
+                     beat_guidance=beat_guidance)
         return m.world()[1][:n_frames]
 
     def classify(pos: np.ndarray) -> int:
@@ -220,6 +222,7 @@ def evaluate(checkpoint, data, out, seconds: float = 10.0, max_clips: int | None
     valid_gt = rows["ground truth"]["positions"]
     report = {"checkpoint": str(checkpoint), "data": str(folder), "n_clips": n, "seconds_per_clip": seconds,
               "sampler": sampler, "steps": steps, "guidance": guidance, "audio_guidance": audio_guidance,
+              "beat_guidance": beat_guidance,
               "temperature": temperature,
               "beat_sigma_s": metrics.BEAT_SIGMA_S,
               "fgd_floor_valid_vs_train": metrics.frechet_distance(train_lat, fgd.latents(valid_gt)), "rows": {}}
@@ -284,7 +287,8 @@ def _write(report: dict, per_clip: list, labels: list, out: Path, hand_ids: list
     lines = ["# Evaluation report", "",
              f"Checkpoint `{report['checkpoint']}` on `{report['data']}`: {report['n_clips']} validation clips of "
              f"{report['seconds_per_clip']:.0f} s, sampler {report['sampler']} ({report['steps'] or 'default'} steps), "
-             f"guidance {report['guidance']} (style), {report['audio_guidance']} (speech), style temperature "
+             f"guidance {report['guidance']} (style), {report['audio_guidance']} (speech), "
+             f"{report['beat_guidance']} (beats), style temperature "
              f"{report['temperature']}.", "",
              "| condition | " + " | ".join(c[1] for c in cols) + " |",
              "| --- | " + " | ".join("---" for _ in cols) + " |"]
@@ -377,6 +381,8 @@ def main(argv=None) -> int:
     ap.add_argument("--guidance", type=float, default=1.0, help="classifier-free guidance on style")
     ap.add_argument("--audio-guidance", type=float, default=1.0,
                     help="classifier-free guidance on the speech (models trained with audio dropout)")
+    ap.add_argument("--beat-guidance", type=float, default=1.0,
+                    help="classifier-free guidance on the drawn stroke ends (models with beat events)")
     ap.add_argument("--temperature", type=float, default=1.0,
                     help="style posterior temperature, as gesture generate's (0 = the example's mean embedding)")
     ap.add_argument("--fgd-steps", type=int, default=1500)
@@ -386,7 +392,8 @@ def main(argv=None) -> int:
     try:
         report = evaluate(args.checkpoint, args.data, args.out, args.seconds, args.max_clips, args.seeds,
                           args.sampler, args.steps, args.guidance, args.fgd_steps, audio_guidance=args.audio_guidance,
-                          style_samples=args.style_samples, temperature=args.temperature)
+                          style_samples=args.style_samples, temperature=args.temperature,
+                          beat_guidance=args.beat_guidance)
     except GestureError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

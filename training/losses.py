@@ -22,6 +22,9 @@ t = 1000 with beta up to 0.1). Each sample's recon terms are therefore weighted 
 abar_t < ``recon_min_abar`` are left out of L_recon entirely; x0_hat is also clamped to
 +-``x0_clamp`` normalised units before forward kinematics.
 
+Beat: with ModelConfig.beat_events, the beat head's binary cross-entropy per frame against the target motion's
+stroke ends (every frame, seed frames too: the head reads only the speech and style).
+
 KL: the style VAE's KL to N(0, I), summed over latent dims, averaged over the batch, weighted by
 ``kl`` * min(1, step / ``kl_warmup``) (cost annealing); with ``kl_free_bits`` the optimised KL
 floors each dim at that many nats (the logged ``kl`` is the true one). L_LD: MSE(eps_hat, eps) (eq. 7).
@@ -59,6 +62,8 @@ class LossWeights:
     kl_free_bits: float = 0.0
     # weight of the conditioned prior's likelihood (GestureDiT.prior_nll; ModelConfig.style_prior / speech_prior)
     prior: float = 0.1
+    # weight of the beat head's cross-entropy against the motion's stroke ends (ModelConfig.beat_events), per frame
+    beat: float = 1.0
     world_scale: float = 0.05  # cm -> loss units (a 20 cm world error counts like 1 std of a feature)
     recon_min_abar: float = 1e-3
     x0_clamp: float = 10.0
@@ -130,14 +135,15 @@ class ReconLoss:
 
 
 def total_loss(eps_hat, eps, x0_hat, x0, alpha_bar_t, score_mask, recon: ReconLoss, mu=None, logvar=None,
-               step: int = 0, prior_nll=None) -> tuple[torch.Tensor, dict[str, float]]:
+               step: int = 0, prior_nll=None, beat_logits=None, beats=None) -> tuple[torch.Tensor, dict[str, float]]:
     """(L, float logs) for one batch.
 
     eps_hat, eps, x0_hat, x0: (B, T, D) normalised; alpha_bar_t (B,) of each sample's timestep. For an
     x0-predicting model (ModelConfig.prediction = "x0") the caller passes (x0_hat, x0) as the first pair, so
     the "noise" term is the MSE of the clean sample, and alpha_bar_t = 1;
     score_mask (B, T) 1 on frames the model generates (0 on seed frames); mu/logvar of the style VAE;
-    prior_nll the conditioned prior's likelihood term (GestureDiT.prior_nll), when the model has one.
+    prior_nll the conditioned prior's likelihood term (GestureDiT.prior_nll), when the model has one;
+    beat_logits (B, T) the beat head's prediction of beats (B, T), 1 at stroke ends (ModelConfig.beat_events).
     """
     w = recon.w
     m = score_mask.to(eps.dtype)
@@ -165,5 +171,9 @@ def total_loss(eps_hat, eps, x0_hat, x0, alpha_bar_t, score_mask, recon: ReconLo
     if prior_nll is not None:
         logs["prior"] = prior_nll
         total = total + w.prior * prior_nll
+    if beat_logits is not None:
+        bce = torch.nn.functional.binary_cross_entropy_with_logits(beat_logits, beats.to(beat_logits.dtype))
+        logs["beat"] = bce
+        total = total + w.beat * bce
     logs["total"] = total
     return total, {k: float(v.detach()) for k, v in logs.items()}

@@ -159,9 +159,10 @@ class TrainStep(nn.Module):
 
     def forward(self, batch: dict) -> dict:
         x0 = batch["motion"]
+        beats = {"beats": batch["beats"]} if "beats" in batch else {}
         out = self.model.forward_train({"x0": x0, "audio": {k: batch[k] for k in self.kinds}, "style": batch["style"],
-                                        "seed_mask": batch["seed_mask"]}, audio_context=self.c)
-        extra = {"prior_nll": out["prior_nll"]} if "prior_nll" in out else {}
+                                        "seed_mask": batch["seed_mask"], **beats}, audio_context=self.c)
+        extra = {k: out[k] for k in ("prior_nll", "beat_logits", "beats") if k in out}
         terms = {"x0_hat": out["x0_hat"], "mu": out["mu"], "logvar": out["logvar"], **extra}
         if self.model.cfg.prediction != "eps":
             # the DiT outputs x0: the diffusion term is MSE on x0 (eps-MSE would weight it by the SNR, up to 1e4;
@@ -336,6 +337,7 @@ def train(cfg: dict, resume: bool = False, command: list[str] | None = None) -> 
     from gesture_core.skeleton import Skeleton
     from training.dataset import GestureWindows, StreamBatchSampler, collate, load_audio_stats, load_stats
     from training.losses import LossWeights, ReconLoss, total_loss
+    from training.metrics import HAND_JOINTS as BEAT_JOINTS
 
     # --- distributed setup (torchrun sets RANK / WORLD_SIZE / LOCAL_RANK)
     world = int(os.environ.get("WORLD_SIZE", "1"))
@@ -376,7 +378,8 @@ def train(cfg: dict, resume: bool = False, command: list[str] | None = None) -> 
     ds_args = dict(window=int(mcfg.window), seed_frames=int(mcfg.seed_frames), style_min=cfg["style_min"],
                    style_max=cfg["style_max"], audio_context=cfg["audio_context"], stride=cfg["window_stride"] or None,
                    seed_drop=1.0 - float(mcfg.seed_prob), batch_size=cfg["batch_size"], seed=cfg["seed"], audio_kinds=kinds,
-                   stats=stats, normalize_audio=cfg["normalize_audio"])
+                   stats=stats, normalize_audio=cfg["normalize_audio"],
+                   beat_joints=BEAT_JOINTS if mcfg.beat_events else None)
     ds = GestureWindows(cfg["data"], "train", **ds_args)
     skeleton = Skeleton.from_dict(ds.index["skeleton"])
     try:
@@ -467,7 +470,7 @@ def train(cfg: dict, resume: bool = False, command: list[str] | None = None) -> 
             vb = to_device(collate(items), device)
             o = step_module(vb)
             loss, _ = total_loss(o["eps_hat"], o["eps"], o["x0_hat"], vb["motion"], o["abar"], 1.0 - vb["seed_mask"][..., 0],
-                                 recon, o["mu"], o["logvar"], step, o.get("prior_nll"))
+                                 recon, o["mu"], o["logvar"], step, o.get("prior_nll"), o.get("beat_logits"), o.get("beats"))
             vals.append(float(loss))
         torch.set_rng_state(cpu_state)
         runner.train()
@@ -498,7 +501,7 @@ def train(cfg: dict, resume: bool = False, command: list[str] | None = None) -> 
         o = runner(batch)
         score = 1.0 - batch["seed_mask"][..., 0]
         loss, logs = total_loss(o["eps_hat"], o["eps"], o["x0_hat"], batch["motion"], o["abar"], score, recon,
-                                o["mu"], o["logvar"], step, o.get("prior_nll"))
+                                o["mu"], o["logvar"], step, o.get("prior_nll"), o.get("beat_logits"), o.get("beats"))
         if not math.isfinite(logs["total"]):
             raise FloatingPointError(f"loss became {logs['total']} at step {step}: {logs}")
         opt.zero_grad(set_to_none=True)

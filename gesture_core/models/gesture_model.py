@@ -20,6 +20,7 @@ import torch.nn as nn
 from gesture_core.diffusion import GaussianDiffusion, guidance
 from gesture_core.errors import ConfigError
 from gesture_core.models.audio_encoder import DualStreamAudioEncoder
+from gesture_core.models.beats import BEAT_CHANNELS, BeatHead, beat_channels, onset_features
 from gesture_core.models.dit import GestureDiT
 from gesture_core.models.fusion import CrossAttentionFusion
 from gesture_core.models.style_encoder import StyleEncoder
@@ -85,6 +86,11 @@ class ModelConfig:
     # 2,675 steps in the 62-minute cap, 1.31 s per step against 0.99) held the hands still around onsets instead of
     # striking into them: beat gain over shuffled audio -0.032 +- 0.015, style 0.69x, FGD 73.7 (issue 4's notes)
     speech_envelope: bool = False
+    # True: stroke ends are a stage of their own (gesture_core.models.beats): a head predicts per-frame stroke-end
+    # probabilities from onset features of the speech, events are drawn from them, and the DiT reads the events as BEAT_CHANNELS more
+    # condition channels (trained on the motion's own stroke ends, batch["beats"]). Why: without it the denoiser
+    # never committed to a stroke at the speech's onsets (beat alignment at chance, issue 4)
+    beat_events: bool = False
     # True (needs latent_dim): the x0_wiener prior is Gaussian with the covariance across basis directions kept per
     # frequency band (GestureDiT.fit_basis's band_prior), not independent directions: what keeps the spine, head
     # and planted feet still in the data is a correlation between directions that the independent prior drops
@@ -197,7 +203,12 @@ class ModelConfig:
     @property
     def c_dim(self) -> int:
         """Width of the per-frame condition the DiT reads (see style_to_dit)."""
-        return self.d_cond + (self.d_style if self.style_to_dit else 0)
+        return self.d_cond + (self.d_style if self.style_to_dit else 0) + (BEAT_CHANNELS if self.beat_events else 0)
+
+    @property
+    def base_c_dim(self) -> int:
+        """Width of the condition before the beat channels (what condition() returns)."""
+        return self.c_dim - (BEAT_CHANNELS if self.beat_events else 0)
 
     def to_dict(self) -> dict:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
@@ -215,7 +226,7 @@ class ModelConfig:
     ADDED_KEYS = {"latent_dim": 0, "basis_fit": "joint", "output_floor": 0.0, "style_to_dit": False,
                   "style_prior": False, "speech_prior": False, "band_prior": False,
                   "band_axes": "pooled", "root_joint": "Spine2", "prior_rank": 0,
-                  "audio_dropout": 0.0, "speech_envelope": False}
+                  "audio_dropout": 0.0, "speech_envelope": False, "beat_events": False}
 
     @classmethod
     def from_checkpoint_dict(cls, d: dict) -> ModelConfig:
@@ -277,6 +288,8 @@ class GestureModel(nn.Module):
             cfg.d_style if cfg.style_prior else 0, cfg.speech_prior, cfg.band_prior, cfg.prior_rank, cfg.speech_envelope,
         )  # fmt: skip
         self.null_style = nn.Parameter(torch.zeros(cfg.d_style))
+        if cfg.beat_events:
+            self.beat_head = BeatHead()
         if cfg.audio_dropout > 0:  # only then: checkpoints without it load strictly
             self.null_audio = nn.Parameter(torch.zeros(cfg.d_audio))
         self.diffusion = GaussianDiffusion(cfg.diffusion_steps, cfg.beta_start, cfg.beta_end, cfg.schedule)
@@ -344,7 +357,16 @@ class GestureModel(nn.Module):
     def style_of(self, c: torch.Tensor) -> torch.Tensor:
         """The style embedding inside a style_to_dit condition c (B, T, c_dim), averaged over the window's frames
         (a style schedule can move it within a window) -> (B, d_style)."""
-        return c[..., self.cfg.d_cond :].mean(1)
+        return c[..., self.cfg.d_cond : self.cfg.d_cond + self.cfg.d_style].mean(1)
+
+    def beat_logits(self, audio: dict[str, torch.Tensor]) -> torch.Tensor:
+        """Stroke-end logits (B, T) for every frame of an audio dict (its normalised 'mel', B x T x bands)."""
+        return self.beat_head(onset_features(audio["mel"]))
+
+    def with_beats(self, c: torch.Tensor, channels: torch.Tensor) -> torch.Tensor:
+        """The DiT's condition: c (B, T, base_c_dim) with beat channels (B, T, BEAT_CHANNELS) appended
+        (models.beats.beat_channels of the events)."""
+        return torch.cat([c, channels.to(c.dtype)], dim=-1)
 
     def prior_inputs(self, c: torch.Tensor) -> tuple[torch.Tensor | None, torch.Tensor | None]:
         """(style, cond) for GestureDiT.wiener / prior_nll: what the configured priors read from c."""
@@ -391,12 +413,15 @@ class GestureModel(nn.Module):
         batch: 'x0' (B,T,P) normalised motion, 'audio' dict of (B, T + 2 audio_context, .) features (context frames
         either side are encoded, then cut off), 'style' (B,Ts,P); optional 't' (B,), 'noise' (B,T,P), 'style_drop' and
         'audio_drop' (B,) bool (else drawn at the configured rates in training mode), 'seed_mask' (B,T,1) (seed
-        values are x0's). Random draws in this order: t, noise, style sample, style drop, audio drop, seed mask.
+        values are x0's); with cfg.beat_events 'beats' (B,T), 1 at the target motion's stroke ends. Random draws in
+        this order: t, noise, style sample, style drop, audio drop, seed mask.
 
         Returns eps_hat, eps, x_t, t, x0_hat, x0, mu, logvar, style_drop, seed_mask, c (the condition),
         recon_weight (B,) = ab_t (losses on an eps-model's x0_hat should be weighted by it: x0_hat is
         (x_t - sqrt(1-ab) eps_hat)/sqrt(ab), and sqrt(ab_t) reaches ~1e-11 at t = 999 with the paper's schedule) and,
-        for a model with a conditioned prior, prior_nll (GestureDiT.prior_nll of x0).
+        for a model with a conditioned prior, prior_nll (GestureDiT.prior_nll of x0); with beat_events beat_logits
+        (B,T) (the head's prediction from the speech alone, which the DiT does not see: it reads the true beats) and
+        beats.
         """
         x0 = batch["x0"]
         b, n_frames, _ = x0.shape
@@ -418,6 +443,13 @@ class GestureModel(nn.Module):
         if audio_drop is not None:
             a = self.drop_audio(a, audio_drop)
         c = self.condition(a, self.drop_style(e, drop))
+        beat_logits = None
+        if self.cfg.beat_events:
+            if "beats" not in batch:
+                raise ConfigError("this model has beat_events: its training batches need 'beats' (B, T), the stroke "
+                                  "ends of the target motion (training.dataset.GestureWindows with beat_joints)")
+            beat_logits = self.beat_logits(batch["audio"])[:, audio_context : audio_context + n_frames]
+            c = self.with_beats(c, beat_channels(batch["beats"].to(c.dtype)))
         seed_mask = batch.get("seed_mask")
         if seed_mask is None:
             seed_mask = self.default_seed_mask(b, n_frames, x0.device)
@@ -436,6 +468,8 @@ class GestureModel(nn.Module):
             "c": c,
             "recon_weight": self.diffusion.recon_weight(t),
         }
+        if beat_logits is not None:
+            out["beat_logits"], out["beats"] = beat_logits, batch["beats"]
         if self.has_prior:
             out["prior_nll"] = self.dit.prior_nll(x0, *self.prior_inputs(c))
         return out
