@@ -114,6 +114,9 @@ def test_style_temperature_reaches_every_generation_and_the_report(prepared, tmp
     assert main(["--checkpoint", str(ckpt), "--data", str(prepared), "--out", str(tmp_path / "t5"), "--seconds", "3",
                  "--max-clips", "2", "--seeds", "1", "--steps", "2", "--fgd-steps", "20", "--temperature", "0.5"]) == 0
     assert set(seen) == {0.5}
+    # --beat-guidance reaches generate too: this model has no beat events, so it is refused with exit code 2
+    assert main(["--checkpoint", str(ckpt), "--data", str(prepared), "--out", str(tmp_path / "b2"), "--seconds", "3",
+                 "--max-clips", "2", "--seeds", "1", "--steps", "2", "--fgd-steps", "20", "--beat-guidance", "2"]) == 2
 
 
 class _Takes:

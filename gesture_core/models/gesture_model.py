@@ -89,7 +89,9 @@ class ModelConfig:
     # True: stroke ends are a stage of their own (gesture_core.models.beats): a head predicts per-frame stroke-end
     # probabilities from onset features of the speech, events are drawn from them, and the DiT reads the events as BEAT_CHANNELS more
     # condition channels (trained on the motion's own stroke ends, batch["beats"]). Why: without it the denoiser
-    # never committed to a stroke at the speech's onsets (beat alignment at chance, issue 4)
+    # never committed to a stroke at the speech's onsets (beat alignment at chance, issue 4). Off: the bundled config
+    # with it (runs/s11_C, 2,600 steps) and beat guidance 2.5 put the beats above shuffled audio (+0.045 +- 0.014)
+    # but style fell 0.75x -> 0.60x and FGD rose 59.5 -> 72.1; unguided +0.009 +- 0.011, style 0.63x (issue 4's notes)
     beat_events: bool = False
     # True (needs latent_dim): the x0_wiener prior is Gaussian with the covariance across basis directions kept per
     # frequency band (GestureDiT.fit_basis's band_prior), not independent directions: what keeps the spine, head
