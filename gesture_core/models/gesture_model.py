@@ -87,8 +87,8 @@ class ModelConfig:
     # striking into them: beat gain over shuffled audio -0.032 +- 0.015, style 0.69x, FGD 73.7 (issue 4's notes)
     speech_envelope: bool = False
     # True: stroke ends are a stage of their own (gesture_core.models.beats): a head predicts per-frame stroke-end
-    # probabilities from onset features of the speech, events are drawn from them, and the DiT reads the events as BEAT_CHANNELS more
-    # condition channels (trained on the motion's own stroke ends, batch["beats"]). Why: without it the denoiser
+    # probabilities from onset features of the speech, events are drawn from them, and the DiT reads the events as
+    # BEAT_CHANNELS more condition channels (trained on the motion's own stroke ends, batch["beats"]). Why: without it the denoiser
     # never committed to a stroke at the speech's onsets (beat alignment at chance, issue 4). Off: the bundled config
     # with it (runs/s11_C, 2,600 steps) and beat guidance 2.5 put the beats above shuffled audio (+0.045 +- 0.014)
     # but style fell 0.75x -> 0.60x and FGD rose 59.5 -> 72.1; unguided +0.009 +- 0.011, style 0.63x (issue 4's notes)
@@ -445,7 +445,7 @@ class GestureModel(nn.Module):
         if audio_drop is not None:
             a = self.drop_audio(a, audio_drop)
         c = self.condition(a, self.drop_style(e, drop))
-        beat_logits = None
+        beat_logits = None  # with beat_events: the head's prediction; the DiT reads the true beats
         if self.cfg.beat_events:
             if "beats" not in batch:
                 raise ConfigError("this model has beat_events: its training batches need 'beats' (B, T), the stroke "
