@@ -496,7 +496,7 @@ def generate_result(
     beats = None
     if loaded.config.beat_events:  # stroke ends drawn once over the whole clip, then every branch reads them
         gen_beats = torch.Generator(device=dev).manual_seed(int(seed) + 0xBEA7)
-        beat_logits = torch.cat([_window_beat_logits(loaded, src, a, W, dev) for a in starts])  # (n, W)
+        beat_logits = torch.cat([_window_beat_logits(loaded, src, a, W, keys, schedule, dev) for a in starts])  # (n, W)
         beats, channels = _draw_beats(beat_logits, starts, taper, L, gen_beats)
         c_nulls = [model.with_beats(cn, channels) for cn in c_nulls]
         if beat_guidance != 1.0:  # the same speech and style without stroke ends
@@ -601,10 +601,15 @@ def _window_audio(loaded, src: _AudioSource, a: int, W: int, dev) -> dict[str, t
     return feats
 
 
-def _window_beat_logits(loaded, src: _AudioSource, a: int, W: int, dev) -> torch.Tensor:
-    """The beat head's stroke-end logits (1, W) for frames a..a+W (it reads the context frames too)."""
+def _window_beat_logits(loaded, src: _AudioSource, a: int, W: int, keys, schedule, dev) -> torch.Tensor:
+    """The beat head's stroke-end logits (1, W) for frames a..a+W (it reads the context frames too) in the style of
+    keys / schedule (per frame, so a style change moves the stroke rate with it)."""
     m = AUDIO_CONTEXT
-    return loaded.model.beat_logits(_window_audio(loaded, src, a, W, dev))[:, m : m + W]
+    style = keys[:1]
+    if schedule is not None:
+        w = schedule.weights(np.arange(a - m, a + W + m))  # (W + 2m, K)
+        style = (torch.as_tensor(w, dtype=keys.dtype, device=dev) @ keys)[None]
+    return loaded.model.beat_logits(_window_audio(loaded, src, a, W, dev), style)[:, m : m + W]
 
 
 def _draw_beats(logits, starts, taper, L: int, generator) -> tuple[torch.Tensor, torch.Tensor]:

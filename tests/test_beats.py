@@ -107,6 +107,44 @@ def test_beat_head_learns_when_strokes_end_from_the_speech():
     assert precision > 0.9 and recall > 0.9, (precision, recall)
 
 
+def test_beat_head_draws_each_style_at_its_own_rate():
+    """Two styles over the same kind of speech, one stroking at every onset and one at every third: given each
+    style's embedding, the head's expected number of events per clip follows that style's rate."""
+    g = torch.Generator().manual_seed(0)
+    torch.manual_seed(0)
+    n, w, d_style = 256, 96, 4
+    onsets = _clicks(n, w, g)
+    env = F.conv1d(onsets[:, None], torch.ones(1, 1, 8), padding=7)[:, 0, :w]
+    mel = env[..., None] + 0.1 * torch.randn(n, w, 80, generator=g)
+    lively = torch.arange(n) % 2 == 0
+    keep = lively[:, None] | (torch.cumsum(onsets, 1) % 3 == 1)  # the quiet style keeps every third onset
+    beats = onsets * keep
+    style = torch.where(lively[:, None], torch.tensor([1.0, 0, 0, 0]), torch.tensor([0, 1.0, 0, 0]))
+    style = style + 0.05 * torch.randn(n, d_style, generator=g)
+    head = BeatHead(d_style=d_style)
+    x = onset_features(mel)
+    opt = torch.optim.Adam(head.parameters(), lr=1e-2)
+    for _ in range(400):
+        idx = torch.randint(0, 200, (32,), generator=g)
+        loss = F.binary_cross_entropy_with_logits(head(x[idx], style[idx]), beats[idx])
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    with torch.no_grad():
+        p = torch.sigmoid(head(x[200:], style[200:]))
+        swapped = torch.sigmoid(head(x[200:], style[200:].roll(1, dims=0)))  # each clip in the other style
+    held = slice(200, None)
+    for rows in (lively[held], ~lively[held]):
+        expected, true = float(p[rows].sum(1).mean()), float(beats[held][rows].sum(1).mean())
+        assert expected == pytest.approx(true, rel=0.25), (expected, true)
+    ratio = float(p[lively[held]].sum() / swapped[lively[held]].sum())
+    assert ratio > 2.0, ratio  # the same speech, read in the quiet style, gives fewer strokes
+    with pytest.raises(ValueError, match="style"):
+        head(x[:2])
+    with pytest.raises(ValueError, match="style"):
+        BeatHead()(x[:2], style[:2])
+
+
 def test_beat_events_config_batches_and_old_checkpoints():
     cfg = ModelConfig.preset("tiny", beat_events=True)
     assert cfg.c_dim == ModelConfig.preset("tiny").c_dim + BEAT_CHANNELS and cfg.base_c_dim == cfg.c_dim - BEAT_CHANNELS
@@ -121,10 +159,14 @@ def test_beat_events_config_batches_and_old_checkpoints():
         m.forward_train(batch)
     beats = torch.zeros(b, w)
     beats[:, 10] = 1
+    batch["t"], batch["noise"] = torch.tensor([100, 800]), torch.randn(b, w, cfg.pose_dim, generator=g)
     torch.manual_seed(1)
-    out = m.forward_train({**batch, "beats": beats})
+    out = m.forward_train({**batch, "beats": beats, "style_drop": torch.tensor([True, False])})
     assert out["beat_logits"].shape == (b, w) and torch.equal(out["beats"], beats)
-    assert torch.equal(out["beat_logits"], m.beat_logits(batch["audio"]))  # from the speech alone
+    torch.manual_seed(1)  # with t and noise given, the style sample is forward_train's first draw
+    e = m.encode_style(batch["style"])[0]
+    # from the speech and the style example's embedding, even where the DiT's style was dropped
+    assert torch.equal(out["beat_logits"], m.beat_logits(batch["audio"], e))
     head_grads = torch.autograd.grad(out["beat_logits"].sum(), list(m.parameters()), allow_unused=True)
     used = {name for (name, _), gr in zip(m.named_parameters(), head_grads) if gr is not None}
     assert used and all(name.startswith("beat_head.") for name in used)  # it cannot shape the rest

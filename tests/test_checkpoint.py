@@ -18,11 +18,12 @@ from gesture_core.skeleton import zeggs, zeggs_labels
 N_LABELS = 3
 
 
-def make_tiny(path, seed: int = 0, **cfg_overrides):
+def make_tiny(path, seed: int = 0, edit=None, **cfg_overrides):
     """A tiny-preset model with random (not zero-initialised) weights saved through save_checkpoint.
 
     adaLN-Zero starts the DiT's output layers at zero, which would make every prediction 0 and hide
-    differences between conditions, so every parameter gets a small random perturbation.
+    differences between conditions, so every parameter gets a small random perturbation; edit(model), if
+    given, then changes what a test needs before the model is saved.
     """
     torch.manual_seed(seed)
     cfg = ModelConfig.preset("tiny", **cfg_overrides)
@@ -30,6 +31,8 @@ def make_tiny(path, seed: int = 0, **cfg_overrides):
     with torch.no_grad():
         for p in model.parameters():
             p.add_(0.05 * torch.randn_like(p))
+        if edit is not None:
+            edit(model)
     rng = np.random.default_rng(seed)
     stats = FeatureStats(rng.normal(0, 1, cfg.pose_dim), rng.uniform(0.5, 2.0, cfg.pose_dim))
     labels = zeggs_labels()[:N_LABELS]

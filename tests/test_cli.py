@@ -204,8 +204,14 @@ def test_audio_guidance_flag_and_column(files, capsys, tmp_path):
     np.testing.assert_array_equal(np.load(out_dir / "ag.npz")["features"], outs["3"])
 
 
+def _frequent_beats(model):
+    """A beat head that expects a stroke end every few frames, whatever the style: events are drawn in a short clip."""
+    model.beat_head.style.weight.zero_()
+    model.beat_head.out.bias.fill_(2.0)
+
+
 def test_beat_guidance_flag_column_and_the_beats_in_the_npz(files, capsys, tmp_path):
-    ckpt, model, *_ = make_tiny(tmp_path / "beats.safetensors", beat_events=True)
+    ckpt, model, *_ = make_tiny(tmp_path / "beats.safetensors", edit=_frequent_beats, beat_events=True)
     outs = {}
     for g in ("1", "3"):
         out = tmp_path / f"b{g}.npz"
@@ -213,7 +219,7 @@ def test_beat_guidance_flag_column_and_the_beats_in_the_npz(files, capsys, tmp_p
         assert rc == 0, err
         outs[g] = np.load(out)
     beats = outs["1"]["beats"]
-    assert beats.dtype == np.int64 and np.array_equal(beats, outs["3"]["beats"])  # same seed, same stroke ends
+    assert len(beats) >= 3 and beats.dtype == np.int64 and np.array_equal(beats, outs["3"]["beats"])  # same seed, same stroke ends
     assert np.all(np.diff(beats) > 0) and (len(beats) == 0 or beats.max() < len(outs["1"]["features"]))
     csv = files["dir"] / "jobs_bg.csv"
     csv.write_text("audio,style,out,steps,beat_guidance\nspeech.wav,style.bvh,bg.npz,2,3\n")

@@ -345,8 +345,10 @@ def test_beat_guidance_guides_on_the_drawn_stroke_ends(tmp_path, style_clip, tin
     makes when its head draws none), other scales move the motion; models without beat events refuse it."""
     path, *_ = make_tiny(tmp_path / "beats.safetensors", beat_events=True)
     model = load_checkpoint(path)
+    head = model.model.beat_head
     with torch.no_grad():
-        model.model.beat_head.net[-1].bias.fill_(-1.0)  # ~ one stroke end per 10 frames: something to draw
+        head.style.weight.zero_()  # the same rate in every style
+        head.out.bias.fill_(-1.0)  # ~ one stroke end per 10 frames: something to draw
     wave, spec = speech_like(1.0), StyleSpec(clip=style_clip)
     b1 = _gen(model, wave, spec, temperature=0.0)
     assert len(b1.beats) >= 3 and b1.beats.max() < b1.motion.n_frames
@@ -354,12 +356,36 @@ def test_beat_guidance_guides_on_the_drawn_stroke_ends(tmp_path, style_clip, tin
     b3 = _gen(model, wave, spec, beat_guidance=3.0, temperature=0.0)
     assert np.abs(b1.features - b0.features).mean() > 1e-3 and np.abs(b3.features - b1.features).mean() > 1e-3
     with torch.no_grad():
-        model.model.beat_head.net[-1].bias.fill_(-40.0)  # a head that draws no stroke end
+        head.out.bias.fill_(-40.0)  # a head that draws no stroke end
     none = _gen(model, wave, spec, temperature=0.0)
     assert len(none.beats) == 0
     np.testing.assert_allclose(none.features, b0.features, rtol=1e-4, atol=1e-4)
     with pytest.raises(ConfigError, match="beat events"):
         _gen(tiny, wave, spec, beat_guidance=2.0)
+
+
+def test_beat_head_reads_the_style_of_each_frame(tmp_path):
+    """Under a style schedule the beat head reads the style at each frame: a style whose head draws no stroke end
+    followed by one that draws many gives events only after the change."""
+    from gesture_core.generate import style_embedding
+
+    path, *_ = make_tiny(tmp_path / "beats.safetensors", beat_events=True)
+    model = load_checkpoint(path)
+    a, b = StyleSpec(label=model.labels[0]), StyleSpec(label=model.labels[1])
+    ka, kb = (style_embedding(model, s, 0.0, torch.Generator()) for s in (a, b))
+    head = model.model.beat_head
+    with torch.no_grad():
+        head.style.weight.zero_()
+        head.style.bias.zero_()
+        w = -40.0 * (ka - kb) / (ka - kb).square().sum()  # the logit's shift: -40 in style a, 0 in style b
+        head.style.weight[-1] = w
+        head.style.bias[-1] = -(w * kb).sum()
+        head.out.bias.fill_(-1.0)
+    wave = speech_like(3.0)
+    r = _gen(model, wave, StyleSchedule([(0.0, a), (1.5, b)], transition=0.5), temperature=0.0)
+    assert len(r.beats) >= 5 and r.beats.min() >= 1.25 * 60, r.beats  # none before the transition starts
+    assert len(_gen(model, wave, a, temperature=0.0).beats) == 0
+    assert len(_gen(model, wave, b, temperature=0.0).beats) >= 10
 
 
 def test_first_pose_seeds_the_start(tiny):

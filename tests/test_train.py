@@ -141,7 +141,7 @@ def test_beat_events_are_trained_logged_and_drawn_at_generation(prepared_dir, tm
     W = loaded.config.window
     starts = iter(window_starts(180, W, join_frames(W)))
 
-    def every_30(audio):  # called once per window, in order, with AUDIO_CONTEXT frames either side
+    def every_30(audio, style):  # called once per window, in order, with AUDIO_CONTEXT frames either side
         frame = next(starts) - AUDIO_CONTEXT + torch.arange(audio["mel"].shape[1])
         return torch.where(frame % 30 == 0, 20.0, -20.0)[None]
 

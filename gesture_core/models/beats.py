@@ -44,28 +44,48 @@ def onset_features(mel: torch.Tensor) -> torch.Tensor:
 
 
 class BeatHead(nn.Module):
-    """Per-frame features (B, T, D) -> stroke-end logits (B, T): three convolutions along frames (receptive field
-    17 frames, centred: a stroke can end just before the onset it is timed to)."""
+    """Per-frame features (B, T, D) and the style embedding -> stroke-end logits (B, T): three convolutions along
+    frames (receptive field 17 frames, centred: a stroke can end just before the onset it is timed to), the hidden
+    units scaled and the logit shifted by linear maps of the style.
 
-    def __init__(self, in_dim: int = ONSET_FEATURES, hidden: int = 8):
+    Why the style: styles stroke at their own rates (Still rarely, Angry often) and the denoiser learns on each
+    style's true stroke ends, so a head blind to style draws every style's events at one rate, and the denoiser
+    reads the wrong style from them (runs/s11_C: style accuracy 0.63x with a style-blind head). The style maps
+    start at zero and read only a per-window vector (they cannot learn where a take's strokes fall)."""
+
+    def __init__(self, in_dim: int = ONSET_FEATURES, hidden: int = 8, d_style: int = 0):
         super().__init__()
-        self.net = nn.Sequential(
+        self.features = nn.Sequential(
             nn.Conv1d(in_dim, hidden, 9, padding=4), nn.GELU(),
             nn.Conv1d(hidden, hidden, 9, padding=4), nn.GELU(),
-            nn.Conv1d(hidden, 1, 1),
         )  # fmt: skip
+        self.out = nn.Conv1d(hidden, 1, 1)
+        self.style = nn.Linear(d_style, hidden + 1) if d_style > 0 else None  # per unit: gain - 1; then the shift
         self.initialize_weights()
 
     def initialize_weights(self):
-        """Xavier convolutions; the output starts at the typical stroke rate, so early training sees calibrated p."""
-        for m in self.net:
+        """Xavier convolutions; the output starts at the typical stroke rate, so early training sees calibrated p;
+        the style maps at zero (the style-blind head)."""
+        for m in [*self.features, self.out]:
             if isinstance(m, nn.Conv1d):
                 nn.init.xavier_uniform_(m.weight)
                 nn.init.zeros_(m.bias)
-        nn.init.constant_(self.net[-1].bias, math.log(BEAT_RATE / (1 - BEAT_RATE)))
+        nn.init.constant_(self.out.bias, math.log(BEAT_RATE / (1 - BEAT_RATE)))
+        if self.style is not None:
+            nn.init.zeros_(self.style.weight)
+            nn.init.zeros_(self.style.bias)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.net(x.transpose(1, 2))[:, 0]
+    def forward(self, x: torch.Tensor, style: torch.Tensor | None = None) -> torch.Tensor:
+        """x (B, T, D), style (B, d_style) or per frame (B, T, d_style); style is required iff d_style > 0."""
+        if (style is None) != (self.style is None):
+            raise ValueError("this beat head reads a style embedding" if style is None else "this beat head has no style input")
+        h = self.features(x.transpose(1, 2))  # (B, hidden, T)
+        if style is None:
+            return self.out(h)[:, 0]
+        s = self.style(style)
+        s = s[:, None].expand(-1, h.shape[2], -1) if s.dim() == 2 else s  # (B, T, hidden + 1)
+        gain = 1.0 + s[..., :-1].transpose(1, 2)
+        return self.out(h * gain)[:, 0] + s[..., -1]
 
 
 def beat_channels(events: torch.Tensor) -> torch.Tensor:

@@ -291,7 +291,7 @@ class GestureModel(nn.Module):
         )  # fmt: skip
         self.null_style = nn.Parameter(torch.zeros(cfg.d_style))
         if cfg.beat_events:
-            self.beat_head = BeatHead()
+            self.beat_head = BeatHead(d_style=cfg.d_style)
         if cfg.audio_dropout > 0:  # only then: checkpoints without it load strictly
             self.null_audio = nn.Parameter(torch.zeros(cfg.d_audio))
         self.diffusion = GaussianDiffusion(cfg.diffusion_steps, cfg.beta_start, cfg.beta_end, cfg.schedule)
@@ -361,9 +361,10 @@ class GestureModel(nn.Module):
         (a style schedule can move it within a window) -> (B, d_style)."""
         return c[..., self.cfg.d_cond : self.cfg.d_cond + self.cfg.d_style].mean(1)
 
-    def beat_logits(self, audio: dict[str, torch.Tensor]) -> torch.Tensor:
-        """Stroke-end logits (B, T) for every frame of an audio dict (its normalised 'mel', B x T x bands)."""
-        return self.beat_head(onset_features(audio["mel"]))
+    def beat_logits(self, audio: dict[str, torch.Tensor], style: torch.Tensor) -> torch.Tensor:
+        """Stroke-end logits (B, T) for every frame of an audio dict (its normalised 'mel', B x T x bands) in a style
+        (e (B, d_style), or per frame (B, T, d_style))."""
+        return self.beat_head(onset_features(audio["mel"]), style)
 
     def with_beats(self, c: torch.Tensor, channels: torch.Tensor) -> torch.Tensor:
         """The DiT's condition: c (B, T, base_c_dim) with beat channels (B, T, BEAT_CHANNELS) appended
@@ -422,7 +423,8 @@ class GestureModel(nn.Module):
         recon_weight (B,) = ab_t (losses on an eps-model's x0_hat should be weighted by it: x0_hat is
         (x_t - sqrt(1-ab) eps_hat)/sqrt(ab), and sqrt(ab_t) reaches ~1e-11 at t = 999 with the paper's schedule) and,
         for a model with a conditioned prior, prior_nll (GestureDiT.prior_nll of x0); with beat_events beat_logits
-        (B,T) (the head's prediction from the speech alone, which the DiT does not see: it reads the true beats) and
+        (B,T) (the head's prediction from the speech and the style example, which the DiT does not see: it reads the
+        true beats) and
         beats.
         """
         x0 = batch["x0"]
@@ -450,7 +452,9 @@ class GestureModel(nn.Module):
             if "beats" not in batch:
                 raise ConfigError("this model has beat_events: its training batches need 'beats' (B, T), the stroke "
                                   "ends of the target motion (training.dataset.GestureWindows with beat_joints)")
-            beat_logits = self.beat_logits(batch["audio"])[:, audio_context : audio_context + n_frames]
+            # the style example's embedding (detached, and never the dropped null style): the head predicts the
+            # target's stroke ends from its speech and its style, and its loss shapes nothing but itself
+            beat_logits = self.beat_logits(batch["audio"], e.detach())[:, audio_context : audio_context + n_frames]
             c = self.with_beats(c, beat_channels(batch["beats"].to(c.dtype)))
         seed_mask = batch.get("seed_mask")
         if seed_mask is None:
