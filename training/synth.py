@@ -713,6 +713,9 @@ def build_corpus(out: str | os.PathLike, minutes: float, seed: int, styles: list
     if workers == 1:
         results = [make_take(j) for j in jobs]
     else:
+        # compile librosa's numba functions here first: forked workers that compile them at the same moment write
+        # numba's on-disk cache together, and a torn cache entry makes every later load segfault (seen in a new venv)
+        analyse_speech(np.random.default_rng(0).normal(0.0, 0.1, SR).astype(np.float32))
         with mp.get_context("fork").Pool(workers) as pool:
             results = pool.map(make_take, jobs, chunksize=1)
     with open(out / "info.csv", "w", newline="") as fh:
