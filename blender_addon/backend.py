@@ -75,6 +75,7 @@ class Job:
     steps: int | None = None
     guidance: float = 1.0
     audio_guidance: float = 1.0
+    beat_guidance: float = 1.0
     temperature: float = 1.0
     first_pose: str | None = None
     checkpoint: str | None = None
@@ -176,6 +177,7 @@ def run_job(job: Job, progress=None, cancel=None) -> list:
             steps=steps,
             guidance=job.guidance,
             audio_guidance=job.audio_guidance,
+            beat_guidance=job.beat_guidance,
             temperature=job.temperature,
             first_pose=first,
             progress=take_progress,
@@ -243,7 +245,8 @@ def job_to_files(job: Job, folder) -> Path:
     d = {
         k: getattr(job, k)
         for k in ("audio_path", "seeds", "audio_offset", "audio_duration", "blend_weight", "sampler", "steps",
-                  "guidance", "audio_guidance", "temperature", "first_pose", "checkpoint", "device", "audio_name")
+                  "guidance", "audio_guidance", "beat_guidance", "temperature", "first_pose", "checkpoint", "device",
+                  "audio_name")
     }  # fmt: skip
     d["style"] = style(job.style, "style")
     d["blend"] = style(job.blend, "blend")
@@ -299,19 +302,35 @@ def check_checkpoint(path) -> Path:
     return p
 
 
-def check_audio_guidance(path, scale: float) -> None:
-    """ConfigError when guidance on the speech is asked of a checkpoint trained without audio dropout (read from
-    its JSON, so the error comes before any work starts)."""
-    if float(scale) == 1.0:
-        return
+def _model_config(path, key: str, default):
+    """One value of a checkpoint's model config, read from its JSON (so checks come before any work starts)."""
     sidecar = Path(path).with_suffix(".json")
     try:
-        rate = float(json.loads(sidecar.read_text()).get("config", {}).get("audio_dropout", 0.0))
+        return json.loads(sidecar.read_text()).get("config", {}).get(key, default)
     except (OSError, ValueError, AttributeError, TypeError) as e:
         raise CheckpointError(sidecar, f"checkpoint JSON unreadable: {e}") from None
+
+
+def check_audio_guidance(path, scale: float) -> None:
+    """ConfigError when guidance on the speech is asked of a checkpoint trained without audio dropout."""
+    if float(scale) == 1.0:
+        return
+    try:
+        rate = float(_model_config(path, "audio_dropout", 0.0))
+    except (ValueError, TypeError) as e:
+        raise CheckpointError(Path(path).with_suffix(".json"), f"checkpoint JSON unreadable: {e}") from None
     if rate <= 0:
         raise ConfigError(f"audio guidance {scale:g} needs a model trained with audio dropout; {Path(path).name} "
                           "was trained without it (set Audio Guidance to 1)")
+
+
+def check_beat_guidance(path, scale: float) -> None:
+    """ConfigError when guidance on stroke ends is asked of a checkpoint without beat events."""
+    if float(scale) == 1.0:
+        return
+    if _model_config(path, "beat_events", False) is not True:
+        raise ConfigError(f"beat guidance {scale:g} needs a model with beat events; {Path(path).name} has none "
+                          "(set Beat Guidance to 1)")
 
 
 _LABELS: dict = {}

@@ -137,6 +137,7 @@ def prepare_job(
     steps: int | None = None,
     guidance: float = 1.0,
     audio_guidance: float = 1.0,
+    beat_guidance: float = 1.0,
     temperature: float = 1.0,
     push_to_nla: bool = False,
     checkpoint: str | None = None,
@@ -156,6 +157,7 @@ def prepare_job(
     if int(takes) < 1:
         raise ConfigError(f"takes must be at least 1, got {takes}")
     backend.check_audio_guidance(ckpt, audio_guidance)
+    backend.check_beat_guidance(ckpt, beat_guidance)
     temp_dir = None
     if audio_file is not None:  # "File" chosen: an empty path is an error, never a silent fall back to a strip
         if not audio_file.strip():
@@ -200,6 +202,7 @@ def prepare_job(
         steps=int(steps) if steps else None,
         guidance=float(guidance),
         audio_guidance=float(audio_guidance),
+        beat_guidance=float(beat_guidance),
         temperature=float(temperature),
         first_pose=bpy.path.abspath(first_pose) if first_pose else None,
         checkpoint=ckpt,

@@ -83,7 +83,7 @@ class GESTURE_PT_main(bpy.types.Panel):
         box = layout.box()
         box.label(text="Sampling", icon="SETTINGS")
         col = box.column(align=True)
-        for name in ("seed", "takes", "sampler", "steps", "guidance", "audio_guidance", "temperature"):
+        for name in ("seed", "takes", "sampler", "steps", "guidance", "audio_guidance", "beat_guidance", "temperature"):
             col.prop(s, name)
         box.prop(s, "push_to_nla")
 

@@ -91,6 +91,10 @@ class GESTURE_PG_settings(bpy.types.PropertyGroup):
         name="Audio Guidance", default=1.0, min=0.0, soft_max=5.0,
         description="Guidance on the speech (1: off); needs a model trained with audio dropout",
     )
+    beat_guidance: FloatProperty(
+        name="Beat Guidance", default=1.0, min=0.0, soft_max=5.0,
+        description="Guidance on the stroke ends drawn from the speech (1: off); needs a model with beat events",
+    )
     temperature: FloatProperty(
         name="Temperature", default=1.0, min=0.0, soft_max=2.0, description="Style spread (0: mean)"
     )
@@ -136,6 +140,7 @@ def keywords(settings) -> dict:
         "steps": settings.steps or None,
         "guidance": settings.guidance,
         "audio_guidance": settings.audio_guidance,
+        "beat_guidance": settings.beat_guidance,
         "temperature": settings.temperature,
         "push_to_nla": settings.push_to_nla,
     }

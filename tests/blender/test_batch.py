@@ -125,6 +125,7 @@ emit({"code": code})
         (["--audio", "{wav}", "--style", "{bvh}", "--style-range", "100", "400"], "outside"),
         (["--audio", "{broken}", "--style", "{bvh}"], "broken.wav"),
         (["--audio", "{wav}", "--style", "{bvh}", "--audio-guidance", "2"], "trained with audio dropout"),
+        (["--audio", "{wav}", "--style", "{bvh}", "--beat-guidance", "2"], "needs a model with beat events"),
     ],
 )
 def test_batch_errors_are_one_line(assets, tmp_path, extra, needle):  # noqa: F811

@@ -357,6 +357,8 @@ def nock(): os.environ["SPEECH_GESTURES_CHECKPOINT"] = PARAMS["ckpt"] + ".nother
 case("missing_checkpoint", nock, lambda: os.environ.__setitem__("SPEECH_GESTURES_CHECKPOINT", PARAMS["ckpt"]))
 case("audio_guidance_without_null_audio", lambda: setattr(s, "audio_guidance", 2.0),
      lambda: setattr(s, "audio_guidance", 1.0))
+case("beat_guidance_without_beat_events", lambda: setattr(s, "beat_guidance", 2.0),
+     lambda: setattr(s, "beat_guidance", 1.0))
 def label(): s.style_source = "LABEL"
 case("label_ok_check", label, lambda: setattr(s, "style_source", "ACTION"))
 emit(cases)
@@ -377,6 +379,7 @@ emit(cases)
         "range_too_short": "need at least 60",
         "missing_checkpoint": "nothere",
         "audio_guidance_without_null_audio": "trained with audio dropout",
+        "beat_guidance_without_beat_events": "needs a model with beat events",
     }
     assert set(out) == set(want) | {"label_ok_check"}
     for name, needle in want.items():
@@ -434,11 +437,41 @@ def test_job_files_round_trip(tmp_path):
 
     job = backend.Job(audio_path="a.wav", style=backend.StyleSource(motion=gesture_motion(70), name="take"),
                       blend=backend.StyleSource(label="calm", name="calm"), seeds=[4, 5], audio_offset=0.25,
-                      audio_duration=1.5, steps=7, guidance=2.0, audio_guidance=2.5,
+                      audio_duration=1.5, steps=7, guidance=2.0, audio_guidance=2.5, beat_guidance=1.5,
                       checkpoint="c.safetensors")  # fmt: skip
     back = backend.job_from_file(backend.job_to_files(job, tmp_path))
     assert back.seeds == [4, 5] and back.audio_offset == 0.25 and back.audio_duration == 1.5 and back.steps == 7
-    assert back.guidance == 2.0 and back.audio_guidance == 2.5
+    assert back.guidance == 2.0 and back.audio_guidance == 2.5 and back.beat_guidance == 1.5
     assert back.blend.label == "calm" and back.style.name == "take"
     assert np.array_equal(back.style.motion.rotations, job.style.motion.rotations)
     assert back.style.motion.skeleton.names == job.style.motion.skeleton.names
+
+
+def test_jobs_guide_on_beats_as_the_cli_does(tmp_path):
+    """The add-on's jobs (panel and batch) carry beat guidance to generation exactly as `gesture generate` does,
+    and refuse it, before any work, for a checkpoint without beat events."""
+    import soundfile as sf
+    from test_checkpoint import make_tiny
+    from test_cli import _frequent_beats
+    from test_generate import gesture_motion, speech_like
+
+    from blender_addon import backend
+    from gesture_core.errors import ConfigError
+    from gesture_core.generate import StyleSpec, generate
+
+    ckpt, *_ = make_tiny(tmp_path / "beats.safetensors", edit=_frequent_beats, beat_events=True)
+    plain, *_ = make_tiny(tmp_path / "plain.safetensors")
+    sf.write(tmp_path / "s.wav", speech_like(1.2), 16000)
+    style = gesture_motion(90)
+    job = backend.Job(audio_path=str(tmp_path / "s.wav"), style=backend.StyleSource(motion=style, name="take"),
+                      seeds=[3], steps=3, beat_guidance=3.0, checkpoint=str(ckpt))  # fmt: skip
+    got = backend.run_job(job)[0]
+    want = generate(str(tmp_path / "s.wav"), StyleSpec(clip=style), checkpoint=str(ckpt), seed=3, steps=3,
+                    beat_guidance=3.0)  # fmt: skip
+    np.testing.assert_allclose(got.rotations, want.rotations, atol=1e-6)
+    unguided = generate(str(tmp_path / "s.wav"), StyleSpec(clip=style), checkpoint=str(ckpt), seed=3, steps=3)
+    assert np.abs(got.rotations - unguided.rotations).max() > 1e-4
+    backend.check_beat_guidance(ckpt, 3.0)
+    backend.check_beat_guidance(plain, 1.0)
+    with pytest.raises(ConfigError, match="beat events"):
+        backend.check_beat_guidance(plain, 2.0)
