@@ -87,7 +87,7 @@ class ModelConfig:
     # striking into them: beat gain over shuffled audio -0.032 +- 0.015, style 0.69x, FGD 73.7 (issue 4's notes)
     speech_envelope: bool = False
     # True: stroke ends are a stage of their own (gesture_core.models.beats): a head predicts per-frame stroke-end
-    # probabilities from onset features of the speech, events are drawn from them, and the DiT reads the events as
+    # probabilities from onset features of the speech and the style, events are drawn from them, and the DiT reads the events as
     # BEAT_CHANNELS more condition channels (trained on the motion's own stroke ends, batch["beats"]). Why: without it the denoiser
     # never committed to a stroke at the speech's onsets (beat alignment at chance, issue 4). Off: the bundled config
     # with it (runs/s11_C, 2,600 steps) and beat guidance 2.5 put the beats above shuffled audio (+0.045 +- 0.014)
