@@ -87,8 +87,8 @@ class ModelConfig:
     # striking into them: beat gain over shuffled audio -0.032 +- 0.015, style 0.69x, FGD 73.7 (issue 4's notes)
     speech_envelope: bool = False
     # True: stroke ends are a stage of their own (gesture_core.models.beats): a head predicts per-frame stroke-end
-    # probabilities from onset features of the speech and the style, events are drawn from them, and the DiT reads the events as
-    # BEAT_CHANNELS more condition channels (trained on the motion's own stroke ends, batch["beats"]). Why: without it the denoiser
+    # probabilities from onset features of the speech and from the style, events are drawn from them, and the DiT reads
+    # the events as BEAT_CHANNELS more condition channels (trained on the motion's own stroke ends, batch["beats"]). Why: without it the denoiser
     # never committed to a stroke at the speech's onsets (beat alignment at chance, issue 4). Off: the bundled config
     # with it (runs/s11_C, 2,600 steps) and beat guidance 2.5 put the beats above shuffled audio (+0.045 +- 0.014)
     # but style fell 0.75x -> 0.60x and FGD rose 59.5 -> 72.1; unguided +0.009 +- 0.011, style 0.63x (issue 4's notes)
@@ -424,8 +424,7 @@ class GestureModel(nn.Module):
         (x_t - sqrt(1-ab) eps_hat)/sqrt(ab), and sqrt(ab_t) reaches ~1e-11 at t = 999 with the paper's schedule) and,
         for a model with a conditioned prior, prior_nll (GestureDiT.prior_nll of x0); with beat_events beat_logits
         (B,T) (the head's prediction from the speech and the style example, which the DiT does not see: it reads the
-        true beats) and
-        beats.
+        true beats) and beats.
         """
         x0 = batch["x0"]
         b, n_frames, _ = x0.shape
