@@ -11,7 +11,7 @@ given frame.
 
 The head reads three onset features of the log-mel (`onset_features`), not the learned condition c_t: a head on
 c_t (runs/s11_B) fitted the training takes' stroke ends almost exactly (cross-entropy 0.005) and generalised
-worse than a constant rate (0.22 against 0.09 on held-out takes: c_t identifies the take), while ~300 weights
+worse than a constant rate (0.22 against 0.09 on held-out takes: c_t identifies the take), while ~800 weights
 on loudness and flux cannot memorise and beat the constant on held-out takes (runs/s11_C: 0.080 against 0.086).
 """
 
