@@ -302,11 +302,12 @@ def check_checkpoint(path) -> Path:
     return p
 
 
-def _model_config(path, key: str, default):
-    """One value of a checkpoint's model config, read from its JSON (so checks come before any work starts)."""
+def _model_config(path, key: str, default, kind=lambda v: v):
+    """One value of a checkpoint's model config, read from its JSON and converted by kind (so checks come before
+    any work starts)."""
     sidecar = Path(path).with_suffix(".json")
     try:
-        return json.loads(sidecar.read_text()).get("config", {}).get(key, default)
+        return kind(json.loads(sidecar.read_text()).get("config", {}).get(key, default))
     except (OSError, ValueError, AttributeError, TypeError) as e:
         raise CheckpointError(sidecar, f"checkpoint JSON unreadable: {e}") from None
 
@@ -315,11 +316,7 @@ def check_audio_guidance(path, scale: float) -> None:
     """ConfigError when guidance on the speech is asked of a checkpoint trained without audio dropout."""
     if float(scale) == 1.0:
         return
-    try:
-        rate = float(_model_config(path, "audio_dropout", 0.0))
-    except (ValueError, TypeError) as e:
-        raise CheckpointError(Path(path).with_suffix(".json"), f"checkpoint JSON unreadable: {e}") from None
-    if rate <= 0:
+    if _model_config(path, "audio_dropout", 0.0, float) <= 0:
         raise ConfigError(f"audio guidance {scale:g} needs a model trained with audio dropout; {Path(path).name} "
                           "was trained without it (set Audio Guidance to 1)")
 
