@@ -73,9 +73,9 @@ class Job:
     blend_weight: float = 0.5
     sampler: str = "dpmpp"
     steps: int | None = None
-    guidance: float = 1.0
-    audio_guidance: float = 1.0
-    beat_guidance: float = 1.0
+    guidance: float | None = None  # None: the checkpoint's recommended scale (1 where it names none)
+    audio_guidance: float | None = None
+    beat_guidance: float | None = None
     temperature: float = 1.0
     first_pose: str | None = None
     checkpoint: str | None = None
@@ -312,22 +312,47 @@ def _model_config(path, key: str, default, kind=lambda v: v):
         raise CheckpointError(sidecar, f"checkpoint JSON unreadable: {e}") from None
 
 
-def check_audio_guidance(path, scale: float) -> None:
-    """ConfigError when guidance on the speech is asked of a checkpoint trained without audio dropout."""
-    if float(scale) == 1.0:
+def check_audio_guidance(path, scale: float | None) -> None:
+    """ConfigError when guidance on the speech is asked of a checkpoint trained without audio dropout (None: the
+    checkpoint's own scale, which loading checks)."""
+    if scale is None or float(scale) == 1.0:
         return
     if _model_config(path, "audio_dropout", 0.0, float) <= 0:
         raise ConfigError(f"audio guidance {scale:g} needs a model trained with audio dropout; {Path(path).name} "
                           "was trained without it (set Audio Guidance to 1)")
 
 
-def check_beat_guidance(path, scale: float) -> None:
-    """ConfigError when guidance on stroke ends is asked of a checkpoint without beat events."""
-    if float(scale) == 1.0:
+def check_beat_guidance(path, scale: float | None) -> None:
+    """ConfigError when guidance on stroke ends is asked of a checkpoint without beat events (None: the
+    checkpoint's own scale)."""
+    if scale is None or float(scale) == 1.0:
         return
     if _model_config(path, "beat_events", False) is not True:
         raise ConfigError(f"beat guidance {scale:g} needs a model with beat events; {Path(path).name} has none "
                           "(set Beat Guidance to 1)")
+
+
+GUIDANCE_KEYS = ("guidance", "audio_guidance", "beat_guidance")  # gesture_core.checkpoint's, without torch
+_GUIDANCE: dict = {}
+
+
+def checkpoint_guidance(path) -> dict:
+    """The guidance scales a checkpoint recommends ({key: scale}, 1 where its JSON names none; all 1 when the JSON is
+    unreadable: loading reports that), for the panel; cached by mtime."""
+    sidecar = Path(path).with_suffix(".json") if path else default_checkpoint().with_suffix(".json")
+    try:
+        key = (str(sidecar), sidecar.stat().st_mtime_ns)
+    except OSError:
+        return dict.fromkeys(GUIDANCE_KEYS, 1.0)
+    if key not in _GUIDANCE:
+        try:
+            given = json.loads(sidecar.read_text()).get("sampling", {})
+            scales = {k: float(given.get(k, 1.0)) for k in GUIDANCE_KEYS}
+        except (OSError, ValueError, AttributeError, TypeError):
+            scales = dict.fromkeys(GUIDANCE_KEYS, 1.0)
+        _GUIDANCE.clear()
+        _GUIDANCE[key] = scales
+    return dict(_GUIDANCE[key])
 
 
 _LABELS: dict = {}

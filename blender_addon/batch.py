@@ -66,11 +66,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--takes", type=int, default=1, help="takes per job, seeds seed..seed+takes-1")
     p.add_argument("--sampler", default="dpmpp", help="ddpm | ddim | dpmpp (default)")
     p.add_argument("--steps", type=int, help="sampling steps (default: the sampler's)")
-    p.add_argument("--guidance", type=float, default=1.0)
-    p.add_argument("--audio-guidance", type=float, default=1.0, help="guidance on the speech (models trained with "
-                   "audio dropout)")
-    p.add_argument("--beat-guidance", type=float, default=1.0, help="guidance on the stroke ends drawn from the "
-                   "speech (models with beat events)")
+    p.add_argument("--guidance", type=float, help="guidance on the style (default: the model's)")
+    p.add_argument("--audio-guidance", type=float, help="guidance on the speech (models trained with audio dropout; "
+                   "default: the model's)")
+    p.add_argument("--beat-guidance", type=float, help="guidance on the stroke ends drawn from the speech (models "
+                   "with beat events; default: the model's)")
     p.add_argument("--temperature", type=float, default=1.0)
     p.add_argument("--first-pose", help="BVH whose first frame is the starting pose")
     p.add_argument("--device", default="cpu", help="cpu | cuda | mps")

@@ -120,6 +120,10 @@ def _style_source(context, spec: dict | None, target, frame_range, checkpoint: s
     raise ConfigError(f"unknown {what} kind {kind!r}")
 
 
+def _scale(value) -> float | None:
+    return None if value is None else float(value)
+
+
 def prepare_job(
     context,
     *,
@@ -135,9 +139,9 @@ def prepare_job(
     takes: int = 1,
     sampler: str = "dpmpp",
     steps: int | None = None,
-    guidance: float = 1.0,
-    audio_guidance: float = 1.0,
-    beat_guidance: float = 1.0,
+    guidance: float | None = None,
+    audio_guidance: float | None = None,
+    beat_guidance: float | None = None,
     temperature: float = 1.0,
     push_to_nla: bool = False,
     checkpoint: str | None = None,
@@ -146,7 +150,8 @@ def prepare_job(
 ) -> Prepared:
     """Read and check all inputs (see the module docstring). style/blend: {"kind": "ACTION"|"LABEL"|"BVH",
     "action"|"label"|"bvh": ...}; style_range: scene frames (start, end) inclusive for an action, BVH frames
-    [start, end) for a BVH (as the CLI's --style-range)."""
+    [start, end) for a BVH (as the CLI's --style-range). A guidance scale of None is the checkpoint's recommended
+    one."""
     from . import preferences, reading
 
     scene = context.scene
@@ -200,9 +205,9 @@ def prepare_job(
         blend_weight=float(blend_weight),
         sampler=sampler,
         steps=int(steps) if steps else None,
-        guidance=float(guidance),
-        audio_guidance=float(audio_guidance),
-        beat_guidance=float(beat_guidance),
+        guidance=_scale(guidance),
+        audio_guidance=_scale(audio_guidance),
+        beat_guidance=_scale(beat_guidance),
         temperature=float(temperature),
         first_pose=bpy.path.abspath(first_pose) if first_pose else None,
         checkpoint=ckpt,

@@ -26,6 +26,13 @@ def _wrapped(layout, text: str, icon: str = "NONE", width: int = 48):
         col.label(text=line, icon=icon if i == 0 else "BLANK1")
 
 
+def _guidance_text(scales: dict) -> str:
+    """The model's guidance scales in a few characters, e.g. 'style 1.5, beats 2.5' ('off' when all are 1)."""
+    short = {"guidance": "style", "audio_guidance": "speech", "beat_guidance": "beats"}
+    on = [f"{short[k]} {v:g}" for k, v in scales.items() if v != 1.0]
+    return ", ".join(on) if on else "off"
+
+
 class GESTURE_PT_main(bpy.types.Panel):
     bl_label = "Speech Gestures"
     bl_idname = "GESTURE_PT_main"
@@ -34,7 +41,7 @@ class GESTURE_PT_main(bpy.types.Panel):
     bl_category = "Gesture"
 
     def draw(self, context):
-        from . import operators, preferences
+        from . import backend, operators, preferences
 
         layout = self.layout
         s = getattr(context.scene, "gesture_settings", None)
@@ -83,8 +90,15 @@ class GESTURE_PT_main(bpy.types.Panel):
         box = layout.box()
         box.label(text="Sampling", icon="SETTINGS")
         col = box.column(align=True)
-        for name in ("seed", "takes", "sampler", "steps", "guidance", "audio_guidance", "beat_guidance", "temperature"):
+        for name in ("seed", "takes", "sampler", "steps", "temperature"):
             col.prop(s, name)
+        col = box.column(align=True)
+        model = backend.checkpoint_guidance(preferences.checkpoint_path(context))
+        col.prop(s, "use_model_guidance", text=f"Model's Guidance ({_guidance_text(model)})")
+        sub = col.column(align=True)
+        sub.enabled = not s.use_model_guidance
+        for name in ("guidance", "audio_guidance", "beat_guidance"):
+            sub.prop(s, name)
         box.prop(s, "push_to_nla")
 
         choice = preferences.backend_choice(context)

@@ -86,6 +86,10 @@ class GESTURE_PG_settings(bpy.types.PropertyGroup):
     takes: IntProperty(name="Takes", default=1, min=1, max=16, description="Takes with seeds seed, seed+1, ...")
     sampler: EnumProperty(name="Sampler", items=SAMPLER_ITEMS, default="dpmpp")
     steps: IntProperty(name="Steps", default=0, min=0, description="Sampling steps (0: the sampler's default)")
+    use_model_guidance: BoolProperty(
+        name="Model's Guidance", default=True,
+        description="Use the guidance scales the model recommends (shown beside); off: the three scales below",
+    )
     guidance: FloatProperty(name="Guidance", default=1.0, min=0.0, soft_max=5.0, description="Style guidance (1: off)")
     audio_guidance: FloatProperty(
         name="Audio Guidance", default=1.0, min=0.0, soft_max=5.0,
@@ -138,9 +142,10 @@ def keywords(settings) -> dict:
         "takes": settings.takes,
         "sampler": settings.sampler,
         "steps": settings.steps or None,
-        "guidance": settings.guidance,
-        "audio_guidance": settings.audio_guidance,
-        "beat_guidance": settings.beat_guidance,
+        # None: the checkpoint's recommended scales
+        "guidance": None if settings.use_model_guidance else settings.guidance,
+        "audio_guidance": None if settings.use_model_guidance else settings.audio_guidance,
+        "beat_guidance": None if settings.use_model_guidance else settings.beat_guidance,
         "temperature": settings.temperature,
         "push_to_nla": settings.push_to_nla,
     }

@@ -27,6 +27,10 @@ _STATS_STD = "stats.std"
 _LABEL_EMB = "labels.embeddings"
 _AUDIO = "audio_stats."  # audio_stats.<kind>.mean / .std
 
+# Guidance scales a checkpoint can recommend (its JSON's "sampling"; 1 = off). Generation uses them wherever the
+# caller gives none, so a model that strokes on the speech only under beat guidance gets it by default.
+GUIDANCE_KEYS = ("guidance", "audio_guidance", "beat_guidance")
+
 
 def json_path_for(path) -> Path:
     """The JSON sidecar that belongs to a .safetensors file (same stem, .json)."""
@@ -45,6 +49,7 @@ class LoadedModel:
     label_embeddings: torch.Tensor | None = None  # (L, D_s) mean style embedding per label
     audio_stats: dict = field(default_factory=dict)  # kind -> FeatureStats, empty when audio is not normalised
     training_info: dict = field(default_factory=dict)
+    sampling: dict = field(default_factory=dict)  # recommended guidance scales (GUIDANCE_KEYS); absent = 1
     path: Path | None = None
     format_version: int = FORMAT_VERSION
 
@@ -67,6 +72,14 @@ class LoadedModel:
             self.label_embeddings = self.label_embeddings.to(device)
         return self
 
+    def guidance_scales(self, **given) -> dict:
+        """{key: scale} for GUIDANCE_KEYS: the given scale where one is given (not None), else the checkpoint's."""
+        unknown = sorted(set(given) - set(GUIDANCE_KEYS))
+        if unknown:
+            raise TypeError(f"unknown guidance keys {unknown}")
+        return {k: float(given[k]) if given.get(k) is not None else float(self.sampling.get(k, 1.0))
+                for k in GUIDANCE_KEYS}
+
     def label_embedding(self, name: str) -> torch.Tensor:
         """(D_s,) mean embedding of a style label; ConfigError listing the known labels otherwise."""
         if self.label_embeddings is None or name not in self.labels:
@@ -82,6 +95,27 @@ def _config_to_dict(config) -> dict:
     return config.to_dict() if hasattr(config, "to_dict") else dict(config)
 
 
+def check_sampling(sampling, config) -> dict:
+    """Recommended guidance scales as {key: float}, or ConfigError naming the key: unknown keys, values that are
+    not numbers >= 0, and scales the model cannot use (beat guidance without beat events, audio guidance without
+    audio dropout)."""
+    if not isinstance(sampling, dict):
+        raise ConfigError(f"sampling must be an object of {', '.join(GUIDANCE_KEYS)}, got {sampling!r}")
+    out = {}
+    for key, value in sampling.items():
+        if key not in GUIDANCE_KEYS:
+            raise ConfigError(f"unknown sampling key {key!r}; known: {', '.join(GUIDANCE_KEYS)}")
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not value >= 0:
+            raise ConfigError(f"sampling.{key} must be a number >= 0, got {value!r}")
+        out[key] = float(value)
+    cfg = _config_to_dict(config)
+    if out.get("beat_guidance", 1.0) != 1.0 and not cfg.get("beat_events"):
+        raise ConfigError("sampling.beat_guidance needs a model with beat events (model.beat_events)")
+    if out.get("audio_guidance", 1.0) != 1.0 and not cfg.get("audio_dropout"):
+        raise ConfigError("sampling.audio_guidance needs a model trained with audio dropout (model.audio_dropout)")
+    return out
+
+
 def save_checkpoint(
     path,
     model: torch.nn.Module,
@@ -93,6 +127,7 @@ def save_checkpoint(
     audio_stats: dict | None = None,
     training_info: dict | None = None,
     weights_dtype: str = "float32",
+    sampling: dict | None = None,
 ) -> Path:
     """Write PATH (.safetensors) and its .json sidecar; returns the .safetensors path.
 
@@ -100,6 +135,7 @@ def save_checkpoint(
     audio_stats: optional {kind: FeatureStats} when the model's audio inputs were normalised.
     weights_dtype "float16" stores the model's floating tensors at half size (the bundled model, to stay
     under 30 MB); loading always returns a float32 model. Stats and embeddings stay float32.
+    sampling: recommended guidance scales (check_sampling), the defaults of generation with this model.
     """
     from safetensors.torch import save_file
 
@@ -110,6 +146,7 @@ def save_checkpoint(
     if weights_dtype not in _WEIGHT_DTYPES:
         raise ValueError(f"weights_dtype must be one of {sorted(_WEIGHT_DTYPES)}, got {weights_dtype!r}")
     store = _WEIGHT_DTYPES[weights_dtype]
+    sampling = check_sampling(sampling or {}, config)
     tensors: dict[str, torch.Tensor] = {}
     for k, v in model.state_dict().items():
         v = v.detach().to("cpu")
@@ -134,6 +171,7 @@ def save_checkpoint(
         "labels": labels,
         "audio_stats": sorted((audio_stats or {}).keys()),
         "training": dict(training_info or {}),
+        "sampling": sampling,
         "tensors": {k: list(v.shape) for k, v in tensors.items()},
     }
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -195,6 +233,10 @@ def load_checkpoint(path=None, device="cpu") -> LoadedModel:
         skeleton = Skeleton.from_dict(meta["skeleton"])
     except (SkeletonError, KeyError, TypeError, ValueError) as e:
         raise CheckpointError(jp, f"bad skeleton: {e}") from None
+    try:
+        sampling = check_sampling(meta.get("sampling", {}), config)
+    except ConfigError as e:
+        raise CheckpointError(jp, f"bad sampling defaults: {e}") from None
 
     model = GestureModel(config)
     expected = model.state_dict()
@@ -238,6 +280,7 @@ def load_checkpoint(path=None, device="cpu") -> LoadedModel:
         label_embeddings=label_emb if labels else None,
         audio_stats=audio_stats,
         training_info=dict(meta.get("training", {})),
+        sampling=sampling,
         path=path,
         format_version=meta["format_version"],
     )

@@ -32,9 +32,11 @@ CSV_COLUMNS = {
     "seed": "random seed (integer, default 0)",
     "sampler": "ddpm | ddim | dpmpp (default dpmpp)",
     "steps": "sampling steps (default: 12 for dpmpp, 50 for ddim, all for ddpm)",
-    "guidance": "classifier-free guidance scale on style (default 1 = off)",
-    "audio_guidance": "classifier-free guidance scale on the speech (default 1 = off; models trained with audio dropout)",
-    "beat_guidance": "classifier-free guidance scale on the drawn stroke ends (default 1 = off; models with beat events)",
+    "guidance": "classifier-free guidance scale on style (1 = off; default: the model's, see gesture info)",
+    "audio_guidance": "classifier-free guidance scale on the speech (1 = off; default: the model's; models trained "
+                      "with audio dropout)",
+    "beat_guidance": "classifier-free guidance scale on the drawn stroke ends (1 = off; default: the model's; models "
+                     "with beat events)",
     "temperature": "style posterior temperature, 0 = the example's mean embedding (default 1)",
     "first_pose": "BVH whose first frame is the starting pose (optional)",
 }
@@ -68,9 +70,9 @@ class Job:
     seed: int = 0
     sampler: str = "dpmpp"
     steps: int | None = None
-    guidance: float = 1.0
-    audio_guidance: float = 1.0
-    beat_guidance: float = 1.0
+    guidance: float | None = None  # None: the checkpoint's recommended scale (1 where it names none)
+    audio_guidance: float | None = None
+    beat_guidance: float | None = None
     temperature: float = 1.0
     first_pose: str | None = None
 
@@ -98,11 +100,14 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--seed", type=int, default=0)
     g.add_argument("--sampler", default="dpmpp", help="ddpm (every step, as the paper) | ddim | dpmpp (fast, default)")
     g.add_argument("--steps", help="sampling steps (default: 12 dpmpp, 50 ddim, all for ddpm)")
-    g.add_argument("--guidance", type=float, default=1.0, help="classifier-free guidance scale on style (1 = off)")
-    g.add_argument("--audio-guidance", type=float, default=1.0,
-                   help="classifier-free guidance scale on the speech (1 = off; needs a model trained with audio dropout)")
-    g.add_argument("--beat-guidance", type=float, default=1.0,
-                   help="classifier-free guidance scale on the drawn stroke ends (1 = off; needs a model with beat events)")
+    g.add_argument("--guidance", type=float, default=None,
+                   help="classifier-free guidance scale on style (1 = off; default: the model's, see gesture info)")
+    g.add_argument("--audio-guidance", type=float, default=None,
+                   help="classifier-free guidance scale on the speech (1 = off; default: the model's; needs a model "
+                        "trained with audio dropout)")
+    g.add_argument("--beat-guidance", type=float, default=None,
+                   help="classifier-free guidance scale on the drawn stroke ends (1 = off; default: the model's; needs "
+                        "a model with beat events)")
     g.add_argument("--temperature", type=float, default=1.0, help="style posterior temperature (0 = mean)")
     g.add_argument("--first-pose", help="BVH whose first frame is the starting pose")
     g.add_argument("--device", default="cpu", help="cpu | cuda")
@@ -192,10 +197,10 @@ def prepare(job: Job, loaded) -> Prepared:
     steps = check_steps(job.sampler, job.steps, int(_diffusion_for(loaded).steps))
     if job.temperature < 0:
         raise UsageError(f"--temperature must be >= 0, got {job.temperature:g}")
-    if job.audio_guidance != 1.0 and not loaded.model.has_null_audio:
+    if job.audio_guidance not in (None, 1.0) and not loaded.model.has_null_audio:
         raise UsageError(f"--audio-guidance needs a model trained with audio dropout; {loaded.path} was trained "
                          "without it")
-    if job.beat_guidance != 1.0 and not loaded.config.beat_events:
+    if job.beat_guidance not in (None, 1.0) and not loaded.config.beat_events:
         raise UsageError(f"--beat-guidance needs a model with beat events; {loaded.path} has none")
     first = None
     if job.first_pose is not None:
@@ -329,9 +334,9 @@ def read_jobs(csv_path: str, out_dir: str) -> list[Job]:
                 seed=_int(cell["seed"], "seed") if cell.get("seed") else 0,
                 sampler=cell.get("sampler") or "dpmpp",
                 steps=_int(cell["steps"], "steps") if cell.get("steps") else None,
-                guidance=_float(cell["guidance"], "guidance") if cell.get("guidance") else 1.0,
-                audio_guidance=_float(cell["audio_guidance"], "audio_guidance") if cell.get("audio_guidance") else 1.0,
-                beat_guidance=_float(cell["beat_guidance"], "beat_guidance") if cell.get("beat_guidance") else 1.0,
+                guidance=_float(cell["guidance"], "guidance") if cell.get("guidance") else None,
+                audio_guidance=_float(cell["audio_guidance"], "audio_guidance") if cell.get("audio_guidance") else None,
+                beat_guidance=_float(cell["beat_guidance"], "beat_guidance") if cell.get("beat_guidance") else None,
                 temperature=_float(cell["temperature"], "temperature") if cell.get("temperature") else 1.0,
                 first_pose=rel(cell["first_pose"]) if cell.get("first_pose") else None,
             )
@@ -417,6 +422,8 @@ def cmd_info(args) -> int:
     print(f"audio inputs:   {', '.join(kinds)}")
     print(f"skeleton:       {loaded.skeleton.n_joints} joints")
     print(f"labels ({len(loaded.labels)}):    {', '.join(loaded.labels) if loaded.labels else '(none)'}")
+    print("guidance:       " + ", ".join(f"{k} {v:g}" for k, v in loaded.guidance_scales().items())
+          + " (the defaults; 1 = off)")
     print("training:       " + (json.dumps(loaded.training_info, sort_keys=True) if loaded.training_info else "(none recorded)"))
     print("config:")
     for k, v in cfg_d.items():

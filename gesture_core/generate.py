@@ -22,7 +22,8 @@ How a clip is generated:
 - Beats (models with ModelConfig.beat_events): the beat head's stroke-end probabilities of every window are
   joined over the overlaps, stroke ends are drawn once for the whole clip (a third generator, from `seed`), and
   every window and guidance branch reads them; `beat_guidance` adds a branch without them (the same speech and
-  style), g_b as above. GenerationResult.beats lists the frames.
+  style), g_b as above. GenerationResult.beats lists the frames. A scale left as None is the checkpoint's
+  recommended one (LoadedModel.guidance_scales).
 - Determinism: one torch.Generator seeded from `seed` drives the diffusion noise, a second one the style
   sampling; on CPU the same seed gives the same motion bit for bit.
 """
@@ -434,20 +435,22 @@ def generate_result(
     seed: int = 0,
     sampler: str = "dpmpp",
     steps: int | None = None,
-    guidance: float = 1.0,
+    guidance: float | None = None,
     temperature: float = 1.0,
     first_pose=None,
     progress: Callable[[int, int], None] | None = None,
     cancel: Callable[[], bool] | None = None,
     device=None,
     eta: float = 0.0,
-    audio_guidance: float = 1.0,
-    beat_guidance: float = 1.0,
+    audio_guidance: float | None = None,
+    beat_guidance: float | None = None,
 ) -> GenerationResult:
     """generate() plus the per-frame features and window layout (see the module docstring)."""
     from .features import features_to_motion
 
     loaded = resolve_checkpoint(checkpoint, device)
+    scale = loaded.guidance_scales(guidance=guidance, audio_guidance=audio_guidance, beat_guidance=beat_guidance)
+    guidance, audio_guidance, beat_guidance = scale["guidance"], scale["audio_guidance"], scale["beat_guidance"]
     model = loaded.model
     dev = _model_device(model)
     diffusion = _diffusion_for(loaded)
@@ -555,16 +558,17 @@ def generate_result(
     return GenerationResult(motion=motion, features=feats, windows=windows, overlap=J, beats=beat_frames)
 
 
-def generate(audio, style=None, checkpoint=None, seed=0, sampler="dpmpp", steps=None, guidance=1.0, temperature=1.0,
-             first_pose=None, progress=None, cancel=None, device=None, eta=0.0, audio_guidance=1.0,
-             beat_guidance=1.0) -> Motion:
+def generate(audio, style=None, checkpoint=None, seed=0, sampler="dpmpp", steps=None, guidance=None, temperature=1.0,
+             first_pose=None, progress=None, cancel=None, device=None, eta=0.0, audio_guidance=None,
+             beat_guidance=None) -> Motion:
     """Motion (75 joints, 60 fps, round(duration * 60) frames) for speech audio in a given style.
 
     audio: a file path, a 16 kHz waveform array or AudioFeatures. style: StyleSpec, StyleSchedule or a raw
     (D_s,) embedding. checkpoint: path, LoadedModel or None (bundled). sampler: ddpm | ddim | dpmpp;
     steps: None = the sampler's default. guidance: classifier-free guidance scale on style (1 = none);
     audio_guidance: the same on the speech (models trained with audio dropout only); beat_guidance: the same on
-    the drawn stroke ends (models with ModelConfig.beat_events only).
+    the drawn stroke ends (models with ModelConfig.beat_events only); each None = the checkpoint's recommended
+    scale (its JSON's "sampling", LoadedModel.guidance_scales), 1 where it names none.
     temperature: scales the style posterior's spread (0 = its mean). first_pose: BVH path or Motion whose
     first frame seeds window 0. progress(done, total) is called with increasing done; cancel() -> True
     raises Cancelled.

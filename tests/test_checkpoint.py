@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from gesture_core.checkpoint import DEFAULT_CHECKPOINT, FORMAT_VERSION, json_path_for, load_checkpoint, save_checkpoint
-from gesture_core.errors import CheckpointError
+from gesture_core.errors import CheckpointError, ConfigError
 from gesture_core.features import FeatureStats
 from gesture_core.models.gesture_model import GestureModel, ModelConfig
 from gesture_core.skeleton import zeggs, zeggs_labels
@@ -18,8 +18,9 @@ from gesture_core.skeleton import zeggs, zeggs_labels
 N_LABELS = 3
 
 
-def make_tiny(path, seed: int = 0, edit=None, **cfg_overrides):
-    """A tiny-preset model with random (not zero-initialised) weights saved through save_checkpoint.
+def make_tiny(path, seed: int = 0, edit=None, sampling=None, **cfg_overrides):
+    """A tiny-preset model with random (not zero-initialised) weights saved through save_checkpoint (sampling: its
+    recommended guidance scales).
 
     adaLN-Zero starts the DiT's output layers at zero, which would make every prediction 0 and hide
     differences between conditions, so every parameter gets a small random perturbation; edit(model), if
@@ -38,7 +39,8 @@ def make_tiny(path, seed: int = 0, edit=None, **cfg_overrides):
     labels = zeggs_labels()[:N_LABELS]
     emb = torch.randn(N_LABELS, cfg.d_style)
     return save_checkpoint(
-        path, model, cfg, stats, zeggs(), labels, emb, training_info={"preset": "tiny", "steps": 0, "note": "random"}
+        path, model, cfg, stats, zeggs(), labels, emb, training_info={"preset": "tiny", "steps": 0, "note": "random"},
+        sampling=sampling,
     ), model, stats, emb
 
 
@@ -181,6 +183,30 @@ def test_bad_config_key(tmp_path):
     jp.write_text(json.dumps(meta))
     with pytest.raises(CheckpointError, match="no_such_key"):
         load_checkpoint(path)
+
+
+def test_recommended_guidance_is_stored_and_checked(tmp_path):
+    """A checkpoint's recommended guidance scales come back from its JSON, given scales win over them, and a JSON
+    recommending what the model cannot do (or nonsense) is refused naming the file and the key."""
+    path, *_ = make_tiny(tmp_path / "b.safetensors", sampling={"beat_guidance": 2.5, "guidance": 1.5}, beat_events=True)
+    loaded = load_checkpoint(path)
+    assert loaded.sampling == {"beat_guidance": 2.5, "guidance": 1.5}
+    assert loaded.guidance_scales() == {"guidance": 1.5, "audio_guidance": 1.0, "beat_guidance": 2.5}
+    assert loaded.guidance_scales(beat_guidance=1, guidance=None) == {"guidance": 1.5, "audio_guidance": 1.0,
+                                                                       "beat_guidance": 1.0}
+    plain, *_ = make_tiny(tmp_path / "p.safetensors")
+    assert load_checkpoint(plain).guidance_scales() == {"guidance": 1.0, "audio_guidance": 1.0, "beat_guidance": 1.0}
+    with pytest.raises(ConfigError, match="beat events"):
+        make_tiny(tmp_path / "x.safetensors", sampling={"beat_guidance": 2.0})
+    assert not (tmp_path / "x.safetensors").exists()
+    meta = json.loads(json_path_for(plain).read_text())
+    for bad, needle in (({"beat_guidance": 2.0}, "beat events"), ({"audio_guidance": 3}, "audio dropout"),
+                        ({"guidance": -1}, "sampling.guidance must be a number >= 0"), ({"guidance": "2"}, "number"),
+                        ({"style_guidance": 2}, "unknown sampling key 'style_guidance'"), ([2.0], "must be an object")):
+        json_path_for(plain).write_text(json.dumps({**meta, "sampling": bad}))
+        with pytest.raises(CheckpointError, match="p.json") as ei:
+            load_checkpoint(plain)
+        assert needle in str(ei.value), (bad, str(ei.value))
 
 
 def test_label_embeddings_must_match_labels(tmp_path):

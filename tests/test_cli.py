@@ -232,6 +232,31 @@ def test_beat_guidance_flag_column_and_the_beats_in_the_npz(files, capsys, tmp_p
     assert np.abs(np.load(out_dir / "bg.npz")["features"] - np.load(plain)["features"]).mean() > 1e-4
 
 
+def test_the_checkpoints_recommended_guidance_is_the_default(files, capsys, tmp_path):
+    """Without a flag (or CSV cell) generation uses the guidance the checkpoint recommends; a flag overrides it, and
+    `gesture info` shows it."""
+    ckpt, *_ = make_tiny(tmp_path / "rec.safetensors", edit=_frequent_beats, sampling={"beat_guidance": 3.0},
+                         beat_events=True)
+    feats = {}
+    for name, extra in (("default", []), ("three", ["--beat-guidance", "3"]), ("one", ["--beat-guidance", "1"])):
+        out = tmp_path / f"{name}.npz"
+        rc, _, err = run(capsys, *_apply(gen_args(files, out), ["--checkpoint", str(ckpt), *extra]))
+        assert rc == 0, err
+        feats[name] = np.load(out)["features"]
+    np.testing.assert_array_equal(feats["default"], feats["three"])
+    assert np.abs(feats["default"] - feats["one"]).mean() > 1e-4
+    csv = files["dir"] / "jobs_rec.csv"
+    csv.write_text("audio,style,out,steps,beat_guidance\nspeech.wav,style.bvh,d.npz,2,\nspeech.wav,style.bvh,o.npz,2,1\n")
+    out_dir = tmp_path / "rec_outs"
+    out_dir.mkdir()
+    rc, _, err = run(capsys, "generate", "--csv", csv, "--out-dir", out_dir, "--checkpoint", ckpt, "--quiet")
+    assert rc == 0, err
+    np.testing.assert_array_equal(np.load(out_dir / "d.npz")["features"], feats["default"])
+    np.testing.assert_array_equal(np.load(out_dir / "o.npz")["features"], feats["one"])
+    rc, out, err = run(capsys, "info", "--checkpoint", ckpt)
+    assert rc == 0 and "guidance:       guidance 1, audio_guidance 1, beat_guidance 3" in out, out
+
+
 def test_help_documents_csv_columns(capsys):
     with pytest.raises(SystemExit) as ei:
         main(["generate", "--help"])

@@ -121,14 +121,20 @@ def test_beat_events_are_trained_logged_and_drawn_at_generation(prepared_dir, tm
     import numpy as np
 
     from gesture_core.checkpoint import load_checkpoint
+    from gesture_core.errors import ConfigError
     from gesture_core.generate import StyleSpec, generate_result
     from training.train import train
 
-    train(_cfg(prepared_dir, tmp_path / "run", "model.beat_events=true", "steps=3", "log_every=1"))
+    with pytest.raises(ConfigError, match="sampling.beat_guidance needs a model with beat events"):
+        train(_cfg(prepared_dir, tmp_path / "plain", "steps=3", "sampling.beat_guidance=2"))
+    assert not list((tmp_path / "plain").glob("*.safetensors"))  # refused before the first step
+    train(_cfg(prepared_dir, tmp_path / "run", "model.beat_events=true", "steps=3", "log_every=1",
+               "sampling.beat_guidance=2.5"))
     rows = list(csv.DictReader((tmp_path / "run" / "log.csv").open()))
     assert rows and all(0 < float(r["beat"]) < 1 for r in rows if r["beat"])
     loaded = load_checkpoint(tmp_path / "run" / "final.safetensors")
     assert loaded.config.beat_events and hasattr(loaded.model, "beat_head")
+    assert loaded.guidance_scales()["beat_guidance"] == 2.5  # the config's recommendation travels with the weights
     wave = (0.1 * torch.sin(torch.arange(48000) / 16000 * 2 * math.pi * 200)).numpy()
     style = StyleSpec.from_label("Happy")
     first = generate_result(wave, style, checkpoint=loaded, steps=2, seed=4)

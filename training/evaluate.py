@@ -123,14 +123,16 @@ def _joint_ids(skeleton, names) -> list[int]:
 
 
 def evaluate(checkpoint, data, out, seconds: float = 10.0, max_clips: int | None = None, seeds: int = 3,
-             sampler: str = "dpmpp", steps: int | None = None, guidance: float = 1.0, fgd_steps: int = 1500,
-             log=print, audio_guidance: float = 1.0, style_samples: int = 1, temperature: float = 1.0,
-             beat_guidance: float = 1.0) -> dict:
+             sampler: str = "dpmpp", steps: int | None = None, guidance: float | None = None, fgd_steps: int = 1500,
+             log=print, audio_guidance: float | None = None, style_samples: int = 1, temperature: float = 1.0,
+             beat_guidance: float | None = None) -> dict:
     """Run the whole protocol; writes the report files into ``out`` and returns the report dict.
 
     style_samples > 1: the model row's style accuracy is the mean over that many samples per clip (seeds
     i, i + 10000, ...), since one sample per clip leaves a seed-to-seed spread of ~0.08 on 52 clips; the
-    other metrics use the first sample. temperature: the style posterior's (generate's), 0 = its mean."""
+    other metrics use the first sample. temperature: the style posterior's (generate's), 0 = its mean. Guidance
+    scales left as None are the checkpoint's recommended ones (what `gesture generate` uses); the report records
+    the scales used."""
     if style_samples < 1:
         raise ConfigError(f"style_samples must be >= 1, got {style_samples}")
     from gesture_core.checkpoint import load_checkpoint
@@ -141,6 +143,8 @@ def evaluate(checkpoint, data, out, seconds: float = 10.0, max_clips: int | None
     folder, index = _load_prepared(Path(data), out)
     corpus = Corpus(folder, index)
     loaded = load_checkpoint(checkpoint)
+    scale = loaded.guidance_scales(guidance=guidance, audio_guidance=audio_guidance, beat_guidance=beat_guidance)
+    guidance, audio_guidance, beat_guidance = scale["guidance"], scale["audio_guidance"], scale["beat_guidance"]
     hand_ids = _joint_ids(corpus.skeleton, metrics.HAND_JOINTS)
     foot_ids = _joint_ids(corpus.skeleton, metrics.FOOT_JOINTS)
     t0 = time.time()
@@ -378,11 +382,14 @@ def main(argv=None) -> int:
     ap.add_argument("--seeds", type=int, default=3, help="samples per clip for the diversity score")
     ap.add_argument("--sampler", default="dpmpp", choices=("ddpm", "ddim", "dpmpp"))
     ap.add_argument("--steps", type=int, default=None)
-    ap.add_argument("--guidance", type=float, default=1.0, help="classifier-free guidance on style")
-    ap.add_argument("--audio-guidance", type=float, default=1.0,
-                    help="classifier-free guidance on the speech (models trained with audio dropout)")
-    ap.add_argument("--beat-guidance", type=float, default=1.0,
-                    help="classifier-free guidance on the drawn stroke ends (models with beat events)")
+    ap.add_argument("--guidance", type=float, default=None,
+                    help="classifier-free guidance on style (default: the checkpoint's, as gesture generate's)")
+    ap.add_argument("--audio-guidance", type=float, default=None,
+                    help="classifier-free guidance on the speech (models trained with audio dropout; default: the "
+                         "checkpoint's)")
+    ap.add_argument("--beat-guidance", type=float, default=None,
+                    help="classifier-free guidance on the drawn stroke ends (models with beat events; default: the "
+                         "checkpoint's)")
     ap.add_argument("--temperature", type=float, default=1.0,
                     help="style posterior temperature, as gesture generate's (0 = the example's mean embedding)")
     ap.add_argument("--fgd-steps", type=int, default=1500)

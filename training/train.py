@@ -64,6 +64,7 @@ DEFAULTS: dict = {
     "keep_checkpoints": 3,
     "label_windows": 16,  # style windows per label for the stored mean label embeddings
     "checkpoint_dtype": "float32",  # generation checkpoints' weights: float32 | float16 (training state stays float32)
+    "sampling": {},  # guidance scales the checkpoints recommend: generation's defaults (checkpoint.GUIDANCE_KEYS)
     "max_minutes": 0,  # stop (and checkpoint) after this many minutes; 0 = no limit
     "stop_after": 0,  # stop (and checkpoint) at this step without changing the schedule; 0 = run to `steps`
     "progress": True,
@@ -332,7 +333,7 @@ def fit_pose_basis(model, ds, max_windows: int = 1000, seed: int = 0) -> float |
 
 def train(cfg: dict, resume: bool = False, command: list[str] | None = None) -> dict:
     """Run (or continue) training; returns a summary dict (final losses, paths, timings)."""
-    from gesture_core.checkpoint import save_checkpoint
+    from gesture_core.checkpoint import check_sampling, save_checkpoint
     from gesture_core.models.gesture_model import GestureModel
     from gesture_core.skeleton import Skeleton
     from training.dataset import GestureWindows, StreamBatchSampler, collate, load_audio_stats, load_stats
@@ -369,6 +370,7 @@ def train(cfg: dict, resume: bool = False, command: list[str] | None = None) -> 
 
     # --- model, diffusion, data
     mcfg = data_root_joint(build_model_config(cfg), cfg)
+    check_sampling(cfg["sampling"], mcfg)  # a bad key fails now, not at the first checkpoint
     weights = LossWeights.from_dict(cfg["loss"])
     torch.manual_seed(cfg["seed"])
     model = GestureModel(mcfg).to(device)
@@ -445,7 +447,7 @@ def train(cfg: dict, resume: bool = False, command: list[str] | None = None) -> 
                 "elapsed_s": round(elapsed + time.time() - t_start, 1), "last_losses": last_logs}
         save_checkpoint(out / f"{name}.safetensors", ema_model, mcfg, stats, skeleton=skeleton, labels=labels,
                         label_embeddings=embs, audio_stats=audio_stats, training_info=info,
-                        weights_dtype=cfg["checkpoint_dtype"])
+                        weights_dtype=cfg["checkpoint_dtype"], sampling=cfg["sampling"])
         _atomic_write_text(out / f"{name}.config.json", json.dumps(cfg, indent=1))
         save_train_state(out / name, step, model, ema, opt, sched, cfg, {"elapsed_s": info["elapsed_s"]})
         _atomic_write_text(out / "latest.json", json.dumps({"prefix": name, "step": step}))

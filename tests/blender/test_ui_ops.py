@@ -355,12 +355,44 @@ def short(): s.style_use_range, s.style_frame_start, s.style_frame_end = True, 1
 case("range_too_short", short, lambda: setattr(s, "style_use_range", False))
 def nock(): os.environ["SPEECH_GESTURES_CHECKPOINT"] = PARAMS["ckpt"] + ".nothere.safetensors"
 case("missing_checkpoint", nock, lambda: os.environ.__setitem__("SPEECH_GESTURES_CHECKPOINT", PARAMS["ckpt"]))
-case("audio_guidance_without_null_audio", lambda: setattr(s, "audio_guidance", 2.0),
-     lambda: setattr(s, "audio_guidance", 1.0))
-case("beat_guidance_without_beat_events", lambda: setattr(s, "beat_guidance", 2.0),
-     lambda: setattr(s, "beat_guidance", 1.0))
+def own_scale(name, value):  # the user's scale instead of the model's
+    s.use_model_guidance = value == 1.0
+    setattr(s, name, value)
+case("audio_guidance_without_null_audio", lambda: own_scale("audio_guidance", 2.0),
+     lambda: own_scale("audio_guidance", 1.0))
+case("beat_guidance_without_beat_events", lambda: own_scale("beat_guidance", 2.0),
+     lambda: own_scale("beat_guidance", 1.0))
 def label(): s.style_source = "LABEL"
 case("label_ok_check", label, lambda: setattr(s, "style_source", "ACTION"))
+
+# the panel, drawn into a layout that records what it is given (headless Blender draws no UI)
+import types
+from blender_addon import panels
+class Recorder:
+    def __init__(self, log, parent=None):
+        self.log, self.parent, self.enabled, self.scale_y = log, parent, True, 1.0
+    def child(self, *a, **k):
+        return Recorder(self.log, self)
+    box = row = column = child
+    def live(self):
+        return self.enabled and (self.parent is None or self.parent.live())
+    def prop(self, obj, name, text=None, **k):
+        self.log.append([name, text, self.live()])
+    def label(self, text="", icon="NONE"):
+        pass
+    def operator(self, idname, **k):
+        pass
+def draw():
+    log = []
+    panels.GESTURE_PT_main.draw(types.SimpleNamespace(layout=Recorder(log)), ctx)
+    return {name: [text, live] for name, text, live in log}
+s.beat_guidance = 2.0
+own = {}
+for use in (True, False):
+    s.use_model_guidance = use
+    own[str(use)] = {"drawn": draw(), "keywords": properties.keywords(s)["beat_guidance"]}
+s.use_model_guidance, s.beat_guidance = True, 1.0
+cases["panel"] = own
 emit(cases)
 """
     )
@@ -381,6 +413,13 @@ emit(cases)
         "audio_guidance_without_null_audio": "trained with audio dropout",
         "beat_guidance_without_beat_events": "needs a model with beat events",
     }
+    panel = out.pop("panel")
+    on, off = panel["True"], panel["False"]
+    assert on["drawn"]["use_model_guidance"][0] == "Model's Guidance (off)"  # the tiny model recommends none
+    assert on["keywords"] is None and off["keywords"] == 2.0  # None: generation takes the model's scale
+    for name in ("guidance", "audio_guidance", "beat_guidance"):  # greyed while the model's are used
+        assert on["drawn"][name][1] is False and off["drawn"][name][1] is True, name
+    assert on["drawn"]["seed"][1] is True and on["drawn"]["steps"][1] is True
     assert set(out) == set(want) | {"label_ok_check"}
     for name, needle in want.items():
         res, err, unchanged = out[name]
@@ -420,12 +459,12 @@ emit({"kind": sub.kind, "diff": float(np.abs(a.result[0].rotations - motions[0].
 
 
 def test_backend_constants_match_gesture_core():
-    """backend repeats two gesture_core values so the panel works without torch; they must agree."""
+    """backend repeats gesture_core values so the panel works without torch; they must agree."""
     from blender_addon import backend  # no bpy needed
-    from gesture_core.checkpoint import DEFAULT_CHECKPOINT
+    from gesture_core.checkpoint import DEFAULT_CHECKPOINT, GUIDANCE_KEYS
     from gesture_core.generate import MIN_STYLE_FRAMES, SAMPLERS
 
-    assert backend.default_checkpoint() == DEFAULT_CHECKPOINT
+    assert backend.default_checkpoint() == DEFAULT_CHECKPOINT and backend.GUIDANCE_KEYS == GUIDANCE_KEYS
     assert backend.STYLE_MIN_FRAMES == MIN_STYLE_FRAMES and backend.SAMPLERS == SAMPLERS
 
 
@@ -473,5 +512,15 @@ def test_jobs_guide_on_beats_as_the_cli_does(tmp_path):
     assert np.abs(got.rotations - unguided.rotations).max() > 1e-4
     backend.check_beat_guidance(ckpt, 3.0)
     backend.check_beat_guidance(plain, 1.0)
+    backend.check_beat_guidance(plain, None)  # the model's own scale
     with pytest.raises(ConfigError, match="beat events"):
         backend.check_beat_guidance(plain, 2.0)
+    # a job that leaves the scale to the model (the panel's Model's Guidance, batch without the flag) gets the
+    # checkpoint's recommended one; the panel reads it from the JSON without torch
+    rec, *_ = make_tiny(tmp_path / "rec.safetensors", edit=_frequent_beats, sampling={"beat_guidance": 3.0},
+                        beat_events=True)
+    job.checkpoint, job.beat_guidance = str(rec), None
+    np.testing.assert_allclose(backend.run_job(job)[0].rotations, want.rotations, atol=1e-6)
+    assert backend.checkpoint_guidance(rec) == {"guidance": 1.0, "audio_guidance": 1.0, "beat_guidance": 3.0}
+    assert backend.checkpoint_guidance(plain) == dict.fromkeys(backend.GUIDANCE_KEYS, 1.0)
+    assert backend.checkpoint_guidance(tmp_path / "absent.safetensors") == dict.fromkeys(backend.GUIDANCE_KEYS, 1.0)
