@@ -7,6 +7,7 @@ an untrusted source cannot run code. Every inconsistency is a CheckpointError na
 from __future__ import annotations
 
 import json
+import math
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -105,8 +106,8 @@ def check_sampling(sampling, config) -> dict:
     for key, value in sampling.items():
         if key not in GUIDANCE_KEYS:
             raise ConfigError(f"unknown sampling key {key!r}; known: {', '.join(GUIDANCE_KEYS)}")
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or not value >= 0:
-            raise ConfigError(f"sampling.{key} must be a number >= 0, got {value!r}")
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 <= value < math.inf:
+            raise ConfigError(f"sampling.{key} must be a finite number >= 0, got {value!r}")
         out[key] = float(value)
     cfg = _config_to_dict(config)
     if out.get("beat_guidance", 1.0) != 1.0 and not cfg.get("beat_events"):

@@ -201,7 +201,8 @@ def test_recommended_guidance_is_stored_and_checked(tmp_path):
     assert not (tmp_path / "x.safetensors").exists()
     meta = json.loads(json_path_for(plain).read_text())
     for bad, needle in (({"beat_guidance": 2.0}, "beat events"), ({"audio_guidance": 3}, "audio dropout"),
-                        ({"guidance": -1}, "sampling.guidance must be a number >= 0"), ({"guidance": "2"}, "number"),
+                        ({"guidance": -1}, "sampling.guidance must be a finite number >= 0"), ({"guidance": "2"}, "number"),
+                        ({"guidance": float("inf")}, "finite"),
                         ({"style_guidance": 2}, "unknown sampling key 'style_guidance'"), ([2.0], "must be an object")):
         json_path_for(plain).write_text(json.dumps({**meta, "sampling": bad}))
         with pytest.raises(CheckpointError, match="p.json") as ei:
