@@ -40,6 +40,7 @@ ROWS = [
     ("fast", "ddim", 50, 1.0, 1.0, 60.0),
     ("fast", "ddpm", 1000, 1.0, 1.0, 5.0),
     ("bundled", "dpmpp", 12, 1.0, 1.0, 60.0),
+    ("bundled", "dpmpp", 12, 1.5, 1.0, 60.0),  # the bundled model's defaults (its JSON's sampling)
     ("bundled", "dpmpp", 8, 2.0, 1.0, 60.0),
     ("bundled", "dpmpp", 8, 1.0, 2.0, 60.0),
     ("bundled", "dpmpp", 6, 2.0, 2.0, 60.0),
@@ -47,7 +48,8 @@ ROWS = [
     ("paper", "dpmpp", 12, 1.0, 1.0, 10.0),
     ("paper", "dpmpp", 20, 1.0, 1.0, 10.0),
 ]
-QUICK_ROWS = [("fast", "dpmpp", 12, 1.0, 1.0, 60.0), ("fast", "ddpm", 1000, 1.0, 1.0, 3.0)]
+QUICK_ROWS = [("fast", "dpmpp", 12, 1.0, 1.0, 60.0), ("fast", "ddpm", 1000, 1.0, 1.0, 3.0),
+              ("bundled", "dpmpp", 12, 1.0, 1.0, 60.0), ("bundled", "dpmpp", 12, 1.5, 1.0, 60.0)]
 
 
 def model_config(preset: str, audio_guidance: float):
