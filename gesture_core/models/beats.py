@@ -51,8 +51,9 @@ class BeatHead(nn.Module):
     Why the style: styles stroke at their own rates (Still rarely, Angry often) and the denoiser learns on each
     style's true stroke ends, so a head blind to style draws every style's events at one rate, and the denoiser
     reads the wrong style from them (runs/s11_C: style accuracy 0.63x with a style-blind head). With the style,
-    the drawn rate follows each style's (runs/s12_A: correlation 0.93 over validation takes, 0.02 without). The
-    style maps start at zero and read only the style (they cannot learn where a take's strokes fall)."""
+    the drawn rate follows each style's (runs/s12_A: correlation 0.93 over validation takes, 0.02 without), and
+    a full run reads style at 0.72x unguided (runs/s13_A). The style maps start at zero and read only the style
+    (they cannot learn where a take's strokes fall)."""
 
     def __init__(self, in_dim: int = ONSET_FEATURES, hidden: int = 8, d_style: int = 0):
         super().__init__()
