@@ -333,46 +333,37 @@ def check_beat_guidance(path, scale: float | None) -> None:
 
 
 GUIDANCE_KEYS = ("guidance", "audio_guidance", "beat_guidance")  # gesture_core.checkpoint's, without torch
-_GUIDANCE: dict = {}
+_SIDECARS: dict = {}  # (what, JSON path) -> (mtime, value): the panel redraws often, the JSON rarely changes
+
+
+def _from_sidecar(path, what: str, read, fallback):
+    """read(parsed JSON) of a checkpoint's sidecar (None: the bundled model's), or fallback when it is missing or
+    unreadable (loading reports that); cached by mtime."""
+    sidecar = Path(path).with_suffix(".json") if path else default_checkpoint().with_suffix(".json")
+    try:
+        mtime = sidecar.stat().st_mtime_ns
+    except OSError:
+        return fallback
+    hit = _SIDECARS.get((what, str(sidecar)))
+    if hit is None or hit[0] != mtime:
+        try:
+            value = read(json.loads(sidecar.read_text()))
+        except (OSError, ValueError, AttributeError, TypeError):
+            value = fallback
+        hit = _SIDECARS[(what, str(sidecar))] = (mtime, value)
+    return hit[1]
 
 
 def checkpoint_guidance(path) -> dict:
-    """The guidance scales a checkpoint recommends ({key: scale}, 1 where its JSON names none; all 1 when the JSON is
-    unreadable: loading reports that), for the panel; cached by mtime."""
-    sidecar = Path(path).with_suffix(".json") if path else default_checkpoint().with_suffix(".json")
-    try:
-        key = (str(sidecar), sidecar.stat().st_mtime_ns)
-    except OSError:
-        return dict.fromkeys(GUIDANCE_KEYS, 1.0)
-    if key not in _GUIDANCE:
-        try:
-            given = json.loads(sidecar.read_text()).get("sampling", {})
-            scales = {k: float(given.get(k, 1.0)) for k in GUIDANCE_KEYS}
-        except (OSError, ValueError, AttributeError, TypeError):
-            scales = dict.fromkeys(GUIDANCE_KEYS, 1.0)
-        _GUIDANCE.clear()
-        _GUIDANCE[key] = scales
-    return dict(_GUIDANCE[key])
-
-
-_LABELS: dict = {}
+    """The guidance scales a checkpoint recommends ({key: scale}, 1 where its JSON names none), for the panel."""
+    scales = _from_sidecar(path, "guidance", lambda meta: {k: float(meta.get("sampling", {}).get(k, 1.0))
+                                                          for k in GUIDANCE_KEYS}, dict.fromkeys(GUIDANCE_KEYS, 1.0))
+    return dict(scales)
 
 
 def checkpoint_labels(path) -> list[str]:
-    """Style labels stored in a checkpoint's JSON (empty when unreadable); cached by mtime."""
-    sidecar = Path(path).with_suffix(".json") if path else default_checkpoint().with_suffix(".json")
-    try:
-        key = (str(sidecar), sidecar.stat().st_mtime_ns)
-    except OSError:
-        return []
-    if key not in _LABELS:
-        try:
-            labels = [str(x) for x in json.loads(sidecar.read_text()).get("labels", [])]
-        except (OSError, ValueError, AttributeError):
-            labels = []
-        _LABELS.clear()
-        _LABELS[key] = labels
-    return _LABELS[key]
+    """Style labels stored in a checkpoint's JSON (empty when unreadable)."""
+    return list(_from_sidecar(path, "labels", lambda meta: [str(x) for x in meta.get("labels", [])], []))
 
 
 def check_audio_file(path) -> None:

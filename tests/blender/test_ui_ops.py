@@ -468,6 +468,32 @@ def test_backend_constants_match_gesture_core():
     assert backend.STYLE_MIN_FRAMES == MIN_STYLE_FRAMES and backend.SAMPLERS == SAMPLERS
 
 
+def test_the_panel_reads_labels_and_guidance_from_the_checkpoint_json(tmp_path):
+    """What the panel shows comes from the JSON (no torch), follows a rewritten JSON, and falls back quietly."""
+    import json
+    import os
+
+    from test_checkpoint import make_tiny
+
+    from blender_addon import backend
+    from gesture_core.skeleton import zeggs_labels
+
+    ckpt, *_ = make_tiny(tmp_path / "m.safetensors")
+    sidecar = ckpt.with_suffix(".json")
+    assert backend.checkpoint_labels(ckpt) == zeggs_labels()[:3]
+    assert backend.checkpoint_guidance(ckpt) == dict.fromkeys(backend.GUIDANCE_KEYS, 1.0)
+    meta = json.loads(sidecar.read_text())
+    sidecar.write_text(json.dumps({**meta, "labels": ["Calm"], "sampling": {"guidance": 2.0}}))
+    st = sidecar.stat()
+    os.utime(sidecar, ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))  # a later save, even on a coarse clock
+    assert backend.checkpoint_labels(ckpt) == ["Calm"]
+    assert backend.checkpoint_guidance(ckpt)["guidance"] == 2.0
+    sidecar.write_text("{broken")
+    os.utime(sidecar, ns=(st.st_atime_ns, st.st_mtime_ns + 2 * 10**9))
+    assert backend.checkpoint_labels(ckpt) == [] and backend.checkpoint_guidance(ckpt)["guidance"] == 1.0
+    assert backend.checkpoint_labels(tmp_path / "absent.safetensors") == []
+
+
 def test_job_files_round_trip(tmp_path):
     """What the subprocess backend writes is what it reads: motions, ranges, labels, numbers."""
     from test_generate import gesture_motion
