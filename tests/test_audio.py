@@ -278,9 +278,9 @@ def test_n_frames_pads_with_silence_and_trims():
     assert full.n_frames == 60
     longer = A.compute_features(x, n_frames=90)
     shorter = A.compute_features(x, n_frames=40)
-    for kind in ("mel", "energy", "mfcc", "raw"):
-        np.testing.assert_array_equal(longer.as_array(kind)[:60], full.as_array(kind))
-        np.testing.assert_array_equal(shorter.as_array(kind), full.as_array(kind)[:40])
+    for kind in ("mel", "energy", "mfcc", "raw"):  # equal up to float32 rounding (the FFT's batch differs)
+        np.testing.assert_allclose(longer.as_array(kind)[:60], full.as_array(kind), rtol=1e-6, atol=1e-5)
+        np.testing.assert_allclose(shorter.as_array(kind), full.as_array(kind)[:40], rtol=1e-6, atol=1e-5)
     np.testing.assert_allclose(longer.energy[62:], np.log(A.ENERGY_FLOOR))
     assert not longer.raw[62:].any()
 
