@@ -190,6 +190,45 @@ def test_loss_decreases_on_repeated_batch(prepared_dir):
     assert losses[-1] < 0.92 * losses[0], losses
 
 
+def test_hold_loss_scores_hand_speed_around_stroke_ends(prepared_dir):
+    from gesture_core.errors import ConfigError
+    from gesture_core.features import feature_slices
+    from gesture_core.skeleton import zeggs
+    from training.dataset import GestureWindows, load_stats
+    from training.losses import LossWeights, ReconLoss
+
+    ds = GestureWindows(prepared_dir, window=60, seed_frames=0, style_min=32, style_max=32, audio_context=30)
+    x0 = ds[0]["motion"][None]  # (1, 60, D) normalised
+    sk = zeggs()
+    recon = ReconLoss(load_stats(prepared_dir), sk, LossWeights(hold=1.0, hold_before=3, hold_after=4))
+    rot = feature_slices(sk.n_joints)["rot6d"]
+    arm = rot.start + 6 * sk.names.index("RightArm")
+    beats = torch.zeros(1, 60)
+    beats[0, 20] = 1.0  # scored: the speeds into frames 17..24
+    w = torch.ones(1, 60)
+
+    def moved(frame):  # the right arm swung at one frame: forearm and hand move, nothing else
+        x = x0.clone()
+        x[0, frame, arm : arm + 6] += 0.5
+        return x
+
+    assert float(recon(x0, x0, w, beats)["hold"]) < 1e-4
+    far, near = recon(moved(45), x0, w, beats), recon(moved(22), x0, w, beats)
+    assert float(far["fd_pos"]) > 1e-3 and float(far["hold"]) < 1e-4  # away from the stroke end: not the hold's
+    assert float(near["hold"]) > 10 * float(near["fd_pos"])  # at it: weighs far more than the all-joint average
+    assert float(recon(moved(22), x0, w, torch.zeros(1, 60))["hold"]) == 0.0  # no stroke ends, nothing scored
+    with pytest.raises(ConfigError, match="loss.hold"):
+        recon(x0, x0, w)
+
+
+def test_hold_loss_trains_a_plain_model_on_its_corpus_stroke_ends(prepared_dir, tmp_path):
+    from training.train import train
+
+    train(_cfg(prepared_dir, tmp_path / "run", "loss.hold=2.0", "steps=2", "log_every=1"))
+    rows = list(csv.DictReader((tmp_path / "run" / "log.csv").open()))
+    assert len(rows) == 2 and all(math.isfinite(float(r["hold"])) and float(r["hold"]) > 0 for r in rows)
+
+
 def test_audio_dropout_trains_a_null_audio_for_guidance(prepared_dir, tmp_path):
     import numpy as np
 

@@ -163,7 +163,7 @@ class TrainStep(nn.Module):
         beats = {"beats": batch["beats"]} if "beats" in batch else {}
         out = self.model.forward_train({"x0": x0, "audio": {k: batch[k] for k in self.kinds}, "style": batch["style"],
                                         "seed_mask": batch["seed_mask"], **beats}, audio_context=self.c)
-        extra = {k: out[k] for k in ("prior_nll", "beat_logits", "beats") if k in out}
+        extra = {k: out[k] for k in ("prior_nll", "beat_logits") if k in out}
         terms = {"x0_hat": out["x0_hat"], "mu": out["mu"], "logvar": out["logvar"], **extra}
         if self.model.cfg.prediction != "eps":
             # the DiT outputs x0: the diffusion term is MSE on x0 (eps-MSE would weight it by the SNR, up to 1e4;
@@ -381,7 +381,7 @@ def train(cfg: dict, resume: bool = False, command: list[str] | None = None) -> 
                    style_max=cfg["style_max"], audio_context=cfg["audio_context"], stride=cfg["window_stride"] or None,
                    seed_drop=1.0 - float(mcfg.seed_prob), batch_size=cfg["batch_size"], seed=cfg["seed"], audio_kinds=kinds,
                    stats=stats, normalize_audio=cfg["normalize_audio"],
-                   beat_joints=BEAT_JOINTS if mcfg.beat_events else None)
+                   beat_joints=BEAT_JOINTS if mcfg.beat_events or weights.hold > 0 else None)
     ds = GestureWindows(cfg["data"], "train", **ds_args)
     skeleton = Skeleton.from_dict(ds.index["skeleton"])
     try:
@@ -472,7 +472,7 @@ def train(cfg: dict, resume: bool = False, command: list[str] | None = None) -> 
             vb = to_device(collate(items), device)
             o = step_module(vb)
             loss, _ = total_loss(o["eps_hat"], o["eps"], o["x0_hat"], vb["motion"], o["abar"], 1.0 - vb["seed_mask"][..., 0],
-                                 recon, o["mu"], o["logvar"], step, o.get("prior_nll"), o.get("beat_logits"), o.get("beats"))
+                                 recon, o["mu"], o["logvar"], step, o.get("prior_nll"), o.get("beat_logits"), vb.get("beats"))
             vals.append(float(loss))
         torch.set_rng_state(cpu_state)
         runner.train()
@@ -503,7 +503,7 @@ def train(cfg: dict, resume: bool = False, command: list[str] | None = None) -> 
         o = runner(batch)
         score = 1.0 - batch["seed_mask"][..., 0]
         loss, logs = total_loss(o["eps_hat"], o["eps"], o["x0_hat"], batch["motion"], o["abar"], score, recon,
-                                o["mu"], o["logvar"], step, o.get("prior_nll"), o.get("beat_logits"), o.get("beats"))
+                                o["mu"], o["logvar"], step, o.get("prior_nll"), o.get("beat_logits"), batch.get("beats"))
         if not math.isfinite(logs["total"]):
             raise FloatingPointError(f"loss became {logs['total']} at step {step}: {logs}")
         opt.zero_grad(set_to_none=True)
