@@ -20,14 +20,14 @@ def prepared(tmp_path_factory):
     return root / "prepared"
 
 
-def _tiny_checkpoint(path, prepared):
+def _tiny_checkpoint(path, prepared, **config):
     from gesture_core.checkpoint import save_checkpoint
     from gesture_core.features import FeatureStats
     from gesture_core.models.gesture_model import GestureModel, ModelConfig
     from gesture_core.skeleton import zeggs, zeggs_labels
 
     torch.manual_seed(0)
-    cfg = ModelConfig.preset("tiny")
+    cfg = ModelConfig.preset("tiny", **config)
     model = GestureModel(cfg)
     stats = FeatureStats.from_arrays(dict(np.load(prepared / "stats.npz")))
     labels = zeggs_labels()
@@ -64,9 +64,60 @@ def test_report_has_every_row_metric_and_plot(prepared, tmp_path):
     model, shuffled = report["rows"]["model"], report["rows"]["shuffled audio"]
     paired = np.subtract(model["beat_alignment_per_clip"], shuffled["beat_alignment_per_clip"]).mean()
     assert abs(report["beat_gain_over_shuffled_audio"]["mean"] - paired) < 1e-12
+    # stroke ends per second: ground truth's are the detector's on the real motion, in both of its rows
+    from training import metrics
+    from training.evaluate import Corpus, _joint_ids, _segments
+
+    corpus = Corpus(prepared, json.loads((prepared / "index.json").read_text()))
+    hand = _joint_ids(corpus.skeleton, metrics.HAND_JOINTS)
+    rates = [len(metrics.kinematic_beats(corpus.positions(t, a, b), hand)) / 3.0 for t, (a, b), _ in _segments(corpus, 3.0, 2)]
+    assert gt["stroke_ends_per_s"] == chance["stroke_ends_per_s"] == pytest.approx(np.mean(rates))
+    assert report["beat_events"] is None  # this model draws no stroke ends first
     assert json.loads((tmp_path / "report" / "report.json").read_text())["n_clips"] == 2
     md = (tmp_path / "report" / "report.md").read_text()
     assert "| shuffled style |" in md and "| ground truth, other audio |" in md and "FGD floor" in md
+    assert "stroke ends /s" in md and "Drawn stroke ends" not in md
+
+
+def test_beat_event_models_report_where_their_beats_land(prepared, tmp_path, monkeypatch):
+    """With beat events the report says whether the drawn stroke ends sit on the onsets and whether the motion
+    stops on them. The (random) head is made to fire every 30 frames of each window so there are events to score,
+    and every number is recomputed from what generation returned."""
+    import gesture_core.generate as gen
+    from training import metrics
+    from training.evaluate import Corpus, _joint_ids, _other_take, _segments, evaluate
+
+    real_draw, real_result, kept = gen._draw_beats, gen.generate_result, []
+
+    def every_30(logits, *args):
+        k = torch.arange(logits.shape[1])
+        return real_draw(torch.where(k % 30 == 0, 20.0, -20.0).expand_as(logits), *args)
+
+    def keep(*args, **kwargs):
+        r = real_result(*args, **kwargs)
+        kept.append(r)
+        return r
+
+    monkeypatch.setattr(gen, "_draw_beats", every_30)
+    monkeypatch.setattr(gen, "generate_result", keep)
+    ckpt = _tiny_checkpoint(tmp_path / "tiny.safetensors", prepared, beat_events=True)
+    report = evaluate(ckpt, prepared, tmp_path / "ev", seconds=3.0, max_clips=2, seeds=1, steps=2, fgd_steps=20,
+                      log=lambda *a: None)
+    ev = report["beat_events"]
+    corpus = Corpus(prepared, json.loads((prepared / "index.json").read_text()))
+    segs = _segments(corpus, 3.0, 2)
+    onsets = [metrics.onset_times_from_mel(corpus.audio_of(t, a, b).mel) for t, (a, b), _ in segs]
+    hand = _joint_ids(corpus.skeleton, metrics.HAND_JOINTS)
+    model = kept[0::3]  # per clip: the model row, then shuffled audio, then shuffled style
+    events = [r.beats[r.beats < 180] / 60.0 for r in model]
+    assert sum(len(e) for e in events) > 0
+    assert ev["per_s"] == pytest.approx(np.mean([len(e) / 3.0 for e in events]))
+    assert ev["on_onsets"] == pytest.approx(np.mean([metrics.beat_alignment(on, e) for on, e in zip(onsets, events)]))
+    other = [metrics.beat_alignment(onsets[_other_take(segs, i)], e) for i, e in enumerate(events)]
+    assert ev["on_other_audio"] == pytest.approx(np.mean(other))
+    follow = [metrics.beat_alignment(e, metrics.kinematic_beats(r.motion.world()[1][:180], hand)) for e, r in zip(events, model)]
+    assert ev["motion_on_events"] == pytest.approx(np.mean(follow))
+    assert "Drawn stroke ends" in (tmp_path / "ev" / "report.md").read_text()
 
 
 def test_style_accuracy_can_average_several_samples_per_clip(prepared, tmp_path):
@@ -98,13 +149,13 @@ def test_style_temperature_reaches_every_generation_and_the_report(prepared, tmp
     from training.evaluate import evaluate, main
 
     seen = []
-    real = gen.generate
+    real = gen.generate_result
 
     def spy(*args, **kwargs):
         seen.append(kwargs["temperature"])
         return real(*args, **kwargs)
 
-    monkeypatch.setattr(gen, "generate", spy)
+    monkeypatch.setattr(gen, "generate_result", spy)
     ckpt = _tiny_checkpoint(tmp_path / "tiny.safetensors", prepared)
     report = evaluate(ckpt, prepared, tmp_path / "t0", seconds=3.0, max_clips=2, seeds=1, steps=2, fgd_steps=20,
                       log=lambda *a: None, temperature=0.0)

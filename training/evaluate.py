@@ -136,7 +136,7 @@ def evaluate(checkpoint, data, out, seconds: float = 10.0, max_clips: int | None
     if style_samples < 1:
         raise ConfigError(f"style_samples must be >= 1, got {style_samples}")
     from gesture_core.checkpoint import load_checkpoint
-    from gesture_core.generate import StyleSpec, generate
+    from gesture_core.generate import StyleSpec, generate_result
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -164,12 +164,16 @@ def evaluate(checkpoint, data, out, seconds: float = 10.0, max_clips: int | None
     remap = {lbl: i for i, lbl in enumerate(present)}
     clf = metrics.train_style_classifier(np.stack(desc), np.array([remap[v] for v in lab]), len(present))
 
+    def sample_with_events(audio, example, seed: int, n_frames: int) -> tuple[np.ndarray, np.ndarray]:
+        """World joint positions (n_frames, J, 3) generated with the evaluation's sampling settings, and the times
+        (s) of the stroke ends drawn first (models with beat events; none otherwise)."""
+        r = generate_result(audio, StyleSpec(clip=example), loaded, seed=seed, sampler=sampler, steps=steps,
+                            guidance=guidance, audio_guidance=audio_guidance, temperature=temperature,
+                            beat_guidance=beat_guidance)
+        return r.motion.world()[1][:n_frames], r.beats[r.beats < n_frames] / metrics.FPS
+
     def sample(audio, example, seed: int, n_frames: int) -> np.ndarray:
-        """World joint positions (n_frames, J, 3) generated with the evaluation's sampling settings."""
-        m = generate(audio, StyleSpec(clip=example), loaded, seed=seed, sampler=sampler, steps=steps,
-                     guidance=guidance, audio_guidance=audio_guidance, temperature=temperature,
-                     beat_guidance=beat_guidance)
-        return m.world()[1][:n_frames]
+        return sample_with_events(audio, example, seed, n_frames)[0]
 
     def classify(pos: np.ndarray) -> int:
         wins = metrics.clip_windows(pos, STYLE_WINDOW, STYLE_WINDOW // 2) or [pos]
@@ -190,6 +194,7 @@ def evaluate(checkpoint, data, out, seconds: float = 10.0, max_clips: int | None
             for name in ("ground truth", "ground truth, other audio", "model", "shuffled audio", "shuffled style")}
     onsets = [metrics.onset_times_from_mel(corpus.audio_of(t, a, b).mel) for t, (a, b), _ in segs]
     per_clip = []
+    drawn = []  # the model row's drawn stroke ends per clip (s), with beat events
     diversity_scores = []
     extra_preds: list[list[int]] = [[] for _ in range(style_samples - 1)]  # model row, samples 2..K
     for i, (t, (a, b), (c, d)) in enumerate(segs):
@@ -209,7 +214,9 @@ def evaluate(checkpoint, data, out, seconds: float = 10.0, max_clips: int | None
             rows[name]["take_label"].append(t["label"])
             rows[name]["onsets"].append(clip_onsets)
         for name, (aud, ex, ex_take) in jobs.items():
-            pos = sample(aud, ex, i, b - a)
+            pos, events = sample_with_events(aud, ex, i, b - a)
+            if name == "model":
+                drawn.append(events)
             rows[name]["positions"].append(pos)
             rows[name]["example_label"].append(ex_take["label"])
             rows[name]["take_label"].append(t["label"])
@@ -233,7 +240,8 @@ def evaluate(checkpoint, data, out, seconds: float = 10.0, max_clips: int | None
     for name, r in rows.items():
         pos = r["positions"]
         preds = [classify(p) for p in pos]
-        ba = [metrics.beat_alignment(on, metrics.kinematic_beats(p, hand_ids)) for on, p in zip(r["onsets"], pos)]
+        beats = [metrics.kinematic_beats(p, hand_ids) for p in pos]
+        ba = [metrics.beat_alignment(on, kb) for on, kb in zip(r["onsets"], beats)]
         report["rows"][name] = {
             "fgd": metrics.frechet_distance(train_lat, fgd.latents(pos)),
             "beat_alignment": float(np.mean(ba)),
@@ -241,12 +249,15 @@ def evaluate(checkpoint, data, out, seconds: float = 10.0, max_clips: int | None
             "beat_alignment_per_clip": [float(v) for v in ba],
             "style_accuracy": float(np.mean([p == e for p, e in zip(preds, r["example_label"])])),
             "style_accuracy_vs_take": float(np.mean([p == e for p, e in zip(preds, r["take_label"])])),
+            "stroke_ends_per_s": float(np.mean([len(kb) * metrics.FPS / len(p) for kb, p in zip(beats, pos)])),
             "jitter": float(np.mean([metrics.jitter(p) for p in pos])),
             "foot_sliding": float(np.mean([metrics.foot_sliding(p, foot_ids) for p in pos])),
             "per_style": _per_style(preds, r["example_label"], corpus.labels),
         }
     report["beat_gain_over_shuffled_audio"] = _paired_gain(report["rows"], "model", "shuffled audio")
     report["beat_gain_over_other_audio_gt"] = _paired_gain(report["rows"], "ground truth", "ground truth, other audio")
+    report["beat_events"] = _beat_events(drawn, onsets, audio_perm, rows["model"]["positions"], hand_ids) \
+        if loaded.config.beat_events else None
     report["rows"]["model"]["diversity"] = float(np.mean(diversity_scores)) if diversity_scores else None
     if extra_preds:
         target = rows["model"]["example_label"]
@@ -262,6 +273,19 @@ def evaluate(checkpoint, data, out, seconds: float = 10.0, max_clips: int | None
     report["seconds"] = time.time() - t0
     _write(report, per_clip, corpus.labels, out, hand_ids)
     return report
+
+
+def _beat_events(drawn, onsets, audio_perm, positions, hand_ids) -> dict:
+    """Where a beat-event model's beats go wrong: are the drawn stroke ends on the speech's onsets (against another
+    clip's onsets, the chance level), and does the motion stop on them (alignment of its stroke ends to the drawn
+    ones)? Same score as the beat alignment."""
+    on = [metrics.beat_alignment(onsets[i], ev) for i, ev in enumerate(drawn)]
+    other = [metrics.beat_alignment(onsets[audio_perm[i]], ev) for i, ev in enumerate(drawn)]
+    follow = [metrics.beat_alignment(ev, metrics.kinematic_beats(p, hand_ids)) for ev, p in zip(drawn, positions)]
+    gain = np.subtract(on, other)
+    return {"per_s": float(np.mean([len(ev) * metrics.FPS / len(p) for ev, p in zip(drawn, positions)])), "on_onsets": float(np.mean(on)),
+            "on_other_audio": float(np.mean(other)), "gain": {"mean": float(gain.mean()), "se": _se(gain)},
+            "motion_on_events": float(np.mean(follow)), "motion_on_events_se": _se(follow)}
 
 
 def _se(values) -> float:
@@ -286,7 +310,8 @@ def _per_style(preds, targets, labels) -> dict:
 
 def _write(report: dict, per_clip: list, labels: list, out: Path, hand_ids: list[int]) -> None:
     cols = [("fgd", "FGD"), ("beat_alignment", "beat align."), ("style_accuracy", "style acc. (example)"),
-            ("style_accuracy_vs_take", "style acc. (take)"), ("jitter", "jitter cm/s^3"),
+            ("style_accuracy_vs_take", "style acc. (take)"), ("stroke_ends_per_s", "stroke ends /s"),
+            ("jitter", "jitter cm/s^3"),
             ("foot_sliding", "foot slide cm/s")]
     lines = ["# Evaluation report", "",
              f"Checkpoint `{report['checkpoint']}` on `{report['data']}`: {report['n_clips']} validation clips of "
@@ -306,6 +331,7 @@ def _write(report: dict, per_clip: list, labels: list, out: Path, hand_ids: list
               f"- Style accuracy of the model relative to ground truth: {ratio:.2f}x" if ratio is not None else
               "- Style accuracy of ground truth is 0: ratio undefined",
               *_samples_line(report["rows"]["model"]),
+              *_events_line(report.get("beat_events")),
               f"- Diversity across seeds (model, cm per joint per frame): {report['rows']['model']['diversity']}",
               f"- Beat alignment: mean over kinematic beats (stroke ends: minima of mean hand/forearm speed reached by a sudden stop, training.metrics.kinematic_beats) of "
               f"exp(-d^2 / 2 sigma^2), sigma = {report['beat_sigma_s']} s, d = distance to the nearest audio onset "
@@ -327,6 +353,15 @@ def _samples_line(row: dict) -> list[str]:
     return [f"- Model style accuracy over {len(accs)} samples per clip: {np.mean(accs):.3f} (per sample: "
             f"{', '.join(f'{a:.3f}' for a in accs)}; sd {np.std(accs, ddof=1):.3f}); the table's other model "
             "metrics are from the first sample"]
+
+
+def _events_line(ev: dict | None) -> list[str]:
+    if not ev:
+        return []
+    return [f"- Drawn stroke ends (beat events, the model row): {ev['per_s']:.2f} per s; on the speech's onsets "
+            f"{ev['on_onsets']:.3f}, on another clip's {ev['on_other_audio']:.3f} (gain {ev['gain']['mean']:+.3f} +- "
+            f"{ev['gain']['se']:.3f}); the motion's stroke ends on the drawn ones {ev['motion_on_events']:.3f} +- "
+            f"{ev['motion_on_events_se']:.3f} (the events set the timing; this says whether the denoiser follows it)"]
 
 
 def _gain_line(a: str, b: str, gain: dict) -> str:
