@@ -283,8 +283,8 @@ def _beat_events(drawn, onsets, audio_perm, positions, hand_ids) -> dict:
     other = [metrics.beat_alignment(onsets[audio_perm[i]], ev) for i, ev in enumerate(drawn)]
     follow = [metrics.beat_alignment(ev, metrics.kinematic_beats(p, hand_ids)) for ev, p in zip(drawn, positions)]
     gain = np.subtract(on, other)
-    return {"per_s": float(np.mean([len(ev) * metrics.FPS / len(p) for ev, p in zip(drawn, positions)])), "on_onsets": float(np.mean(on)),
-            "on_other_audio": float(np.mean(other)), "gain": {"mean": float(gain.mean()), "se": _se(gain)},
+    per_s = [len(ev) * metrics.FPS / len(p) for ev, p in zip(drawn, positions)]
+    return {"per_s": float(np.mean(per_s)), "on_onsets": float(np.mean(on)), "on_other_audio": float(np.mean(other)), "gain": {"mean": float(gain.mean()), "se": _se(gain)},
             "motion_on_events": float(np.mean(follow)), "motion_on_events_se": _se(follow)}
 
 

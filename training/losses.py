@@ -108,7 +108,7 @@ def near_beats(beats: torch.Tensor, before: int, after: int) -> torch.Tensor:
     kernel = torch.ones(1, 1, before + after + 1, device=b.device)
     # conv1d correlates: output t sums b[t - after .. t + before], i.e. t lies in [beat - before, beat + after]
     near = torch.nn.functional.conv1d(torch.nn.functional.pad(b, (after, before)), kernel)
-    return (near[:, 0] > 0).to(beats.dtype if beats.is_floating_point() else torch.float32)
+    return (near[:, 0] > 0).float()
 
 
 class ReconLoss:
