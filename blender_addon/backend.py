@@ -76,6 +76,7 @@ class Job:
     guidance: float | None = None  # None: the checkpoint's recommended scale (1 where it names none)
     audio_guidance: float | None = None
     beat_guidance: float | None = None
+    end_t: int | None = None  # None: the checkpoint's (gesture_core.checkpoint.LoadedModel.end_t)
     temperature: float = 1.0
     first_pose: str | None = None
     checkpoint: str | None = None
@@ -134,7 +135,10 @@ def check_job(job: Job, loaded):
         if not 0.0 <= w <= 1.0:
             raise ConfigError(f"blend weight must lie in [0, 1], got {w:g}")
         spec = spec.blended(_style_spec(job.blend, loaded), w)
-    steps = check_steps(job.sampler, job.steps, int(_diffusion_for(loaded).steps))
+    n_train = int(_diffusion_for(loaded).steps)
+    steps = check_steps(job.sampler, job.steps, n_train)
+    if job.end_t is not None and not 0 <= int(job.end_t) < n_train:
+        raise ConfigError(f"end_t must be a timestep from 0 to {n_train - 1}, got {job.end_t}")
     if job.temperature < 0:
         raise ConfigError(f"temperature must be >= 0, got {job.temperature:g}")
     first = None
@@ -178,6 +182,7 @@ def run_job(job: Job, progress=None, cancel=None) -> list:
             guidance=job.guidance,
             audio_guidance=job.audio_guidance,
             beat_guidance=job.beat_guidance,
+            end_t=job.end_t,
             temperature=job.temperature,
             first_pose=first,
             progress=take_progress,
@@ -245,7 +250,8 @@ def job_to_files(job: Job, folder) -> Path:
     d = {
         k: getattr(job, k)
         for k in ("audio_path", "seeds", "audio_offset", "audio_duration", "blend_weight", "sampler", "steps",
-                  "guidance", "audio_guidance", "beat_guidance", "temperature", "first_pose", "checkpoint", "device",
+                  "guidance", "audio_guidance", "beat_guidance", "end_t", "temperature", "first_pose", "checkpoint",
+                  "device",
                   "audio_name")
     }  # fmt: skip
     d["style"] = style(job.style, "style")
@@ -330,6 +336,16 @@ def check_beat_guidance(path, scale: float | None) -> None:
     if _model_config(path, "beat_events", False) is not True:
         raise ConfigError(f"beat guidance {scale:g} needs a model with beat events; {Path(path).name} has none "
                           "(set Beat Guidance to 1)")
+
+
+def check_end_t(path, end_t: int | None) -> None:
+    """ConfigError when the timestep the chain should stop at is not one of the checkpoint's diffusion (None: the
+    checkpoint's own, which loading checks)."""
+    if end_t is None:
+        return
+    n = _model_config(path, "diffusion_steps", 1000, int)
+    if not 0 <= int(end_t) < n:
+        raise ConfigError(f"end_t must be a timestep from 0 to {n - 1} of {Path(path).name}, got {end_t}")
 
 
 GUIDANCE_KEYS = ("guidance", "audio_guidance", "beat_guidance")  # gesture_core.checkpoint's, without torch

@@ -142,6 +142,7 @@ def prepare_job(
     guidance: float | None = None,
     audio_guidance: float | None = None,
     beat_guidance: float | None = None,
+    end_t: int | None = None,
     temperature: float = 1.0,
     push_to_nla: bool = False,
     checkpoint: str | None = None,
@@ -150,8 +151,8 @@ def prepare_job(
 ) -> Prepared:
     """Read and check all inputs (see the module docstring). style/blend: {"kind": "ACTION"|"LABEL"|"BVH",
     "action"|"label"|"bvh": ...}; style_range: scene frames (start, end) inclusive for an action, BVH frames
-    [start, end) for a BVH (as the CLI's --style-range). A guidance scale of None is the checkpoint's recommended
-    one."""
+    [start, end) for a BVH (as the CLI's --style-range). A guidance scale or end_t of None is the checkpoint's
+    recommended one."""
     from . import preferences, reading
 
     scene = context.scene
@@ -163,6 +164,7 @@ def prepare_job(
         raise ConfigError(f"takes must be at least 1, got {takes}")
     backend.check_audio_guidance(ckpt, audio_guidance)
     backend.check_beat_guidance(ckpt, beat_guidance)
+    backend.check_end_t(ckpt, end_t)
     temp_dir = None
     if audio_file is not None:  # "File" chosen: an empty path is an error, never a silent fall back to a strip
         if not audio_file.strip():
@@ -208,6 +210,7 @@ def prepare_job(
         guidance=_scale(guidance),
         audio_guidance=_scale(audio_guidance),
         beat_guidance=_scale(beat_guidance),
+        end_t=None if end_t is None else int(end_t),
         temperature=float(temperature),
         first_pose=bpy.path.abspath(first_pose) if first_pose else None,
         checkpoint=ckpt,

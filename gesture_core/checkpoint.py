@@ -31,6 +31,8 @@ _AUDIO = "audio_stats."  # audio_stats.<kind>.mean / .std
 # Guidance scales a checkpoint can recommend (its JSON's "sampling"; 1 = off). Generation uses them wherever the
 # caller gives none, so a model that strokes on the speech only under beat guidance gets it by default.
 GUIDANCE_KEYS = ("guidance", "audio_guidance", "beat_guidance")
+# ... and the timestep the sampling chain stops at (gesture_core.diffusion.check_end_t; absent = 0, the whole chain)
+END_T_KEY = "end_t"
 
 
 def json_path_for(path) -> Path:
@@ -50,7 +52,7 @@ class LoadedModel:
     label_embeddings: torch.Tensor | None = None  # (L, D_s) mean style embedding per label
     audio_stats: dict = field(default_factory=dict)  # kind -> FeatureStats, empty when audio is not normalised
     training_info: dict = field(default_factory=dict)
-    sampling: dict = field(default_factory=dict)  # recommended guidance scales (GUIDANCE_KEYS); absent = 1
+    sampling: dict = field(default_factory=dict)  # recommended guidance scales (GUIDANCE_KEYS; absent = 1) and end_t
     path: Path | None = None
     format_version: int = FORMAT_VERSION
 
@@ -81,6 +83,10 @@ class LoadedModel:
         return {k: float(given[k]) if given.get(k) is not None else float(self.sampling.get(k, 1.0))
                 for k in GUIDANCE_KEYS}
 
+    def end_t(self, given: int | None = None) -> int:
+        """The timestep sampling stops at: the given one where given (not None), else the checkpoint's (0 = none)."""
+        return int(given) if given is not None else int(self.sampling.get(END_T_KEY, 0))
+
     def label_embedding(self, name: str) -> torch.Tensor:
         """(D_s,) mean embedding of a style label; ConfigError listing the known labels otherwise."""
         if self.label_embeddings is None or name not in self.labels:
@@ -97,19 +103,31 @@ def _config_to_dict(config) -> dict:
 
 
 def check_sampling(sampling, config) -> dict:
-    """Recommended guidance scales as {key: float}, or ConfigError naming the key: unknown keys, values that are
-    not numbers >= 0, and scales the model cannot use (beat guidance without beat events, audio guidance without
-    audio dropout)."""
+    """Recommended guidance scales as {key: float} (and end_t as an int), or ConfigError naming the key: unknown
+    keys, values that are not numbers >= 0 (end_t: not a timestep of the model's diffusion), and scales the model
+    cannot use (beat guidance without beat events, audio guidance without audio dropout)."""
+    known = (*GUIDANCE_KEYS, END_T_KEY)
     if not isinstance(sampling, dict):
-        raise ConfigError(f"sampling must be an object of {', '.join(GUIDANCE_KEYS)}, got {sampling!r}")
+        raise ConfigError(f"sampling must be an object of {', '.join(known)}, got {sampling!r}")
     out = {}
+    cfg = _config_to_dict(config)
     for key, value in sampling.items():
-        if key not in GUIDANCE_KEYS:
-            raise ConfigError(f"unknown sampling key {key!r}; known: {', '.join(GUIDANCE_KEYS)}")
+        if key not in known:
+            raise ConfigError(f"unknown sampling key {key!r}; known: {', '.join(known)}")
+        if key == END_T_KEY:
+            from gesture_core.diffusion import check_end_t
+
+            steps = int(cfg.get("diffusion_steps", 1000))
+            if isinstance(value, float) and value.is_integer():
+                value = int(value)  # JSON written by other tools may carry 40.0
+            try:
+                out[key] = check_end_t(value, steps)
+            except ConfigError as e:
+                raise ConfigError(f"sampling.{e}") from None
+            continue
         if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 <= value < math.inf:
             raise ConfigError(f"sampling.{key} must be a finite number >= 0, got {value!r}")
         out[key] = float(value)
-    cfg = _config_to_dict(config)
     if out.get("beat_guidance", 1.0) != 1.0 and not cfg.get("beat_events"):
         raise ConfigError("sampling.beat_guidance needs a model with beat events (model.beat_events)")
     if out.get("audio_guidance", 1.0) != 1.0 and not cfg.get("audio_dropout"):

@@ -37,6 +37,8 @@ CSV_COLUMNS = {
                       "with audio dropout)",
     "beat_guidance": "classifier-free guidance scale on the drawn stroke ends (1 = off; default: the model's; models "
                      "with beat events)",
+    "end_t": "diffusion timestep the sampling chain stops at, keeping its clean estimate (0 = all the way; "
+             "default: the model's)",
     "temperature": "style posterior temperature, 0 = the example's mean embedding (default 1)",
     "first_pose": "BVH whose first frame is the starting pose (optional)",
 }
@@ -73,6 +75,7 @@ class Job:
     guidance: float | None = None  # None: the checkpoint's recommended scale (1 where it names none)
     audio_guidance: float | None = None
     beat_guidance: float | None = None
+    end_t: int | None = None  # None: the checkpoint's (0 where it names none)
     temperature: float = 1.0
     first_pose: str | None = None
 
@@ -108,6 +111,8 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--beat-guidance", type=float, default=None,
                    help="classifier-free guidance scale on the drawn stroke ends (1 = off; default: the model's; needs "
                         "a model with beat events)")
+    g.add_argument("--end-t", help="diffusion timestep the sampling chain stops at, keeping its clean estimate "
+                                   "(0 = all the way; default: the model's, see gesture info)")
     g.add_argument("--temperature", type=float, default=1.0, help="style posterior temperature (0 = mean)")
     g.add_argument("--first-pose", help="BVH whose first frame is the starting pose")
     g.add_argument("--device", default="cpu", help="cpu | cuda")
@@ -194,7 +199,10 @@ def prepare(job: Job, loaded) -> Prepared:
         spec = spec.blended(second, w)
     elif job.blend_weight is not None:
         raise UsageError("--blend-weight needs --blend")
-    steps = check_steps(job.sampler, job.steps, int(_diffusion_for(loaded).steps))
+    n_train = int(_diffusion_for(loaded).steps)
+    steps = check_steps(job.sampler, job.steps, n_train)
+    if job.end_t is not None and not 0 <= job.end_t < n_train:
+        raise UsageError(f"--end-t must be a timestep from 0 to {n_train - 1} of {loaded.path}, got {job.end_t}")
     if job.temperature < 0:
         raise UsageError(f"--temperature must be >= 0, got {job.temperature:g}")
     if job.audio_guidance not in (None, 1.0) and not loaded.model.has_null_audio:
@@ -269,6 +277,7 @@ def run_job(p: Prepared, loaded, device, quiet: bool) -> None:
             guidance=j.guidance,
             audio_guidance=j.audio_guidance,
             beat_guidance=j.beat_guidance,
+            end_t=j.end_t,
             temperature=j.temperature,
             first_pose=p.first_pose,
             progress=progress,
@@ -337,6 +346,7 @@ def read_jobs(csv_path: str, out_dir: str) -> list[Job]:
                 guidance=_float(cell["guidance"], "guidance") if cell.get("guidance") else None,
                 audio_guidance=_float(cell["audio_guidance"], "audio_guidance") if cell.get("audio_guidance") else None,
                 beat_guidance=_float(cell["beat_guidance"], "beat_guidance") if cell.get("beat_guidance") else None,
+                end_t=_int(cell["end_t"], "end_t") if cell.get("end_t") else None,
                 temperature=_float(cell["temperature"], "temperature") if cell.get("temperature") else 1.0,
                 first_pose=rel(cell["first_pose"]) if cell.get("first_pose") else None,
             )
@@ -384,6 +394,7 @@ def cmd_generate(args) -> int:
                 guidance=args.guidance,
                 audio_guidance=args.audio_guidance,
                 beat_guidance=args.beat_guidance,
+                end_t=_int(args.end_t, "--end-t") if args.end_t is not None else None,
                 temperature=args.temperature,
                 first_pose=args.first_pose,
             )
@@ -424,6 +435,9 @@ def cmd_info(args) -> int:
     print(f"labels ({len(loaded.labels)}):    {', '.join(loaded.labels) if loaded.labels else '(none)'}")
     print("guidance:       " + ", ".join(f"{k} {v:g}" for k, v in loaded.guidance_scales().items())
           + " (the defaults; 1 = off)")
+    end_t = loaded.end_t()
+    print(f"sampling ends:  t = {end_t}" + (" (the whole chain)" if end_t == 0 else
+                                            " (the chain stops there and keeps its clean estimate)"))
     print("training:       " + (json.dumps(loaded.training_info, sort_keys=True) if loaded.training_info else "(none recorded)"))
     print("config:")
     for k, v in cfg_d.items():

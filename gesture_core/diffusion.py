@@ -15,6 +15,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 
+import numpy as np
 import torch
 
 from gesture_core.errors import Cancelled, ConfigError
@@ -37,6 +38,20 @@ def make_betas(steps: int, schedule: str = "linear", beta_start: float = 1e-4, b
         f = torch.cos((u + s) / (1 + s) * math.pi / 2) ** 2
         return (1 - f[1:] / f[:-1]).clamp(max=0.999)
     raise ConfigError(f"unknown diffusion schedule {schedule!r} (expected 'linear' or 'cosine')")
+
+
+# Why a chain may stop short of t = 0 (sample's end_t): the bundled models' clean estimates at light noise
+# follow the sample they are handed, not the data, and on the sampling path the last steps (t < ~40 of 1000,
+# noise sd < 0.13 of the data's) added stops of their own: 32 validation windows sampled with their true stroke
+# ends, dpmpp-12, runs/s14_H with beat guidance 2.5 (issue 4): the estimate at t = 40 had 1.63 stroke ends per
+# second, 0.65 of them on the given events, the chain's end at t = 0 2.00 and 0.51 (ground truth 0.83).
+
+
+def check_end_t(end_t, steps: int) -> int:
+    """end_t as an int in [0, steps), or ConfigError."""
+    if isinstance(end_t, bool) or not isinstance(end_t, (int, np.integer)) or not 0 <= end_t < steps:
+        raise ConfigError(f"end_t must be a whole timestep in [0, {steps - 1}], got {end_t!r}")
+    return int(end_t)
 
 
 def guidance(eps_uncond: torch.Tensor, eps_cond: torch.Tensor, scale: float) -> torch.Tensor:
@@ -108,32 +123,36 @@ class GaussianDiffusion:
     # ----------------------------------------------------------------------------------------------------------
     # Sampling
     # ----------------------------------------------------------------------------------------------------------
-    def timesteps(self, k: int | None = None, spacing: str = "logsnr", min_log_snr: float = -10.0) -> list[int]:
-        """K decreasing timesteps ending at 0; all of them when k is None or >= steps.
+    def timesteps(self, k: int | None = None, spacing: str = "logsnr", min_log_snr: float = -10.0,
+                  end: int = 0) -> list[int]:
+        """K decreasing timesteps ending at `end` (0: the whole chain); all of them from steps-1 down to `end` when k
+        is None or covers them.
 
         'uniform' spaces them evenly in t; 'logsnr' evenly in log SNR from max(log SNR at steps-1, `min_log_snr`)
-        up to log SNR at t=0. With the paper's schedule ab_t < 1e-5 for t > ~450, so uniform
+        up to log SNR at `end`. With the paper's schedule ab_t < 1e-5 for t > ~450, so uniform
         spacing would waste most few-step budgets on pure noise; starting at log SNR -10 (signal 0.7% of the
-        sample) from x ~ N(0, I) is indistinguishable from starting at t=999.
+        sample) from x ~ N(0, I) is indistinguishable from starting at t=999. A sampler returns the clean estimate
+        of its last step, so `end` > 0 stops the chain there (see `sample`).
         """
         n = self.steps
-        if k is None or k >= n:
-            return list(range(n - 1, -1, -1))
+        end = check_end_t(end, n)
+        if k is None or k >= n - end:
+            return list(range(n - 1, end - 1, -1))
         if k < 1:
             raise ConfigError(f"sampling steps must be >= 1, got {k}")
         if spacing == "uniform":
-            ts = torch.linspace(n - 1, 0, k, dtype=torch.float64).round().long().tolist()
+            ts = torch.linspace(n - 1, end, k, dtype=torch.float64).round().long().tolist()
         elif spacing == "logsnr":
             lam = self.log_snr
             lo = max(float(lam[-1]), min_log_snr)
-            t_hi = int((lam >= lo).nonzero().max())  # last step still above the clip (lam is decreasing)
-            targets = torch.linspace(lo, float(lam[0]), k, dtype=torch.float64)
-            ts = [int(torch.argmin((lam[: t_hi + 1] - v).abs())) for v in targets]
+            t_hi = max(int((lam >= lo).nonzero().max()), end)  # last step still above the clip (lam is decreasing)
+            targets = torch.linspace(lo, float(lam[end]), k, dtype=torch.float64)
+            ts = [end + int(torch.argmin((lam[end : t_hi + 1] - v).abs())) for v in targets]
         else:
             raise ConfigError(f"unknown timestep spacing {spacing!r} (expected 'uniform' or 'logsnr')")
         out = sorted(set(ts), reverse=True)  # dedupe: with k close to steps neighbours can coincide
-        if out[-1] != 0:
-            out.append(0)
+        if out[-1] != end:
+            out.append(end)
         return out
 
     @torch.no_grad()
@@ -153,6 +172,7 @@ class GaussianDiffusion:
         spacing: str = "logsnr",
         device: torch.device | str = "cpu",
         dtype: torch.dtype = torch.float32,
+        end_t: int = 0,
     ) -> torch.Tensor:
         """Draw x0 of `shape` from model_fn (x_t, t) -> eps.
 
@@ -161,11 +181,12 @@ class GaussianDiffusion:
         steps=None means every training step. `generator` makes the initial noise and every injected noise draw
         reproducible. progress(done, total) runs after each step; cancel() is polled before each step and raises
         gesture_core.errors.Cancelled. known/known_mask (broadcastable to shape, mask 1 = known) re-impose seed
-        frames as described in the module docstring.
+        frames as described in the module docstring. end_t > 0: the chain stops at timestep end_t and returns
+        that step's clean estimate (why: the comment above check_end_t); steps are then spread over steps-1 .. end_t.
         """
         if sampler not in SAMPLERS:
             raise ConfigError(f"unknown sampler {sampler!r} (expected one of {', '.join(SAMPLERS)})")
-        ts = self.timesteps(steps, spacing)
+        ts = self.timesteps(steps, spacing, end=end_t)
         ab, log_snr = self.alphas_cumprod.tolist(), self.log_snr.tolist()  # python floats: cheap per-step lookups
         x = torch.randn(shape, generator=generator, device=device, dtype=dtype) if x_T is None else x_T.clone()
         b = shape[0]

@@ -24,6 +24,9 @@ How a clip is generated:
   every window and guidance branch reads them; `beat_guidance` adds a branch without them (the same speech and
   style), g_b as above. GenerationResult.beats lists the frames. A scale left as None is the checkpoint's
   recommended one (LoadedModel.guidance_scales).
+- End of the chain: `end_t` > 0 stops sampling at that timestep and keeps its clean estimate (the last
+  light-noise steps added stops of their own; gesture_core.diffusion, above check_end_t); None = the
+  checkpoint's recommendation (LoadedModel.end_t), 0 where it names none.
 - Determinism: one torch.Generator seeded from `seed` drives the diffusion noise, a second one the style
   sampling; on CPU the same seed gives the same motion bit for bit.
 """
@@ -40,6 +43,7 @@ import numpy as np
 import torch
 
 from . import audio as audio_mod
+from .diffusion import check_end_t
 from .diffusion import guidance as cfg_mix
 from .errors import Cancelled, ConfigError, SkeletonError
 from .motion import Motion
@@ -444,6 +448,7 @@ def generate_result(
     eta: float = 0.0,
     audio_guidance: float | None = None,
     beat_guidance: float | None = None,
+    end_t: int | None = None,
 ) -> GenerationResult:
     """generate() plus the per-frame features and window layout (see the module docstring)."""
     from .features import features_to_motion
@@ -455,6 +460,7 @@ def generate_result(
     dev = _model_device(model)
     diffusion = _diffusion_for(loaded)
     n_steps = check_steps(sampler, steps, int(diffusion.steps))
+    end_t = check_end_t(loaded.end_t(end_t), int(diffusion.steps))
     if temperature < 0:
         raise ConfigError(f"temperature must be >= 0, got {temperature}")
     if beat_guidance != 1.0 and not loaded.config.beat_events:
@@ -547,7 +553,7 @@ def generate_result(
             progress(i * n_win, n * n_win)
 
     x = diffusion.sample(model_fn, (1, L, D), sampler=sampler, steps=n_steps, eta=eta, generator=gen_noise,
-                         progress=step_done, cancel=cancel, device=dev)
+                         progress=step_done, cancel=cancel, device=dev, end_t=end_t)
     out = x[0].float().cpu().numpy()
     if seed_first is not None:  # start from the given pose, blending into the generated motion
         out[:S] = crossfade(seed_first.cpu().numpy(), out[:S])
@@ -560,7 +566,7 @@ def generate_result(
 
 def generate(audio, style=None, checkpoint=None, seed=0, sampler="dpmpp", steps=None, guidance=None, temperature=1.0,
              first_pose=None, progress=None, cancel=None, device=None, eta=0.0, audio_guidance=None,
-             beat_guidance=None) -> Motion:
+             beat_guidance=None, end_t=None) -> Motion:
     """Motion (75 joints, 60 fps, round(duration * 60) frames) for speech audio in a given style.
 
     audio: a file path, a 16 kHz waveform array or AudioFeatures. style: StyleSpec, StyleSchedule or a raw
@@ -568,13 +574,14 @@ def generate(audio, style=None, checkpoint=None, seed=0, sampler="dpmpp", steps=
     steps: None = the sampler's default. guidance: classifier-free guidance scale on style (1 = none);
     audio_guidance: the same on the speech (models trained with audio dropout only); beat_guidance: the same on
     the drawn stroke ends (models with ModelConfig.beat_events only); each None = the checkpoint's recommended
-    scale (its JSON's "sampling", LoadedModel.guidance_scales), 1 where it names none.
+    scale (its JSON's "sampling", LoadedModel.guidance_scales), 1 where it names none. end_t: the timestep the
+    chain stops at, returning its clean estimate (0 = all the way; None = the checkpoint's "sampling".end_t, else 0).
     temperature: scales the style posterior's spread (0 = its mean). first_pose: BVH path or Motion whose
     first frame seeds window 0. progress(done, total) is called with increasing done; cancel() -> True
     raises Cancelled.
     """
     return generate_result(audio, style, checkpoint, seed, sampler, steps, guidance, temperature, first_pose,
-                           progress, cancel, device, eta, audio_guidance, beat_guidance).motion
+                           progress, cancel, device, eta, audio_guidance, beat_guidance, end_t).motion
 
 
 # ------------------------------------------------------------------------------------------- helpers

@@ -200,7 +200,14 @@ def test_recommended_guidance_is_stored_and_checked(tmp_path):
         make_tiny(tmp_path / "x.safetensors", sampling={"beat_guidance": 2.0})
     assert not (tmp_path / "x.safetensors").exists()
     meta = json.loads(json_path_for(plain).read_text())
+    # the timestep the chain stops at travels the same way (any model), as an int; given values win
+    stop, *_ = make_tiny(tmp_path / "e.safetensors", sampling={"end_t": 40.0, "guidance": 1.5})
+    loaded = load_checkpoint(stop)
+    assert loaded.sampling == {"end_t": 40, "guidance": 1.5} and type(loaded.sampling["end_t"]) is int
+    assert loaded.end_t() == 40 and loaded.end_t(0) == 0 and load_checkpoint(plain).end_t() == 0
     for bad, needle in (({"beat_guidance": 2.0}, "beat events"), ({"audio_guidance": 3}, "audio dropout"),
+                        ({"end_t": -1}, "sampling.end_t must be a whole timestep in [0, 999]"),
+                        ({"end_t": 1000}, "[0, 999], got 1000"), ({"end_t": 2.5}, "got 2.5"), ({"end_t": "40"}, "got '40'"),
                         ({"guidance": -1}, "sampling.guidance must be a finite number >= 0"), ({"guidance": "2"}, "number"),
                         ({"guidance": float("inf")}, "finite"),
                         ({"style_guidance": 2}, "unknown sampling key 'style_guidance'"), ([2.0], "must be an object")):

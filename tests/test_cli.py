@@ -102,6 +102,9 @@ BAD = {
     "negative temperature": (lambda f, d: ["--temperature", "-1"], "temperature"),
     "audio guidance, no null audio": (lambda f, d: ["--audio-guidance", "2"], "trained with audio dropout"),
     "beat guidance, no beat events": (lambda f, d: ["--beat-guidance", "2"], "beat events"),
+    "end t too late": (lambda f, d: ["--end-t", "1000"], "--end-t must be a timestep from 0 to 999"),
+    "end t negative": (lambda f, d: ["--end-t", "-5"], "got -5"),
+    "end t text": (lambda f, d: ["--end-t", "late"], "--end-t must be an integer, got 'late'"),
 }
 
 
@@ -255,6 +258,31 @@ def test_the_checkpoints_recommended_guidance_is_the_default(files, capsys, tmp_
     np.testing.assert_array_equal(np.load(out_dir / "o.npz")["features"], feats["one"])
     rc, out, err = run(capsys, "info", "--checkpoint", ckpt)
     assert rc == 0 and "guidance:       guidance 1, audio_guidance 1, beat_guidance 3" in out, out
+    assert "sampling ends:  t = 0 (the whole chain)" in out, out
+
+
+def test_end_t_flag_column_and_the_checkpoints_recommendation(files, capsys, tmp_path):
+    """--end-t (and the CSV's end_t) stop the chain early; without them the checkpoint's end_t is used, and
+    `gesture info` shows it."""
+    ckpt, *_ = make_tiny(tmp_path / "stop.safetensors", sampling={"end_t": 50})
+    feats = {}
+    for name, extra in (("default", []), ("fifty", ["--end-t", "50"]), ("zero", ["--end-t", "0"])):
+        out = tmp_path / f"{name}.npz"
+        rc, _, err = run(capsys, *_apply(gen_args(files, out), ["--checkpoint", str(ckpt), *extra]))
+        assert rc == 0, err
+        feats[name] = np.load(out)["features"]
+    np.testing.assert_array_equal(feats["default"], feats["fifty"])
+    assert np.abs(feats["default"] - feats["zero"]).mean() > 1e-4
+    csv = files["dir"] / "jobs_end.csv"
+    csv.write_text("audio,style,out,steps,end_t\nspeech.wav,style.bvh,d.npz,2,\nspeech.wav,style.bvh,z.npz,2,0\n")
+    out_dir = tmp_path / "end_outs"
+    out_dir.mkdir()
+    rc, _, err = run(capsys, "generate", "--csv", csv, "--out-dir", out_dir, "--checkpoint", ckpt, "--quiet")
+    assert rc == 0, err
+    np.testing.assert_array_equal(np.load(out_dir / "d.npz")["features"], feats["default"])
+    np.testing.assert_array_equal(np.load(out_dir / "z.npz")["features"], feats["zero"])
+    rc, out, _ = run(capsys, "info", "--checkpoint", ckpt)
+    assert rc == 0 and "sampling ends:  t = 50 (the chain stops there and keeps its clean estimate)" in out, out
 
 
 def test_help_documents_csv_columns(capsys):

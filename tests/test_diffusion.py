@@ -95,6 +95,34 @@ def test_timesteps_decreasing_end_at_zero():
     assert d.log_snr[d.timesteps(10)[0]] >= -10.5  # few-step budgets are not spent on pure noise
 
 
+def test_a_chain_can_stop_early_and_keep_its_clean_estimate():
+    """end_t > 0: the steps are spread over steps-1 .. end_t, the model is never called below end_t, and every
+    sampler returns the clean estimate of that last step (with an oracle: x0 itself)."""
+    d = GaussianDiffusion(1000, 1e-4, 0.02)
+    for k, spacing in ((12, "logsnr"), (5, "uniform"), (None, "logsnr"), (2000, "uniform")):
+        ts = d.timesteps(k, spacing, end=40)
+        assert ts[-1] == 40 and all(a > b for a, b in zip(ts, ts[1:]))
+        assert len(ts) == (960 if k is None or k >= 960 else k)
+    assert d.timesteps(12, end=40)[0] == d.timesteps(12)[0]  # the same start, so the same noise is read
+    x0 = torch.randn(2, 16, 7, generator=torch.Generator().manual_seed(3))
+    for sampler in ("ddpm", "ddim", "dpmpp"):
+        seen = []
+
+        def fn(x_t, t, _seen=seen):
+            _seen.append(int(t[0]))
+            return d.predict_eps(x_t, t, x0)
+
+        out = d.sample(fn, x0.shape, sampler=sampler, steps=12, end_t=40, generator=torch.Generator().manual_seed(1))
+        assert min(seen) == 40 and (out - x0).abs().max().item() < 1e-3, sampler
+    # a model whose estimate depends on t: the output is its estimate at t = end_t, not at 0
+    fn = lambda x_t, t: d.predict_eps(x_t, t, torch.full_like(x_t, float(t[0])))  # noqa: E731
+    out = d.sample(fn, (1, 4, 2), sampler="dpmpp", steps=8, end_t=40)
+    assert torch.allclose(out, torch.full_like(out, 40.0))
+    for bad in (-1, 1000, 2.5, True, "40"):
+        with pytest.raises(ConfigError, match="end_t must be a whole timestep in \\[0, 999\\]"):
+            d.sample(fn, (1, 4, 2), steps=8, end_t=bad)
+
+
 def test_sampling_is_seed_deterministic():
     d = GaussianDiffusion()
     fn = lambda x, t: 0.1 * x  # noqa: E731  any deterministic model

@@ -142,17 +142,18 @@ def test_style_accuracy_can_average_several_samples_per_clip(prepared, tmp_path)
         evaluate(ckpt, prepared, tmp_path / "bad", style_samples=0, **kw)
 
 
-def test_style_temperature_reaches_every_generation_and_the_report(prepared, tmp_path, monkeypatch):
-    """--temperature is the style posterior's, as in gesture generate: every clip is generated with it, and the
-    report says which was used."""
+def test_style_temperature_and_end_t_reach_every_generation_and_the_report(prepared, tmp_path, monkeypatch):
+    """--temperature is the style posterior's and --end-t the chain's end, as in gesture generate: every clip is
+    generated with them, and the report says which were used."""
     import gesture_core.generate as gen
     from training.evaluate import evaluate, main
 
-    seen = []
+    seen, ends = [], []
     real = gen.generate_result
 
     def spy(*args, **kwargs):
         seen.append(kwargs["temperature"])
+        ends.append(kwargs["end_t"])
         return real(*args, **kwargs)
 
     monkeypatch.setattr(gen, "generate_result", spy)
@@ -164,7 +165,15 @@ def test_style_temperature_reaches_every_generation_and_the_report(prepared, tmp
     seen.clear()
     assert main(["--checkpoint", str(ckpt), "--data", str(prepared), "--out", str(tmp_path / "t5"), "--seconds", "3",
                  "--max-clips", "2", "--seeds", "1", "--steps", "2", "--fgd-steps", "20", "--temperature", "0.5"]) == 0
-    assert set(seen) == {0.5}
+    assert set(seen) == {0.5} and set(ends) == {0}  # the checkpoint recommends no end: the whole chain
+    report = json.loads((tmp_path / "t5" / "report.json").read_text())
+    assert report["end_t"] == 0 and "stopping at" not in (tmp_path / "t5" / "report.md").read_text()
+    ends.clear()
+    assert main(["--checkpoint", str(ckpt), "--data", str(prepared), "--out", str(tmp_path / "e30"), "--seconds", "3",
+                 "--max-clips", "2", "--seeds", "1", "--steps", "2", "--fgd-steps", "20", "--end-t", "30"]) == 0
+    assert ends and set(ends) == {30}
+    assert json.loads((tmp_path / "e30" / "report.json").read_text())["end_t"] == 30
+    assert "sampler dpmpp (2 steps, stopping at t = 30)" in (tmp_path / "e30" / "report.md").read_text()
     # --beat-guidance reaches generate too: this model has no beat events, so it is refused with exit code 2
     assert main(["--checkpoint", str(ckpt), "--data", str(prepared), "--out", str(tmp_path / "b2"), "--seconds", "3",
                  "--max-clips", "2", "--seeds", "1", "--steps", "2", "--fgd-steps", "20", "--beat-guidance", "2"]) == 2

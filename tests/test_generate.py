@@ -364,6 +364,33 @@ def test_beat_guidance_guides_on_the_drawn_stroke_ends(tmp_path, style_clip, tin
         _gen(tiny, wave, spec, beat_guidance=2.0)
 
 
+def test_end_t_stops_the_chain_early_by_flag_or_by_the_checkpoints_recommendation(tmp_path, style_clip):
+    """end_t: the network is never asked below that timestep and the motion is its clean estimate there; None
+    takes the checkpoint's recommendation, a given value (0 = all the way) wins over it."""
+    plain_path, *_ = make_tiny(tmp_path / "plain.safetensors")
+    rec_path, *_ = make_tiny(tmp_path / "rec.safetensors", sampling={"end_t": 60})
+    plain, rec = load_checkpoint(plain_path), load_checkpoint(rec_path)
+    seen = []
+    denoise = plain.model.denoise
+
+    def spy(x_t, t, c, *a, **k):
+        seen.append(int(t.min()))
+        return denoise(x_t, t, c, *a, **k)
+
+    plain.model.denoise = spy
+    wave, spec = speech_like(1.0), StyleSpec(clip=style_clip)
+    full = _gen(plain, wave, spec, temperature=0.0)
+    assert min(seen) == 0
+    seen.clear()
+    short = _gen(plain, wave, spec, temperature=0.0, end_t=60)
+    assert min(seen) == 60 and len(seen) == 4  # the same number of steps, spread over 999 .. 60
+    assert np.abs(short.features - full.features).mean() > 1e-4
+    np.testing.assert_array_equal(_gen(rec, wave, spec, temperature=0.0).features, short.features)
+    np.testing.assert_array_equal(_gen(rec, wave, spec, temperature=0.0, end_t=0).features, full.features)
+    with pytest.raises(ConfigError, match="end_t must be a whole timestep in \\[0, 999\\], got 1000"):
+        _gen(plain, wave, spec, end_t=1000)
+
+
 def test_beat_head_reads_the_style_of_each_frame(tmp_path):
     """Under a style schedule the beat head reads the style at each frame: a style whose head draws no stroke end
     followed by one that draws many gives events only after the change."""

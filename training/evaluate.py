@@ -125,7 +125,7 @@ def _joint_ids(skeleton, names) -> list[int]:
 def evaluate(checkpoint, data, out, seconds: float = 10.0, max_clips: int | None = None, seeds: int = 3,
              sampler: str = "dpmpp", steps: int | None = None, guidance: float | None = None, fgd_steps: int = 1500,
              log=print, audio_guidance: float | None = None, style_samples: int = 1, temperature: float = 1.0,
-             beat_guidance: float | None = None) -> dict:
+             beat_guidance: float | None = None, end_t: int | None = None) -> dict:
     """Run the whole protocol; writes the report files into ``out`` and returns the report dict.
 
     style_samples > 1: the model row's style accuracy is the mean over that many samples per clip (seeds
@@ -145,6 +145,7 @@ def evaluate(checkpoint, data, out, seconds: float = 10.0, max_clips: int | None
     loaded = load_checkpoint(checkpoint)
     scale = loaded.guidance_scales(guidance=guidance, audio_guidance=audio_guidance, beat_guidance=beat_guidance)
     guidance, audio_guidance, beat_guidance = scale["guidance"], scale["audio_guidance"], scale["beat_guidance"]
+    end_t = loaded.end_t(end_t)
     hand_ids = _joint_ids(corpus.skeleton, metrics.HAND_JOINTS)
     foot_ids = _joint_ids(corpus.skeleton, metrics.FOOT_JOINTS)
     t0 = time.time()
@@ -169,7 +170,7 @@ def evaluate(checkpoint, data, out, seconds: float = 10.0, max_clips: int | None
         (s) of the stroke ends drawn first (models with beat events; none otherwise)."""
         r = generate_result(audio, StyleSpec(clip=example), loaded, seed=seed, sampler=sampler, steps=steps,
                             guidance=guidance, audio_guidance=audio_guidance, temperature=temperature,
-                            beat_guidance=beat_guidance)
+                            beat_guidance=beat_guidance, end_t=end_t)
         return r.motion.world()[1][:n_frames], r.beats[r.beats < n_frames] / metrics.FPS
 
     def sample(audio, example, seed: int, n_frames: int) -> np.ndarray:
@@ -234,6 +235,7 @@ def evaluate(checkpoint, data, out, seconds: float = 10.0, max_clips: int | None
     report = {"checkpoint": str(checkpoint), "data": str(folder), "n_clips": n, "seconds_per_clip": seconds,
               "sampler": sampler, "steps": steps, "guidance": guidance, "audio_guidance": audio_guidance,
               "beat_guidance": beat_guidance,
+              "end_t": end_t,
               "temperature": temperature,
               "beat_sigma_s": metrics.BEAT_SIGMA_S,
               "fgd_floor_valid_vs_train": metrics.frechet_distance(train_lat, fgd.latents(valid_gt)), "rows": {}}
@@ -315,7 +317,8 @@ def _write(report: dict, per_clip: list, labels: list, out: Path, hand_ids: list
             ("foot_sliding", "foot slide cm/s")]
     lines = ["# Evaluation report", "",
              f"Checkpoint `{report['checkpoint']}` on `{report['data']}`: {report['n_clips']} validation clips of "
-             f"{report['seconds_per_clip']:.0f} s, sampler {report['sampler']} ({report['steps'] or 'default'} steps), "
+             f"{report['seconds_per_clip']:.0f} s, sampler {report['sampler']} ({report['steps'] or 'default'} steps"
+             f"{', stopping at t = ' + str(report['end_t']) if report.get('end_t') else ''}), "
              f"guidance {report['guidance']} (style), {report['audio_guidance']} (speech), "
              f"{report['beat_guidance']} (beats), style temperature "
              f"{report['temperature']}.", "",
@@ -425,6 +428,9 @@ def main(argv=None) -> int:
     ap.add_argument("--beat-guidance", type=float, default=None,
                     help="classifier-free guidance on the drawn stroke ends (models with beat events; default: the "
                          "checkpoint's)")
+    ap.add_argument("--end-t", type=int, default=None,
+                    help="timestep the sampling chain stops at, keeping its clean estimate (0 = all the way; "
+                         "default: the checkpoint's)")
     ap.add_argument("--temperature", type=float, default=1.0,
                     help="style posterior temperature, as gesture generate's (0 = the example's mean embedding)")
     ap.add_argument("--fgd-steps", type=int, default=1500)
@@ -435,7 +441,7 @@ def main(argv=None) -> int:
         report = evaluate(args.checkpoint, args.data, args.out, args.seconds, args.max_clips, args.seeds,
                           args.sampler, args.steps, args.guidance, args.fgd_steps, audio_guidance=args.audio_guidance,
                           style_samples=args.style_samples, temperature=args.temperature,
-                          beat_guidance=args.beat_guidance)
+                          beat_guidance=args.beat_guidance, end_t=args.end_t)
     except GestureError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -64,7 +64,7 @@ DEFAULTS: dict = {
     "keep_checkpoints": 3,
     "label_windows": 16,  # style windows per label for the stored mean label embeddings
     "checkpoint_dtype": "float32",  # generation checkpoints' weights: float32 | float16 (training state stays float32)
-    "sampling": {},  # guidance scales the checkpoints recommend: generation's defaults (checkpoint.GUIDANCE_KEYS)
+    "sampling": {},  # what the checkpoints recommend, generation's defaults: guidance scales and end_t (check_sampling)
     "max_minutes": 0,  # stop (and checkpoint) after this many minutes; 0 = no limit
     "stop_after": 0,  # stop (and checkpoint) at this step without changing the schedule; 0 = run to `steps`
     "progress": True,

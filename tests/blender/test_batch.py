@@ -126,6 +126,7 @@ emit({"code": code})
         (["--audio", "{broken}", "--style", "{bvh}"], "broken.wav"),
         (["--audio", "{wav}", "--style", "{bvh}", "--audio-guidance", "2"], "trained with audio dropout"),
         (["--audio", "{wav}", "--style", "{bvh}", "--beat-guidance", "2"], "needs a model with beat events"),
+        (["--audio", "{wav}", "--style", "{bvh}", "--end-t", "1000"], "end_t must be a timestep from 0 to 999"),
     ],
 )
 def test_batch_errors_are_one_line(assets, tmp_path, extra, needle):  # noqa: F811

@@ -502,11 +502,11 @@ def test_job_files_round_trip(tmp_path):
 
     job = backend.Job(audio_path="a.wav", style=backend.StyleSource(motion=gesture_motion(70), name="take"),
                       blend=backend.StyleSource(label="calm", name="calm"), seeds=[4, 5], audio_offset=0.25,
-                      audio_duration=1.5, steps=7, guidance=2.0, audio_guidance=2.5, beat_guidance=1.5,
+                      audio_duration=1.5, steps=7, guidance=2.0, audio_guidance=2.5, beat_guidance=1.5, end_t=40,
                       checkpoint="c.safetensors")  # fmt: skip
     back = backend.job_from_file(backend.job_to_files(job, tmp_path))
     assert back.seeds == [4, 5] and back.audio_offset == 0.25 and back.audio_duration == 1.5 and back.steps == 7
-    assert back.guidance == 2.0 and back.audio_guidance == 2.5 and back.beat_guidance == 1.5
+    assert back.guidance == 2.0 and back.audio_guidance == 2.5 and back.beat_guidance == 1.5 and back.end_t == 40
     assert back.blend.label == "calm" and back.style.name == "take"
     assert np.array_equal(back.style.motion.rotations, job.style.motion.rotations)
     assert back.style.motion.skeleton.names == job.style.motion.skeleton.names
@@ -550,3 +550,32 @@ def test_jobs_guide_on_beats_as_the_cli_does(tmp_path):
     assert backend.checkpoint_guidance(rec) == {"guidance": 1.0, "audio_guidance": 1.0, "beat_guidance": 3.0}
     assert backend.checkpoint_guidance(plain) == dict.fromkeys(backend.GUIDANCE_KEYS, 1.0)
     assert backend.checkpoint_guidance(tmp_path / "absent.safetensors") == dict.fromkeys(backend.GUIDANCE_KEYS, 1.0)
+
+
+def test_jobs_stop_the_chain_where_asked_or_where_the_model_recommends(tmp_path):
+    """A job's end_t reaches generation as `gesture generate --end-t` does; None is the checkpoint's, and a
+    timestep the model does not have is refused before any work."""
+    import soundfile as sf
+    from test_checkpoint import make_tiny
+    from test_generate import gesture_motion, speech_like
+
+    from blender_addon import backend
+    from gesture_core.errors import ConfigError
+    from gesture_core.generate import StyleSpec, generate
+
+    ckpt, *_ = make_tiny(tmp_path / "stop.safetensors", sampling={"end_t": 50})
+    sf.write(tmp_path / "s.wav", speech_like(1.2), 16000)
+    style = gesture_motion(90)
+    job = backend.Job(audio_path=str(tmp_path / "s.wav"), style=backend.StyleSource(motion=style, name="take"),
+                      seeds=[3], steps=3, checkpoint=str(ckpt))  # fmt: skip
+    kw = dict(checkpoint=str(ckpt), seed=3, steps=3)
+    recommended = generate(str(tmp_path / "s.wav"), StyleSpec(clip=style), **kw)
+    full = generate(str(tmp_path / "s.wav"), StyleSpec(clip=style), end_t=0, **kw)
+    assert np.abs(full.rotations - recommended.rotations).max() > 1e-4
+    np.testing.assert_allclose(backend.run_job(job)[0].rotations, recommended.rotations, atol=1e-6)
+    job.end_t = 0
+    np.testing.assert_allclose(backend.run_job(job)[0].rotations, full.rotations, atol=1e-6)
+    backend.check_end_t(ckpt, 999)
+    backend.check_end_t(ckpt, None)
+    with pytest.raises(ConfigError, match="end_t must be a timestep from 0 to 999 of stop.safetensors, got 1000"):
+        backend.check_end_t(ckpt, 1000)
