@@ -377,6 +377,11 @@ def checkpoint_guidance(path) -> dict:
     return dict(scales)
 
 
+def checkpoint_end_t(path) -> int:
+    """The timestep a checkpoint recommends the chain stop at (0 where its JSON names none), for the panel."""
+    return int(_from_sidecar(path, "end_t", lambda meta: int(meta.get("sampling", {}).get("end_t", 0)), 0))
+
+
 def checkpoint_labels(path) -> list[str]:
     """Style labels stored in a checkpoint's JSON (empty when unreadable)."""
     return list(_from_sidecar(path, "labels", lambda meta: [str(x) for x in meta.get("labels", [])], []))

@@ -88,7 +88,7 @@ class GESTURE_PG_settings(bpy.types.PropertyGroup):
     steps: IntProperty(name="Steps", default=0, min=0, description="Sampling steps (0: the sampler's default)")
     use_model_guidance: BoolProperty(
         name="Model's Guidance", default=True,
-        description="Use the guidance scales the model recommends (shown beside); off: the three scales below",
+        description="Use the guidance scales and chain end the model recommends (shown beside); off: the fields below",
     )
     guidance: FloatProperty(name="Guidance", default=1.0, min=0.0, soft_max=5.0, description="Style guidance (1: off)")
     audio_guidance: FloatProperty(
@@ -98,6 +98,11 @@ class GESTURE_PG_settings(bpy.types.PropertyGroup):
     beat_guidance: FloatProperty(
         name="Beat Guidance", default=1.0, min=0.0, soft_max=5.0,
         description="Guidance on the stroke ends drawn from the speech (1: off); needs a model with beat events",
+    )
+    end_t: IntProperty(
+        name="Stop At t", default=0, min=0, max=999,
+        description="Diffusion timestep the sampling stops at, keeping its clean estimate (0: all the way); later "
+                    "stops give smoother motion with fewer stray stops",
     )
     temperature: FloatProperty(
         name="Temperature", default=1.0, min=0.0, soft_max=2.0, description="Style spread (0: mean)"
@@ -146,6 +151,7 @@ def keywords(settings) -> dict:
         "guidance": None if settings.use_model_guidance else settings.guidance,
         "audio_guidance": None if settings.use_model_guidance else settings.audio_guidance,
         "beat_guidance": None if settings.use_model_guidance else settings.beat_guidance,
+        "end_t": None if settings.use_model_guidance else settings.end_t,
         "temperature": settings.temperature,
         "push_to_nla": settings.push_to_nla,
     }

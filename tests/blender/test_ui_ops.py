@@ -386,12 +386,13 @@ def draw():
     log = []
     panels.GESTURE_PT_main.draw(types.SimpleNamespace(layout=Recorder(log)), ctx)
     return {name: [text, live] for name, text, live in log}
-s.beat_guidance = 2.0
+s.beat_guidance, s.end_t = 2.0, 30
 own = {}
 for use in (True, False):
     s.use_model_guidance = use
-    own[str(use)] = {"drawn": draw(), "keywords": properties.keywords(s)["beat_guidance"]}
-s.use_model_guidance, s.beat_guidance = True, 1.0
+    kw = properties.keywords(s)
+    own[str(use)] = {"drawn": draw(), "keywords": kw["beat_guidance"], "end_t": kw["end_t"]}
+s.use_model_guidance, s.beat_guidance, s.end_t = True, 1.0, 0
 cases["panel"] = own
 emit(cases)
 """
@@ -417,7 +418,8 @@ emit(cases)
     on, off = panel["True"], panel["False"]
     assert on["drawn"]["use_model_guidance"][0] == "Model's Guidance (off)"  # the tiny model recommends none
     assert on["keywords"] is None and off["keywords"] == 2.0  # None: generation takes the model's scale
-    for name in ("guidance", "audio_guidance", "beat_guidance"):  # greyed while the model's are used
+    assert on["end_t"] is None and off["end_t"] == 30  # ... and its chain end
+    for name in ("guidance", "audio_guidance", "beat_guidance", "end_t"):  # greyed while the model's are used
         assert on["drawn"][name][1] is False and off["drawn"][name][1] is True, name
     assert on["drawn"]["seed"][1] is True and on["drawn"]["steps"][1] is True
     assert set(out) == set(want) | {"label_ok_check"}
@@ -577,5 +579,12 @@ def test_jobs_stop_the_chain_where_asked_or_where_the_model_recommends(tmp_path)
     np.testing.assert_allclose(backend.run_job(job)[0].rotations, full.rotations, atol=1e-6)
     backend.check_end_t(ckpt, 999)
     backend.check_end_t(ckpt, None)
+    # the panel shows the model's chain end beside its guidance, read from the JSON without torch
+    from blender_addon.panels import _guidance_text
+
+    plain, *_ = make_tiny(tmp_path / "plain.safetensors")
+    assert backend.checkpoint_end_t(ckpt) == 50 and backend.checkpoint_end_t(plain) == 0
+    assert _guidance_text(backend.checkpoint_guidance(ckpt), backend.checkpoint_end_t(ckpt)) == "stop t 50"
+    assert _guidance_text({"guidance": 1.5, "audio_guidance": 1.0, "beat_guidance": 1.0}, 0) == "style 1.5"
     with pytest.raises(ConfigError, match="end_t must be a timestep from 0 to 999 of stop.safetensors, got 1000"):
         backend.check_end_t(ckpt, 1000)
