@@ -235,54 +235,38 @@ def test_beat_guidance_flag_column_and_the_beats_in_the_npz(files, capsys, tmp_p
     assert np.abs(np.load(out_dir / "bg.npz")["features"] - np.load(plain)["features"]).mean() > 1e-4
 
 
-def test_the_checkpoints_recommended_guidance_is_the_default(files, capsys, tmp_path):
-    """Without a flag (or CSV cell) generation uses the guidance the checkpoint recommends; a flag overrides it, and
-    `gesture info` shows it."""
-    ckpt, *_ = make_tiny(tmp_path / "rec.safetensors", edit=_frequent_beats, sampling={"beat_guidance": 3.0},
-                         beat_events=True)
+RECOMMENDED = {  # setting: (checkpoint's sampling, its flag, the recommended value, another value, info lines)
+    "beat_guidance": ({"beat_guidance": 3.0}, "--beat-guidance", "3", "1",
+                      ["guidance:       guidance 1, audio_guidance 1, beat_guidance 3", "sampling ends:  t = 0 (the whole chain)"]),
+    "end_t": ({"end_t": 50}, "--end-t", "50", "0",
+              ["sampling ends:  t = 50 (the chain stops there and keeps its clean estimate)"]),
+}
+
+
+@pytest.mark.parametrize("key", list(RECOMMENDED))
+def test_the_checkpoints_recommendation_is_the_default(files, capsys, tmp_path, key):
+    """Without a flag (or CSV cell) generation uses what the checkpoint recommends (a guidance scale, the chain's
+    end); a flag or cell overrides it, and `gesture info` shows it."""
+    sampling, flag, rec, other, info = RECOMMENDED[key]
+    ckpt, *_ = make_tiny(tmp_path / "rec.safetensors", edit=_frequent_beats, sampling=sampling, beat_events=True)
     feats = {}
-    for name, extra in (("default", []), ("three", ["--beat-guidance", "3"]), ("one", ["--beat-guidance", "1"])):
+    for name, extra in (("default", []), ("rec", [flag, rec]), ("other", [flag, other])):
         out = tmp_path / f"{name}.npz"
         rc, _, err = run(capsys, *_apply(gen_args(files, out), ["--checkpoint", str(ckpt), *extra]))
         assert rc == 0, err
         feats[name] = np.load(out)["features"]
-    np.testing.assert_array_equal(feats["default"], feats["three"])
-    assert np.abs(feats["default"] - feats["one"]).mean() > 1e-4
-    csv = files["dir"] / "jobs_rec.csv"
-    csv.write_text("audio,style,out,steps,beat_guidance\nspeech.wav,style.bvh,d.npz,2,\nspeech.wav,style.bvh,o.npz,2,1\n")
+    np.testing.assert_array_equal(feats["default"], feats["rec"])
+    assert np.abs(feats["default"] - feats["other"]).mean() > 1e-4
+    csv = files["dir"] / f"jobs_{key}.csv"
+    csv.write_text(f"audio,style,out,steps,{key}\nspeech.wav,style.bvh,d.npz,2,\nspeech.wav,style.bvh,o.npz,2,{other}\n")
     out_dir = tmp_path / "rec_outs"
     out_dir.mkdir()
     rc, _, err = run(capsys, "generate", "--csv", csv, "--out-dir", out_dir, "--checkpoint", ckpt, "--quiet")
     assert rc == 0, err
     np.testing.assert_array_equal(np.load(out_dir / "d.npz")["features"], feats["default"])
-    np.testing.assert_array_equal(np.load(out_dir / "o.npz")["features"], feats["one"])
+    np.testing.assert_array_equal(np.load(out_dir / "o.npz")["features"], feats["other"])
     rc, out, err = run(capsys, "info", "--checkpoint", ckpt)
-    assert rc == 0 and "guidance:       guidance 1, audio_guidance 1, beat_guidance 3" in out, out
-    assert "sampling ends:  t = 0 (the whole chain)" in out, out
-
-
-def test_end_t_flag_column_and_the_checkpoints_recommendation(files, capsys, tmp_path):
-    """--end-t (and the CSV's end_t) stop the chain early; without them the checkpoint's end_t is used, and
-    `gesture info` shows it."""
-    ckpt, *_ = make_tiny(tmp_path / "stop.safetensors", sampling={"end_t": 50})
-    feats = {}
-    for name, extra in (("default", []), ("fifty", ["--end-t", "50"]), ("zero", ["--end-t", "0"])):
-        out = tmp_path / f"{name}.npz"
-        rc, _, err = run(capsys, *_apply(gen_args(files, out), ["--checkpoint", str(ckpt), *extra]))
-        assert rc == 0, err
-        feats[name] = np.load(out)["features"]
-    np.testing.assert_array_equal(feats["default"], feats["fifty"])
-    assert np.abs(feats["default"] - feats["zero"]).mean() > 1e-4
-    csv = files["dir"] / "jobs_end.csv"
-    csv.write_text("audio,style,out,steps,end_t\nspeech.wav,style.bvh,d.npz,2,\nspeech.wav,style.bvh,z.npz,2,0\n")
-    out_dir = tmp_path / "end_outs"
-    out_dir.mkdir()
-    rc, _, err = run(capsys, "generate", "--csv", csv, "--out-dir", out_dir, "--checkpoint", ckpt, "--quiet")
-    assert rc == 0, err
-    np.testing.assert_array_equal(np.load(out_dir / "d.npz")["features"], feats["default"])
-    np.testing.assert_array_equal(np.load(out_dir / "z.npz")["features"], feats["zero"])
-    rc, out, _ = run(capsys, "info", "--checkpoint", ckpt)
-    assert rc == 0 and "sampling ends:  t = 50 (the chain stops there and keeps its clean estimate)" in out, out
+    assert rc == 0 and all(line in out for line in info), out
 
 
 def test_help_documents_csv_columns(capsys):
