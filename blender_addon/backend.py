@@ -135,10 +135,7 @@ def check_job(job: Job, loaded):
         if not 0.0 <= w <= 1.0:
             raise ConfigError(f"blend weight must lie in [0, 1], got {w:g}")
         spec = spec.blended(_style_spec(job.blend, loaded), w)
-    n_train = int(_diffusion_for(loaded).steps)
-    steps = check_steps(job.sampler, job.steps, n_train)
-    if job.end_t is not None and not 0 <= int(job.end_t) < n_train:
-        raise ConfigError(f"end_t must be a timestep from 0 to {n_train - 1}, got {job.end_t}")
+    steps = check_steps(job.sampler, job.steps, int(_diffusion_for(loaded).steps))
     if job.temperature < 0:
         raise ConfigError(f"temperature must be >= 0, got {job.temperature:g}")
     first = None
@@ -251,8 +248,7 @@ def job_to_files(job: Job, folder) -> Path:
         k: getattr(job, k)
         for k in ("audio_path", "seeds", "audio_offset", "audio_duration", "blend_weight", "sampler", "steps",
                   "guidance", "audio_guidance", "beat_guidance", "end_t", "temperature", "first_pose", "checkpoint",
-                  "device",
-                  "audio_name")
+                  "device", "audio_name")
     }  # fmt: skip
     d["style"] = style(job.style, "style")
     d["blend"] = style(job.blend, "blend")

@@ -6,8 +6,8 @@
 Style: --style S.bvh | --style-action NAME | --label L. Generation flags and defaults are those of
 `gesture generate` (--sampler --steps --guidance --audio-guidance --beat-guidance --end-t --temperature
 --style-range --blend --blend-weight --first-pose --device --checkpoint), and the job is run exactly as the
-CLI runs it, so the same job and seed give the same motion. --csv JOBS.csv adds one take per row (the CLI's columns; paths relative to the
-CSV; `out` is ignored, `action` names the take). Without a scene file a scene is built: our ZeroEGGS
+CLI runs it, so the same job and seed give the same motion. --csv JOBS.csv adds one take per row (the CLI's
+columns; paths relative to the CSV; `out` is ignored, `action` names the take). Without a scene file a scene is built: our ZeroEGGS
 armature, a sound strip, the keyed action(s), the frame range set to the strip. --preview writes a
 contact sheet of stick figures (front view, from FK of the keyed action). Errors: one line, exit code 2.
 A Blender without Audaspace (the PyPI bpy 4.2 module) cannot add sound strips: --audio is then keyed

@@ -84,8 +84,9 @@ class LoadedModel:
                 for k in GUIDANCE_KEYS}
 
     def end_t(self, given: int | None = None) -> int:
-        """The timestep sampling stops at: the given one where given (not None), else the checkpoint's (0 = none)."""
-        return int(given) if given is not None else int(self.sampling.get(END_T_KEY, 0))
+        """The timestep sampling stops at: the given one where given (not None, passed on as it is for
+        diffusion.check_end_t to judge), else the checkpoint's (0 = none)."""
+        return given if given is not None else int(self.sampling.get(END_T_KEY, 0))
 
     def label_embedding(self, name: str) -> torch.Tensor:
         """(D_s,) mean embedding of a style label; ConfigError listing the known labels otherwise."""

@@ -387,8 +387,9 @@ def test_end_t_stops_the_chain_early_by_flag_or_by_the_checkpoints_recommendatio
     assert np.abs(short.features - full.features).mean() > 1e-4
     np.testing.assert_array_equal(_gen(rec, wave, spec, temperature=0.0).features, short.features)
     np.testing.assert_array_equal(_gen(rec, wave, spec, temperature=0.0, end_t=0).features, full.features)
-    with pytest.raises(ConfigError, match="end_t must be a whole timestep in \\[0, 999\\], got 1000"):
-        _gen(plain, wave, spec, end_t=1000)
+    for bad in (1000, -1, 2.5):  # never rounded to a timestep it was not
+        with pytest.raises(ConfigError, match=f"end_t must be a whole timestep in \\[0, 999\\], got {bad}"):
+            _gen(plain, wave, spec, end_t=bad)
 
 
 def test_beat_head_reads_the_style_of_each_frame(tmp_path):
