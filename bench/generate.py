@@ -6,7 +6,8 @@ Run: .venv/bin/python bench/generate.py [--quick] [--threads N]   (N torch threa
 Random-weight models (speed does not depend on training), style from a stored label embedding, CPU. Preset
 "bundled" is the architecture of the bundled model (the config in its checkpoint JSON; with audio dropout
 switched on for rows with audio guidance, which adds only the null frame). cfg = style guidance, acfg = audio
-guidance: each one != 1 is one more denoiser pass per step.
+guidance: each one != 1 is one more denoiser pass per step. retime = seconds of retiming onto the speech
+(gesture_core.rhythm, after sampling; 0 = off).
 Every row runs in a fresh process: one warm-up window first (imports, allocator, mel basis), then the timed
 clip. Peak memory = increase of the process's peak RSS (resource.getrusage ru_maxrss, after minus before the
 timed run), i.e. what the timed generation needed beyond the warm-up. Rows marked "scaled" were timed on a
@@ -31,7 +32,8 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 SECONDS = 60.0
-# (preset, sampler, steps, style guidance, audio guidance, seconds actually generated; < 60 = scaled by windows)
+# (preset, sampler, steps, style guidance, audio guidance, seconds actually generated; < 60 = scaled by windows
+# [, retime seconds])
 ROWS = [
     ("fast", "dpmpp", 8, 1.0, 1.0, 60.0),
     ("fast", "dpmpp", 12, 1.0, 1.0, 60.0),
@@ -40,7 +42,8 @@ ROWS = [
     ("fast", "ddim", 50, 1.0, 1.0, 60.0),
     ("fast", "ddpm", 1000, 1.0, 1.0, 5.0),
     ("bundled", "dpmpp", 12, 1.0, 1.0, 60.0),
-    ("bundled", "dpmpp", 12, 1.5, 1.0, 60.0),  # the bundled model's defaults (its JSON's sampling)
+    ("bundled", "dpmpp", 12, 1.5, 1.0, 60.0),
+    ("bundled", "dpmpp", 12, 1.5, 1.0, 60.0, 0.25),  # the bundled model's defaults (its JSON's sampling)
     ("bundled", "dpmpp", 8, 2.0, 1.0, 60.0),
     ("bundled", "dpmpp", 8, 1.0, 2.0, 60.0),
     ("bundled", "dpmpp", 6, 2.0, 2.0, 60.0),
@@ -49,7 +52,8 @@ ROWS = [
     ("paper", "dpmpp", 20, 1.0, 1.0, 10.0),
 ]
 QUICK_ROWS = [("fast", "dpmpp", 12, 1.0, 1.0, 60.0), ("fast", "ddpm", 1000, 1.0, 1.0, 3.0),
-              ("bundled", "dpmpp", 12, 1.0, 1.0, 60.0), ("bundled", "dpmpp", 12, 1.5, 1.0, 60.0)]
+              ("bundled", "dpmpp", 12, 1.0, 1.0, 60.0), ("bundled", "dpmpp", 12, 1.5, 1.0, 60.0),
+              ("bundled", "dpmpp", 12, 1.5, 1.0, 60.0, 0.25)]
 
 
 def model_config(preset: str, audio_guidance: float):
@@ -65,7 +69,8 @@ def model_config(preset: str, audio_guidance: float):
     return ModelConfig.from_checkpoint_dict(d)
 
 
-def child(preset: str, sampler: str, steps: int, guidance: float, audio_guidance: float, seconds: float) -> dict:
+def child(preset: str, sampler: str, steps: int, guidance: float, audio_guidance: float, seconds: float,
+          retime: float = 0.0) -> dict:
     import numpy as np
     import torch
 
@@ -94,12 +99,12 @@ def child(preset: str, sampler: str, steps: int, guidance: float, audio_guidance
         return (0.1 * rng.standard_normal(int(sec * 16000))).astype(np.float32)
 
     generate_result(wave(cfg.window / 60), style, checkpoint=loaded, sampler=sampler, steps=min(steps, 20),
-                    guidance=guidance, audio_guidance=audio_guidance)  # fmt: skip
+                    guidance=guidance, audio_guidance=audio_guidance, retime=retime)  # fmt: skip
     before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     w = wave(seconds)
     t0 = time.perf_counter()
     r = generate_result(w, style, checkpoint=loaded, sampler=sampler, steps=steps, guidance=guidance,
-                        audio_guidance=audio_guidance)
+                        audio_guidance=audio_guidance, retime=retime)
     dt = time.perf_counter() - t0
     after = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     n_win = len(r.windows)
@@ -107,7 +112,7 @@ def child(preset: str, sampler: str, steps: int, guidance: float, audio_guidance
     per60 = dt / n_win * n_win_60 if seconds < SECONDS else dt * SECONDS / seconds
     return {
         "preset": preset, "sampler": sampler, "steps": steps, "guidance": guidance, "audio_guidance": audio_guidance,
-        "seconds": seconds,
+        "retime": retime, "seconds": seconds,
         "windows": n_win, "windows_60": n_win_60, "time": dt, "per60": per60, "rss_mib": (after - before) / 1024,
         "params": sum(p.numel() for p in model.parameters()), "threads": torch.get_num_threads(),
     }  # fmt: skip
@@ -115,8 +120,8 @@ def child(preset: str, sampler: str, steps: int, guidance: float, audio_guidance
 
 def main() -> int:
     if len(sys.argv) > 1 and sys.argv[1] == "--child":
-        p, s, k, g, ag, sec = sys.argv[2:8]
-        print("RESULT " + json.dumps(child(p, s, int(k), float(g), float(ag), float(sec))))
+        p, s, k, g, ag, sec, rt = sys.argv[2:9]
+        print("RESULT " + json.dumps(child(p, s, int(k), float(g), float(ag), float(sec), float(rt))))
         return 0
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="a few rows only")
@@ -125,9 +130,10 @@ def main() -> int:
     rows = QUICK_ROWS if args.quick else ROWS
     threads = str(args.threads)
     results = []
-    for preset, sampler, steps, guidance, audio_guidance, seconds in rows:
+    for preset, sampler, steps, guidance, audio_guidance, seconds, *rest in rows:
+        retime = rest[0] if rest else 0.0
         cmd = [sys.executable, __file__, "--child", preset, sampler, str(steps), str(guidance), str(audio_guidance),
-               str(seconds)]  # fmt: skip
+               str(seconds), str(retime)]  # fmt: skip
         out = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, "PYTHONPATH": str(REPO), "BENCH_THREADS": threads})
         line = next((x for x in out.stdout.splitlines() if x.startswith("RESULT ")), None)
         if line is None:
@@ -142,7 +148,7 @@ def main() -> int:
           f"load average now {load}: other processes share these cores, so times are upper bounds),")
     print("random-weight models, one label style, seconds per 60 s of audio (RTF = generation time / audio time)")
     print("peak mem = ru_maxrss increase during the timed run (fresh process, after one warm-up window)\n")
-    hdr = f"{'preset':<7} {'params':>7} {'sampler':<7} {'steps':>5} {'cfg':>4} {'acfg':>4} {'s/60s audio':>11} {'RTF':>6} " \
+    hdr = f"{'preset':<7} {'params':>7} {'sampler':<7} {'steps':>5} {'cfg':>4} {'acfg':>4} {'retime':>6} {'s/60s audio':>11} {'RTF':>6} " \
           f"{'peak mem':>9} {'vs DDPM-1000':>12}  note"  # fmt: skip
     print(hdr)
     print("-" * len(hdr))
@@ -155,10 +161,10 @@ def main() -> int:
         if r["preset"] not in ref and base:
             note += (", " if note else "") + "speed-up vs fast DDPM-1000"
         print(f"{r['preset']:<7} {r['params'] / 1e6:>6.1f}M {r['sampler']:<7} {r['steps']:>5} {r['guidance']:>4g} "
-              f"{r['audio_guidance']:>4g} "
+              f"{r['audio_guidance']:>4g} {r['retime']:>6g} "
               f"{r['per60']:>11.2f} {r['per60'] / SECONDS:>6.3f} {r['rss_mib']:>7.0f}Mi {speed:>11.0f}x  {note}")  # fmt: skip
     fast_few = [r for r in results if r["preset"] == "fast" and r["sampler"] == "dpmpp" and r["steps"] == 12
-                and r["guidance"] == 1 and r["audio_guidance"] == 1]
+                and r["guidance"] == 1 and r["audio_guidance"] == 1 and not r["retime"]]
     if fast_few:
         ok = fast_few[0]["per60"] <= 6.0
         print(f"\nfloor (fast + dpmpp-12, 60 s of audio in <= 6 s): {'PASS' if ok else 'FAIL'} ({fast_few[0]['per60']:.2f} s)")

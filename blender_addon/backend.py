@@ -77,6 +77,7 @@ class Job:
     audio_guidance: float | None = None
     beat_guidance: float | None = None
     end_t: int | None = None  # None: the checkpoint's (gesture_core.checkpoint.LoadedModel.end_t)
+    retime: float | None = None  # seconds; None: the checkpoint's (gesture_core.checkpoint.LoadedModel.retime)
     temperature: float = 1.0
     first_pose: str | None = None
     checkpoint: str | None = None
@@ -180,6 +181,7 @@ def run_job(job: Job, progress=None, cancel=None) -> list:
             audio_guidance=job.audio_guidance,
             beat_guidance=job.beat_guidance,
             end_t=job.end_t,
+            retime=job.retime,
             temperature=job.temperature,
             first_pose=first,
             progress=take_progress,
@@ -247,7 +249,8 @@ def job_to_files(job: Job, folder) -> Path:
     d = {
         k: getattr(job, k)
         for k in ("audio_path", "seeds", "audio_offset", "audio_duration", "blend_weight", "sampler", "steps",
-                  "guidance", "audio_guidance", "beat_guidance", "end_t", "temperature", "first_pose", "checkpoint",
+                  "guidance", "audio_guidance", "beat_guidance", "end_t", "retime", "temperature", "first_pose",
+                  "checkpoint",
                   "device", "audio_name")
     }  # fmt: skip
     d["style"] = style(job.style, "style")
@@ -344,6 +347,14 @@ def check_end_t(path, end_t: int | None) -> None:
         raise ConfigError(f"end_t must be a timestep from 0 to {n - 1} of {Path(path).name}, got {end_t}")
 
 
+def check_retime(retime: float | None) -> None:
+    """ConfigError when the retiming shift (s) is out of range (None: the checkpoint's own, which loading checks)."""
+    if retime is not None:
+        from gesture_core.rhythm import check_retime as check
+
+        check(retime, "retime")
+
+
 GUIDANCE_KEYS = ("guidance", "audio_guidance", "beat_guidance")  # gesture_core.checkpoint's, without torch
 _SIDECARS: dict = {}  # (what, JSON path) -> (mtime, value): the panel redraws often, the JSON rarely changes
 
@@ -376,6 +387,11 @@ def checkpoint_guidance(path) -> dict:
 def checkpoint_end_t(path) -> int:
     """The timestep a checkpoint recommends the chain stop at (0 where its JSON names none), for the panel."""
     return int(_from_sidecar(path, "end_t", lambda meta: int(meta.get("sampling", {}).get("end_t", 0)), 0))
+
+
+def checkpoint_retime(path) -> float:
+    """How far (s) a checkpoint recommends retiming stroke ends onto the speech (0, off, where its JSON names none)."""
+    return float(_from_sidecar(path, "retime", lambda meta: float(meta.get("sampling", {}).get("retime", 0.0)), 0.0))
 
 
 def checkpoint_labels(path) -> list[str]:

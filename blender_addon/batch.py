@@ -4,7 +4,7 @@
     python -m blender_addon.batch [--scene IN.blend] --audio A --label L --out OUT.blend [--preview P.png]
 
 Style: --style S.bvh | --style-action NAME | --label L. Generation flags and defaults are those of
-`gesture generate` (--sampler --steps --guidance --audio-guidance --beat-guidance --end-t --temperature
+`gesture generate` (--sampler --steps --guidance --audio-guidance --beat-guidance --end-t --retime --temperature
 --style-range --blend --blend-weight --first-pose --device --checkpoint), and the job is run exactly as the
 CLI runs it, so the same job and seed give the same motion. --csv JOBS.csv adds one take per row (the CLI's
 columns; paths relative to the CSV; `out` is ignored, `action` names the take). Without a scene file a scene is built: our ZeroEGGS
@@ -73,6 +73,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "with beat events; default: the model's)")
     p.add_argument("--end-t", type=int, help="diffusion timestep the sampling chain stops at (0 = all the way; "
                    "default: the model's)")
+    p.add_argument("--retime", type=float, help="seconds the stroke ends may be moved onto the speech's onsets (0 = "
+                   "off; default: the model's)")
     p.add_argument("--temperature", type=float, default=1.0)
     p.add_argument("--first-pose", help="BVH whose first frame is the starting pose")
     p.add_argument("--device", default="cpu", help="cpu | cuda | mps")
@@ -86,14 +88,15 @@ def build_parser() -> argparse.ArgumentParser:
 
 _CSV_KEYS = {"audio", "style", "style_action", "label", "style_range", "style_range_start", "style_range_end",
              "blend", "blend_weight", "seed", "sampler", "steps", "guidance", "audio_guidance", "beat_guidance",
-             "end_t", "temperature", "first_pose", "out", "action"}  # fmt: skip
+             "end_t", "retime", "temperature", "first_pose", "out", "action"}  # fmt: skip
 
 
 def _rows(args) -> list[dict]:
     """One dict of job settings per take source: the command line, or each CSV row over it."""
     base = {k: getattr(args, k) for k in ("audio", "style", "style_action", "label", "style_range", "blend",
                                           "blend_weight", "seed", "sampler", "steps", "guidance", "audio_guidance",
-                                          "beat_guidance", "end_t", "temperature", "first_pose")}  # fmt: skip
+                                          "beat_guidance", "end_t", "retime", "temperature",
+                                          "first_pose")}  # fmt: skip
     base["action"] = None
     if not args.csv:
         return [base]
@@ -135,7 +138,7 @@ def _rows(args) -> list[dict]:
             elif cell.get("style_range_start") or cell.get("style_range_end"):
                 job["style_range"] = (int(cell.get("style_range_start") or 0), int(cell.get("style_range_end") or -1))
             for k, conv in (("seed", int), ("steps", int), ("guidance", float), ("audio_guidance", float),
-                            ("beat_guidance", float), ("end_t", int), ("temperature", float),
+                            ("beat_guidance", float), ("end_t", int), ("retime", float), ("temperature", float),
                             ("blend_weight", float)):  # fmt: skip
                 if cell.get(k):
                     job[k] = conv(cell[k])
@@ -278,6 +281,7 @@ def run(args) -> list:
                 audio_guidance=job["audio_guidance"],
                 beat_guidance=job["beat_guidance"],
                 end_t=job["end_t"],
+                retime=job["retime"],
                 temperature=job["temperature"],
                 push_to_nla=args.push_to_nla,
                 checkpoint=ckpt,

@@ -143,6 +143,7 @@ def prepare_job(
     audio_guidance: float | None = None,
     beat_guidance: float | None = None,
     end_t: int | None = None,
+    retime: float | None = None,
     temperature: float = 1.0,
     push_to_nla: bool = False,
     checkpoint: str | None = None,
@@ -151,8 +152,8 @@ def prepare_job(
 ) -> Prepared:
     """Read and check all inputs (see the module docstring). style/blend: {"kind": "ACTION"|"LABEL"|"BVH",
     "action"|"label"|"bvh": ...}; style_range: scene frames (start, end) inclusive for an action, BVH frames
-    [start, end) for a BVH (as the CLI's --style-range). A guidance scale or end_t of None is the checkpoint's
-    recommended one."""
+    [start, end) for a BVH (as the CLI's --style-range). A guidance scale, end_t or retime of None is the
+    checkpoint's recommended one."""
     from . import preferences, reading
 
     scene = context.scene
@@ -165,6 +166,7 @@ def prepare_job(
     backend.check_audio_guidance(ckpt, audio_guidance)
     backend.check_beat_guidance(ckpt, beat_guidance)
     backend.check_end_t(ckpt, end_t)
+    backend.check_retime(retime)
     temp_dir = None
     if audio_file is not None:  # "File" chosen: an empty path is an error, never a silent fall back to a strip
         if not audio_file.strip():
@@ -211,6 +213,7 @@ def prepare_job(
         audio_guidance=_scale(audio_guidance),
         beat_guidance=_scale(beat_guidance),
         end_t=None if end_t is None else int(end_t),
+        retime=None if retime is None else float(retime),
         temperature=float(temperature),
         first_pose=bpy.path.abspath(first_pose) if first_pose else None,
         checkpoint=ckpt,

@@ -26,11 +26,12 @@ def _wrapped(layout, text: str, icon: str = "NONE", width: int = 48):
         col.label(text=line, icon=icon if i == 0 else "BLANK1")
 
 
-def _guidance_text(scales: dict, end_t: int = 0) -> str:
-    """The model's guidance scales (and chain end) in a few characters, e.g. 'style 1.5, beats 2.5, stop t 40'
-    ('off' when all scales are 1 and the chain runs to 0)."""
+def _guidance_text(scales: dict, end_t: int = 0, retime: float = 0.0) -> str:
+    """The model's guidance scales (chain end, retiming) in a few characters, e.g. 'style 1.5, stop t 40, retime
+    0.25 s' ('off' when all scales are 1, the chain runs to 0 and nothing is retimed)."""
     short = {"guidance": "style", "audio_guidance": "speech", "beat_guidance": "beats"}
     on = [f"{short[k]} {v:g}" for k, v in scales.items() if v != 1.0] + ([f"stop t {end_t}"] if end_t else [])
+    on += [f"retime {retime:g} s"] if retime else []
     return ", ".join(on) if on else "off"
 
 
@@ -95,11 +96,12 @@ class GESTURE_PT_main(bpy.types.Panel):
             col.prop(s, name)
         col = box.column(align=True)
         ckpt = preferences.checkpoint_path(context)
-        model = _guidance_text(backend.checkpoint_guidance(ckpt), backend.checkpoint_end_t(ckpt))
+        model = _guidance_text(backend.checkpoint_guidance(ckpt), backend.checkpoint_end_t(ckpt),
+                               backend.checkpoint_retime(ckpt))
         col.prop(s, "use_model_guidance", text=f"Model's Guidance ({model})")
         sub = col.column(align=True)
         sub.enabled = not s.use_model_guidance
-        for name in ("guidance", "audio_guidance", "beat_guidance", "end_t"):
+        for name in ("guidance", "audio_guidance", "beat_guidance", "end_t", "retime"):
             sub.prop(s, name)
         box.prop(s, "push_to_nla")
 

@@ -88,7 +88,8 @@ class GESTURE_PG_settings(bpy.types.PropertyGroup):
     steps: IntProperty(name="Steps", default=0, min=0, description="Sampling steps (0: the sampler's default)")
     use_model_guidance: BoolProperty(
         name="Model's Guidance", default=True,
-        description="Use the guidance scales and chain end the model recommends (shown beside); off: the fields below",
+        description="Use the guidance scales, chain end and retiming the model recommends (shown beside); off: the "
+                    "fields below",
     )
     guidance: FloatProperty(name="Guidance", default=1.0, min=0.0, soft_max=5.0, description="Style guidance (1: off)")
     audio_guidance: FloatProperty(
@@ -103,6 +104,11 @@ class GESTURE_PG_settings(bpy.types.PropertyGroup):
         name="Stop At t", default=0, min=0, max=999,
         description="Diffusion timestep the sampling stops at, keeping its clean estimate (0: all the way); later "
                     "stops give smoother motion with fewer stray stops",
+    )
+    retime: FloatProperty(
+        name="Retime To Beats", default=0.0, min=0.0, max=0.5, step=5, precision=2, unit="TIME_ABSOLUTE",
+        description="Seconds the generated stroke ends may move onto the speech's onsets, by a bounded time warp "
+                    "that keeps the poses (0: off, the sampled timing)",
     )
     temperature: FloatProperty(
         name="Temperature", default=1.0, min=0.0, soft_max=2.0, description="Style spread (0: mean)"
@@ -152,6 +158,7 @@ def keywords(settings) -> dict:
         "audio_guidance": None if settings.use_model_guidance else settings.audio_guidance,
         "beat_guidance": None if settings.use_model_guidance else settings.beat_guidance,
         "end_t": None if settings.use_model_guidance else settings.end_t,
+        "retime": None if settings.use_model_guidance else settings.retime,
         "temperature": settings.temperature,
         "push_to_nla": settings.push_to_nla,
     }

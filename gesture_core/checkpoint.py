@@ -33,6 +33,8 @@ _AUDIO = "audio_stats."  # audio_stats.<kind>.mean / .std
 GUIDANCE_KEYS = ("guidance", "audio_guidance", "beat_guidance")
 # ... and the timestep the sampling chain stops at (gesture_core.diffusion.check_end_t; absent = 0, the whole chain)
 END_T_KEY = "end_t"
+# ... and how far (s) the generated stroke ends may be retimed onto the speech's onsets (gesture_core.rhythm; 0 = off)
+RETIME_KEY = "retime"
 
 
 def json_path_for(path) -> Path:
@@ -52,7 +54,7 @@ class LoadedModel:
     label_embeddings: torch.Tensor | None = None  # (L, D_s) mean style embedding per label
     audio_stats: dict = field(default_factory=dict)  # kind -> FeatureStats, empty when audio is not normalised
     training_info: dict = field(default_factory=dict)
-    sampling: dict = field(default_factory=dict)  # recommended guidance scales (GUIDANCE_KEYS; absent = 1) and end_t
+    sampling: dict = field(default_factory=dict)  # recommended guidance scales (GUIDANCE_KEYS; absent = 1), end_t, retime
     path: Path | None = None
     format_version: int = FORMAT_VERSION
 
@@ -88,6 +90,11 @@ class LoadedModel:
         diffusion.check_end_t to judge), else the checkpoint's (0 = none)."""
         return given if given is not None else int(self.sampling.get(END_T_KEY, 0))
 
+    def retime(self, given: float | None = None):
+        """The retiming shift (s): the given one where given (not None, for rhythm.check_retime to judge), else the
+        checkpoint's (0 = off)."""
+        return given if given is not None else float(self.sampling.get(RETIME_KEY, 0.0))
+
     def label_embedding(self, name: str) -> torch.Tensor:
         """(D_s,) mean embedding of a style label; ConfigError listing the known labels otherwise."""
         if self.label_embeddings is None or name not in self.labels:
@@ -104,10 +111,11 @@ def _config_to_dict(config) -> dict:
 
 
 def check_sampling(sampling, config) -> dict:
-    """Recommended guidance scales as {key: float} (and end_t as an int), or ConfigError naming the key: unknown
-    keys, values that are not numbers >= 0 (end_t: not a timestep of the model's diffusion), and scales the model
-    cannot use (beat guidance without beat events, audio guidance without audio dropout)."""
-    known = (*GUIDANCE_KEYS, END_T_KEY)
+    """Recommended guidance scales as {key: float} (end_t as an int, retime in s), or ConfigError naming the key:
+    unknown keys, values that are not numbers >= 0 (end_t: not a timestep of the model's diffusion; retime: not
+    within rhythm.check_retime's range), and scales the model cannot use (beat guidance without beat events, audio
+    guidance without audio dropout)."""
+    known = (*GUIDANCE_KEYS, END_T_KEY, RETIME_KEY)
     if not isinstance(sampling, dict):
         raise ConfigError(f"sampling must be an object of {', '.join(known)}, got {sampling!r}")
     out = {}
@@ -125,6 +133,11 @@ def check_sampling(sampling, config) -> dict:
                 out[key] = check_end_t(value, steps)
             except ConfigError as e:
                 raise ConfigError(f"sampling.{e}") from None
+            continue
+        if key == RETIME_KEY:
+            from gesture_core.rhythm import check_retime
+
+            out[key] = check_retime(value, f"sampling.{RETIME_KEY}")
             continue
         if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 <= value < math.inf:
             raise ConfigError(f"sampling.{key} must be a finite number >= 0, got {value!r}")

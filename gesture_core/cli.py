@@ -39,6 +39,8 @@ CSV_COLUMNS = {
                      "with beat events)",
     "end_t": "diffusion timestep the sampling chain stops at, keeping its clean estimate (0 = all the way; "
              "default: the model's)",
+    "retime": "seconds the stroke ends may be moved onto the speech's onsets (0 = off; at most 0.5; default: the "
+              "model's)",
     "temperature": "style posterior temperature, 0 = the example's mean embedding (default 1)",
     "first_pose": "BVH whose first frame is the starting pose (optional)",
 }
@@ -76,6 +78,7 @@ class Job:
     audio_guidance: float | None = None
     beat_guidance: float | None = None
     end_t: int | None = None  # None: the checkpoint's (0 where it names none)
+    retime: float | None = None  # None: the checkpoint's (0, off, where it names none)
     temperature: float = 1.0
     first_pose: str | None = None
 
@@ -113,6 +116,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "a model with beat events)")
     g.add_argument("--end-t", help="diffusion timestep the sampling chain stops at, keeping its clean estimate "
                                    "(0 = all the way; default: the model's, see gesture info)")
+    g.add_argument("--retime", type=float, default=None, metavar="SECONDS",
+                   help="move the generated stroke ends onto the speech's onsets by up to SECONDS (a bounded time "
+                        "warp; 0 = off, at most 0.5; default: the model's, see gesture info)")
     g.add_argument("--temperature", type=float, default=1.0, help="style posterior temperature (0 = mean)")
     g.add_argument("--first-pose", help="BVH whose first frame is the starting pose")
     g.add_argument("--device", default="cpu", help="cpu | cuda")
@@ -170,6 +176,7 @@ def prepare(job: Job, loaded) -> Prepared:
     from . import audio as audio_mod
     from .bvh import read_bvh
     from .generate import StyleSpec, _diffusion_for, _to_zeggs, check_steps, load_style_motion
+    from .rhythm import MAX_RETIME_S
 
     out = _check_out(job.out)
     if not job.audio:
@@ -203,6 +210,8 @@ def prepare(job: Job, loaded) -> Prepared:
     steps = check_steps(job.sampler, job.steps, n_train)
     if job.end_t is not None and not 0 <= job.end_t < n_train:
         raise UsageError(f"--end-t must be a timestep from 0 to {n_train - 1} of {loaded.path}, got {job.end_t}")
+    if job.retime is not None and not 0 <= job.retime <= MAX_RETIME_S:
+        raise UsageError(f"--retime must be a number of seconds from 0 (off) to {MAX_RETIME_S}, got {job.retime:g}")
     if job.temperature < 0:
         raise UsageError(f"--temperature must be >= 0, got {job.temperature:g}")
     if job.audio_guidance not in (None, 1.0) and not loaded.model.has_null_audio:
@@ -246,6 +255,7 @@ def write_output(result, out: Path) -> None:
                     offsets=m.skeleton.offsets.astype(np.float32),
                     features=result.features.astype(np.float32),
                     beats=np.asarray(result.beats, dtype=np.int64),
+                    timing=(result.timing if result.timing is not None else np.arange(m.n_frames)).astype(np.float32),
                 )
         os.replace(tmp, out)
     finally:
@@ -278,6 +288,7 @@ def run_job(p: Prepared, loaded, device, quiet: bool) -> None:
             audio_guidance=j.audio_guidance,
             beat_guidance=j.beat_guidance,
             end_t=j.end_t,
+            retime=j.retime,
             temperature=j.temperature,
             first_pose=p.first_pose,
             progress=progress,
@@ -347,6 +358,7 @@ def read_jobs(csv_path: str, out_dir: str) -> list[Job]:
                 audio_guidance=_float(cell["audio_guidance"], "audio_guidance") if cell.get("audio_guidance") else None,
                 beat_guidance=_float(cell["beat_guidance"], "beat_guidance") if cell.get("beat_guidance") else None,
                 end_t=_int(cell["end_t"], "end_t") if cell.get("end_t") else None,
+                retime=_float(cell["retime"], "retime") if cell.get("retime") else None,
                 temperature=_float(cell["temperature"], "temperature") if cell.get("temperature") else 1.0,
                 first_pose=rel(cell["first_pose"]) if cell.get("first_pose") else None,
             )
@@ -395,6 +407,7 @@ def cmd_generate(args) -> int:
                 audio_guidance=args.audio_guidance,
                 beat_guidance=args.beat_guidance,
                 end_t=_int(args.end_t, "--end-t") if args.end_t is not None else None,
+                retime=args.retime,
                 temperature=args.temperature,
                 first_pose=args.first_pose,
             )
@@ -438,6 +451,9 @@ def cmd_info(args) -> int:
     end_t = loaded.end_t()
     print(f"sampling ends:  t = {end_t}" + (" (the whole chain)" if end_t == 0 else
                                             " (the chain stops there and keeps its clean estimate)"))
+    retime = loaded.retime()
+    print("retiming:       " + (f"stroke ends moved onto the speech's onsets by up to {retime:g} s" if retime else
+                                  "off (the motion keeps its sampled timing)"))
     print("training:       " + (json.dumps(loaded.training_info, sort_keys=True) if loaded.training_info else "(none recorded)"))
     print("config:")
     for k, v in cfg_d.items():

@@ -27,6 +27,10 @@ How a clip is generated:
 - End of the chain: `end_t` > 0 stops sampling at that timestep and keeps its clean estimate (the last
   light-noise steps added stops of their own; gesture_core.diffusion, above check_end_t); None = the
   checkpoint's recommendation (LoadedModel.end_t), 0 where it names none.
+- Retiming: `retime` > 0 (s) moves the generated stroke ends onto the speech's onsets by a bounded time warp
+  (gesture_core.rhythm: no stroke end moves further than that, the playback rate stays within 1.5x either way, the
+  poses are kept); GenerationResult.timing holds the warp. None = the checkpoint's recommendation
+  (LoadedModel.retime), 0 (off) where it names none.
 - Determinism: one torch.Generator seeded from `seed` drives the diffusion noise, a second one the style
   sampling; on CPU the same seed gives the same motion bit for bit.
 """
@@ -43,6 +47,7 @@ import numpy as np
 import torch
 
 from . import audio as audio_mod
+from . import rhythm
 from .diffusion import check_end_t
 from .diffusion import guidance as cfg_mix
 from .errors import Cancelled, ConfigError, SkeletonError
@@ -162,16 +167,8 @@ def _resample_motion(motion: Motion, fps: float) -> Motion:
     """Linear positions and slerped rotations at a new frame rate (same duration)."""
     if abs(motion.fps - fps) < 1e-6:
         return motion
-    from .rotations import quat_slerp
-
     n = max(1, int(round((motion.n_frames - 1) * fps / motion.fps)) + 1)
-    src = np.arange(n) * motion.fps / fps
-    i0 = np.clip(np.floor(src).astype(int), 0, motion.n_frames - 1)
-    i1 = np.clip(i0 + 1, 0, motion.n_frames - 1)
-    a = (src - i0)[:, None]
-    pos = motion.positions[i0] * (1 - a[..., None]) + motion.positions[i1] * a[..., None]
-    rot = quat_slerp(motion.rotations[i0], motion.rotations[i1], np.broadcast_to(a, (n, motion.skeleton.n_joints)))
-    return Motion(motion.skeleton, fps, pos, rot)
+    return motion.at_frames(np.arange(n) * motion.fps / fps, fps=fps)
 
 
 def load_style_motion(clip, frame_range=None, skeleton: Skeleton | None = None, min_frames: int = MIN_STYLE_FRAMES):
@@ -291,6 +288,12 @@ class _AudioSource:
             out["fbank"] = kaldi_fbank(seg)
         return out
 
+    def log_mel(self) -> np.ndarray:
+        """(F, n_mels) log-mel of the whole clip at 60 fps: what the speech's onsets are found in (rhythm)."""
+        if self.features is not None:
+            return np.asarray(self.features.mel)
+        return audio_mod.log_mel_frames(self.wave, audio_mod.frame_centres(self.n_frames))
+
     @staticmethod
     def _silence(kind: str, dim: int) -> np.ndarray:
         if kind == "mel":
@@ -340,8 +343,11 @@ class GenerationResult:
     features: np.ndarray  # (F, D) unnormalised pose features, the ones the motion was integrated from
     windows: list[tuple[int, int]] = field(default_factory=list)  # [start, stop) of each window, in frames
     overlap: int = 0  # frames that consecutive windows share
-    # frames of the stroke ends the motion was drawn to (models with ModelConfig.beat_events; else empty)
+    # frames of the stroke ends the motion was drawn to (models with ModelConfig.beat_events; else empty), after retiming
     beats: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    # (F,) the frame of the sampled motion shown at each frame (rhythm.retime_to_speech); None = not retimed
+    timing: np.ndarray | None = None
+    sampled: Motion | None = None  # the motion as sampled, before retiming (None = not retimed)
 
 
 def window_starts(n_frames: int, window: int, overlap: int) -> list[int]:
@@ -449,9 +455,10 @@ def generate_result(
     audio_guidance: float | None = None,
     beat_guidance: float | None = None,
     end_t: int | None = None,
+    retime: float | None = None,
 ) -> GenerationResult:
     """generate() plus the per-frame features and window layout (see the module docstring)."""
-    from .features import features_to_motion
+    from .features import features_to_motion, motion_to_features
 
     loaded = resolve_checkpoint(checkpoint, device)
     scale = loaded.guidance_scales(guidance=guidance, audio_guidance=audio_guidance, beat_guidance=beat_guidance)
@@ -461,6 +468,7 @@ def generate_result(
     diffusion = _diffusion_for(loaded)
     n_steps = check_steps(sampler, steps, int(diffusion.steps))
     end_t = check_end_t(loaded.end_t(end_t), int(diffusion.steps))
+    retime = rhythm.check_retime(loaded.retime(retime))
     if temperature < 0:
         raise ConfigError(f"temperature must be >= 0, got {temperature}")
     if beat_guidance != 1.0 and not loaded.config.beat_events:
@@ -561,12 +569,20 @@ def generate_result(
     motion = features_to_motion(feats, loaded.skeleton, fps=FPS)
     windows = [(a, min(a + W, F)) for a in starts]
     beat_frames = np.flatnonzero(beats.cpu().numpy()[:F]) if beats is not None else np.zeros(0, np.int64)
-    return GenerationResult(motion=motion, features=feats, windows=windows, overlap=J, beats=beat_frames)
+    timing, sampled = None, None
+    if retime > 0:
+        sampled = motion
+        motion, timing = rhythm.retime_to_speech(motion, src.log_mel(), retime)
+        feats = motion_to_features(motion, loaded.config.root_joint)
+        # where each drawn stroke end is shown now: the first output frame showing it or later
+        beat_frames = np.unique(np.minimum(np.searchsorted(timing, beat_frames - 1e-6), F - 1)).astype(np.int64)
+    return GenerationResult(motion=motion, features=feats, windows=windows, overlap=J, beats=beat_frames, timing=timing,
+                            sampled=sampled)
 
 
 def generate(audio, style=None, checkpoint=None, seed=0, sampler="dpmpp", steps=None, guidance=None, temperature=1.0,
              first_pose=None, progress=None, cancel=None, device=None, eta=0.0, audio_guidance=None,
-             beat_guidance=None, end_t=None) -> Motion:
+             beat_guidance=None, end_t=None, retime=None) -> Motion:
     """Motion (75 joints, 60 fps, round(duration * 60) frames) for speech audio in a given style.
 
     audio: a file path, a 16 kHz waveform array or AudioFeatures. style: StyleSpec, StyleSchedule or a raw
@@ -576,12 +592,14 @@ def generate(audio, style=None, checkpoint=None, seed=0, sampler="dpmpp", steps=
     the drawn stroke ends (models with ModelConfig.beat_events only); each None = the checkpoint's recommended
     scale (its JSON's "sampling", LoadedModel.guidance_scales), 1 where it names none. end_t: the timestep the
     chain stops at, returning its clean estimate (0 = all the way; None = the checkpoint's "sampling".end_t, else 0).
+    retime: how far (s) stroke ends may be moved onto the speech's onsets (0 = off; None = the checkpoint's
+    "sampling".retime, else 0).
     temperature: scales the style posterior's spread (0 = its mean). first_pose: BVH path or Motion whose
     first frame seeds window 0. progress(done, total) is called with increasing done; cancel() -> True
     raises Cancelled.
     """
     return generate_result(audio, style, checkpoint, seed, sampler, steps, guidance, temperature, first_pose,
-                           progress, cancel, device, eta, audio_guidance, beat_guidance, end_t).motion
+                           progress, cancel, device, eta, audio_guidance, beat_guidance, end_t, retime).motion
 
 
 # ------------------------------------------------------------------------------------------- helpers

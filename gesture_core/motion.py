@@ -63,3 +63,15 @@ class Motion:
 
     def copy(self) -> Motion:
         return self.slice(0, self.n_frames)
+
+    def at_frames(self, frames, fps: float | None = None) -> Motion:
+        """The motion at fractional frame indices (clipped to the clip): translations lerped, rotations slerped."""
+        from .rotations import quat_slerp
+
+        src = np.clip(np.asarray(frames, dtype=np.float64), 0.0, self.n_frames - 1)
+        i0 = np.floor(src).astype(int)
+        i1 = np.minimum(i0 + 1, self.n_frames - 1)
+        a = (src - i0)[:, None]
+        pos = self.positions[i0] * (1 - a[..., None]) + self.positions[i1] * a[..., None]
+        rot = quat_slerp(self.rotations[i0], self.rotations[i1], np.broadcast_to(a, (len(src), self.skeleton.n_joints)))
+        return Motion(self.skeleton, self.fps if fps is None else fps, pos, rot)

@@ -105,6 +105,9 @@ BAD = {
     "end t too late": (lambda f, d: ["--end-t", "1000"], "--end-t must be a timestep from 0 to 999"),
     "end t negative": (lambda f, d: ["--end-t", "-5"], "got -5"),
     "end t text": (lambda f, d: ["--end-t", "late"], "--end-t must be an integer, got 'late'"),
+    "retime too far": (lambda f, d: ["--retime", "0.6"], "--retime must be a number of seconds from 0 (off) to 0.5, got 0.6"),
+    "retime negative": (lambda f, d: ["--retime", "-0.1"], "got -0.1"),
+    "retime text": (lambda f, d: ["--retime", "soon"], "invalid float value: 'soon'"),
 }
 
 
@@ -240,6 +243,8 @@ RECOMMENDED = {  # setting: (checkpoint's sampling, its flag, the recommended va
                       ["guidance:       guidance 1, audio_guidance 1, beat_guidance 3", "sampling ends:  t = 0 (the whole chain)"]),
     "end_t": ({"end_t": 50}, "--end-t", "50", "0",
               ["sampling ends:  t = 50 (the chain stops there and keeps its clean estimate)"]),
+    "retime": ({"retime": 0.3}, "--retime", "0.3", "0",
+               ["retiming:       stroke ends moved onto the speech's onsets by up to 0.3 s"]),
 }
 
 

@@ -191,6 +191,30 @@ class _Takes:
         return take["end"] - take["start"]
 
 
+@pytest.mark.slow
+def test_retiming_is_evaluated_beside_the_samples_as_they_were_drawn(prepared, tmp_path):
+    """With retiming on, the table keeps the network's own timing in view: the 'not retimed' rows are exactly the
+    samples a run without retiming scores, and the report says how far stroke ends were moved."""
+    from training.evaluate import evaluate, main
+
+    ckpt = _tiny_checkpoint(tmp_path / "tiny.safetensors", prepared)
+    kw = dict(seconds=3.0, max_clips=2, seeds=1, steps=2, fgd_steps=20, log=lambda *a: None)
+    plain = evaluate(ckpt, prepared, tmp_path / "plain", **kw)
+    assert plain["retime"] == 0.0 and "model, not retimed" not in plain["rows"] and plain["beat_gain_not_retimed"] is None
+    rt = evaluate(ckpt, prepared, tmp_path / "rt", retime=0.25, **kw)
+    assert list(rt["rows"]) == ["ground truth", "ground truth, other audio", "model", "shuffled audio", "shuffled style",
+                                "model, not retimed", "shuffled audio, not retimed"]
+    for drawn, key in (("model", "model, not retimed"), ("shuffled audio", "shuffled audio, not retimed")):
+        for metric in ("jitter", "beat_alignment", "fgd", "stroke_ends_per_s"):
+            assert rt["rows"][key][metric] == pytest.approx(plain["rows"][drawn][metric], rel=1e-6), (key, metric)
+    assert rt["retime"] == 0.25 and np.isfinite(rt["beat_gain_not_retimed"]["mean"])
+    md = (tmp_path / "rt" / "report.md").read_text()
+    assert "stroke ends retimed onto the speech by up to 0.25 s" in md and "| model, not retimed |" in md
+    assert "model, not retimed minus shuffled audio, not retimed" in md
+    assert main(["--checkpoint", str(ckpt), "--data", str(prepared), "--out", str(tmp_path / "bad"), "--seconds", "3",
+                 "--max-clips", "2", "--seeds", "1", "--steps", "2", "--fgd-steps", "20", "--retime", "0.7"]) == 2
+
+
 def test_segments_use_whole_takes_and_examples_never_overlap_their_segment():
     from gesture_core.generate import MIN_STYLE_FRAMES
     from training.evaluate import EXAMPLE_FRAMES, _other_take, _segments

@@ -352,6 +352,9 @@ def test_beat_guidance_guides_on_the_drawn_stroke_ends(tmp_path, style_clip, tin
     wave, spec = speech_like(1.0), StyleSpec(clip=style_clip)
     b1 = _gen(model, wave, spec, temperature=0.0)
     assert len(b1.beats) >= 3 and b1.beats.max() < b1.motion.n_frames
+    moved = _gen(model, wave, spec, temperature=0.0, retime=0.3)  # the drawn stroke ends follow the retiming
+    assert 0 < len(moved.beats) <= len(b1.beats) and moved.beats.max() < moved.motion.n_frames
+    assert np.abs(moved.timing[moved.beats][:, None] - b1.beats[None]).min(1).max() <= 1.5
     b0 = _gen(model, wave, spec, beat_guidance=0.0, temperature=0.0)
     b3 = _gen(model, wave, spec, beat_guidance=3.0, temperature=0.0)
     assert np.abs(b1.features - b0.features).mean() > 1e-3 and np.abs(b3.features - b1.features).mean() > 1e-3
@@ -390,6 +393,34 @@ def test_end_t_stops_the_chain_early_by_flag_or_by_the_checkpoints_recommendatio
     for bad in (1000, -1, 2.5):  # never rounded to a timestep it was not
         with pytest.raises(ConfigError, match=f"end_t must be a whole timestep in \\[0, 999\\], got {bad}"):
             _gen(plain, wave, spec, end_t=bad)
+
+
+def test_retime_moves_the_sampled_stroke_ends_onto_the_speech_by_flag_or_by_recommendation(tmp_path, style_clip):
+    """retime: the sampled motion, retimed by gesture_core.rhythm onto the speech's onsets (the poses kept, no
+    frame further than the shift); None takes the checkpoint's recommendation, a given 0 switches it off."""
+    from gesture_core import rhythm
+    from gesture_core.features import motion_to_features
+
+    plain_path, *_ = make_tiny(tmp_path / "plain.safetensors")
+    rec_path, *_ = make_tiny(tmp_path / "rec.safetensors", sampling={"retime": 0.3})
+    plain, rec = load_checkpoint(plain_path), load_checkpoint(rec_path)
+    wave, spec = speech_like(3.0), StyleSpec(clip=style_clip)
+    sampled = _gen(plain, wave, spec, temperature=0.0)
+    assert sampled.timing is None and sampled.sampled is None
+    out = _gen(plain, wave, spec, temperature=0.0, retime=0.3)
+    np.testing.assert_array_equal(out.sampled.rotations, sampled.motion.rotations)
+    expect, timing = rhythm.retime_to_speech(sampled.motion, _AudioSource(wave, ("mel",)).log_mel(), 0.3)
+    np.testing.assert_array_equal(out.timing, timing)
+    np.testing.assert_array_equal(out.motion.rotations, expect.rotations)
+    shift = np.abs(out.timing - np.arange(out.motion.n_frames))
+    assert 1.0 < shift.max() <= 0.3 * 60 + 1e-9  # it did move something, never further than allowed
+    assert out.motion.n_frames == sampled.motion.n_frames
+    np.testing.assert_allclose(out.features, motion_to_features(out.motion, plain.config.root_joint))
+    np.testing.assert_array_equal(_gen(rec, wave, spec, temperature=0.0).motion.rotations, out.motion.rotations)
+    assert _gen(rec, wave, spec, temperature=0.0, retime=0).timing is None
+    for bad in (0.6, -0.1, float("nan")):
+        with pytest.raises(ConfigError, match="retime must be a number of seconds from 0 \\(off\\) to 0.5"):
+            _gen(plain, wave, spec, retime=bad)
 
 
 def test_beat_head_reads_the_style_of_each_frame(tmp_path):

@@ -125,18 +125,21 @@ def _joint_ids(skeleton, names) -> list[int]:
 def evaluate(checkpoint, data, out, seconds: float = 10.0, max_clips: int | None = None, seeds: int = 3,
              sampler: str = "dpmpp", steps: int | None = None, guidance: float | None = None, fgd_steps: int = 1500,
              log=print, audio_guidance: float | None = None, style_samples: int = 1, temperature: float = 1.0,
-             beat_guidance: float | None = None, end_t: int | None = None) -> dict:
+             beat_guidance: float | None = None, end_t: int | None = None, retime: float | None = None) -> dict:
     """Run the whole protocol; writes the report files into ``out`` and returns the report dict.
 
     style_samples > 1: the model row's style accuracy is the mean over that many samples per clip (seeds
     i, i + 10000, ...), since one sample per clip leaves a seed-to-seed spread of ~0.08 on 52 clips; the
     other metrics use the first sample. temperature: the style posterior's (generate's), 0 = its mean. Guidance
     scales left as None are the checkpoint's recommended ones (what `gesture generate` uses); the report records
-    the scales used."""
+    the scales used. retime (s): the generator's retiming of stroke ends onto the speech (None = the checkpoint's);
+    with it on, rows "model, not retimed" and "shuffled audio, not retimed" show the same samples as sampled, so the
+    network's own timing stays in view."""
     if style_samples < 1:
         raise ConfigError(f"style_samples must be >= 1, got {style_samples}")
     from gesture_core.checkpoint import load_checkpoint
     from gesture_core.generate import StyleSpec, generate_result
+    from gesture_core.rhythm import check_retime
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -146,6 +149,7 @@ def evaluate(checkpoint, data, out, seconds: float = 10.0, max_clips: int | None
     scale = loaded.guidance_scales(guidance=guidance, audio_guidance=audio_guidance, beat_guidance=beat_guidance)
     guidance, audio_guidance, beat_guidance = scale["guidance"], scale["audio_guidance"], scale["beat_guidance"]
     end_t = loaded.end_t(end_t)
+    retime = check_retime(loaded.retime(retime), "retime")
     hand_ids = _joint_ids(corpus.skeleton, metrics.HAND_JOINTS)
     foot_ids = _joint_ids(corpus.skeleton, metrics.FOOT_JOINTS)
     t0 = time.time()
@@ -165,13 +169,15 @@ def evaluate(checkpoint, data, out, seconds: float = 10.0, max_clips: int | None
     remap = {lbl: i for i, lbl in enumerate(present)}
     clf = metrics.train_style_classifier(np.stack(desc), np.array([remap[v] for v in lab]), len(present))
 
-    def sample_with_events(audio, example, seed: int, n_frames: int) -> tuple[np.ndarray, np.ndarray]:
-        """World joint positions (n_frames, J, 3) generated with the evaluation's sampling settings, and the times
-        (s) of the stroke ends drawn first (models with beat events; none otherwise)."""
+    def sample_with_events(audio, example, seed: int, n_frames: int):
+        """World joint positions (n_frames, J, 3) generated with the evaluation's sampling settings, the times
+        (s) of the stroke ends drawn first (models with beat events; none otherwise), and the positions as
+        sampled, before retiming (None when not retimed)."""
         r = generate_result(audio, StyleSpec(clip=example), loaded, seed=seed, sampler=sampler, steps=steps,
                             guidance=guidance, audio_guidance=audio_guidance, temperature=temperature,
-                            beat_guidance=beat_guidance, end_t=end_t)
-        return r.motion.world()[1][:n_frames], r.beats[r.beats < n_frames] / metrics.FPS
+                            beat_guidance=beat_guidance, end_t=end_t, retime=retime)
+        sampled = r.sampled.world()[1][:n_frames] if r.sampled is not None else None
+        return r.motion.world()[1][:n_frames], r.beats[r.beats < n_frames] / metrics.FPS, sampled
 
     def sample(audio, example, seed: int, n_frames: int) -> np.ndarray:
         return sample_with_events(audio, example, seed, n_frames)[0]
@@ -191,8 +197,10 @@ def evaluate(checkpoint, data, out, seconds: float = 10.0, max_clips: int | None
         others = [k for k, (u, _, _) in enumerate(segs) if u["style"] != t["style"]]
         style_perm.append(int(rng.choice(others)) if others else (i + 1) % n)
 
-    rows = {name: {"positions": [], "example_label": [], "take_label": [], "onsets": []}
-            for name in ("ground truth", "ground truth, other audio", "model", "shuffled audio", "shuffled style")}
+    names = ["ground truth", "ground truth, other audio", "model", "shuffled audio", "shuffled style"]
+    if retime > 0:  # the same samples before the warp
+        names += ["model, not retimed", "shuffled audio, not retimed"]
+    rows = {name: {"positions": [], "example_label": [], "take_label": [], "onsets": []} for name in names}
     onsets = [metrics.onset_times_from_mel(corpus.audio_of(t, a, b).mel) for t, (a, b), _ in segs]
     per_clip = []
     drawn = []  # the model row's drawn stroke ends per clip (s), with beat events
@@ -215,13 +223,16 @@ def evaluate(checkpoint, data, out, seconds: float = 10.0, max_clips: int | None
             rows[name]["take_label"].append(t["label"])
             rows[name]["onsets"].append(clip_onsets)
         for name, (aud, ex, ex_take) in jobs.items():
-            pos, events = sample_with_events(aud, ex, i, b - a)
+            pos, events, sampled = sample_with_events(aud, ex, i, b - a)
             if name == "model":
                 drawn.append(events)
-            rows[name]["positions"].append(pos)
-            rows[name]["example_label"].append(ex_take["label"])
-            rows[name]["take_label"].append(t["label"])
-            rows[name]["onsets"].append(onsets[i])  # shuffled audio: scored against the segment's own audio
+            for row, p in ((name, pos), (f"{name}, not retimed", sampled)):
+                if row not in rows:
+                    continue
+                rows[row]["positions"].append(p)
+                rows[row]["example_label"].append(ex_take["label"])
+                rows[row]["take_label"].append(t["label"])
+                rows[row]["onsets"].append(onsets[i])  # shuffled audio: scored against the segment's own audio
             if name == "model":
                 per_clip.append({"take": t["name"], "style": t["style"], "gt": gt, "model": pos, "onsets": onsets[i]})
         for s, preds_s in enumerate(extra_preds, start=1):
@@ -236,6 +247,7 @@ def evaluate(checkpoint, data, out, seconds: float = 10.0, max_clips: int | None
               "sampler": sampler, "steps": steps, "guidance": guidance, "audio_guidance": audio_guidance,
               "beat_guidance": beat_guidance,
               "end_t": end_t,
+              "retime": retime,
               "temperature": temperature,
               "beat_sigma_s": metrics.BEAT_SIGMA_S,
               "fgd_floor_valid_vs_train": metrics.frechet_distance(train_lat, fgd.latents(valid_gt)), "rows": {}}
@@ -258,6 +270,8 @@ def evaluate(checkpoint, data, out, seconds: float = 10.0, max_clips: int | None
         }
     report["beat_gain_over_shuffled_audio"] = _paired_gain(report["rows"], "model", "shuffled audio")
     report["beat_gain_over_other_audio_gt"] = _paired_gain(report["rows"], "ground truth", "ground truth, other audio")
+    report["beat_gain_not_retimed"] = _paired_gain(report["rows"], "model, not retimed", "shuffled audio, not retimed") \
+        if retime > 0 else None
     report["beat_events"] = _beat_events(drawn, onsets, audio_perm, rows["model"]["positions"], hand_ids) \
         if loaded.config.beat_events else None
     report["rows"]["model"]["diversity"] = float(np.mean(diversity_scores)) if diversity_scores else None
@@ -318,7 +332,8 @@ def _write(report: dict, per_clip: list, labels: list, out: Path, hand_ids: list
     lines = ["# Evaluation report", "",
              f"Checkpoint `{report['checkpoint']}` on `{report['data']}`: {report['n_clips']} validation clips of "
              f"{report['seconds_per_clip']:.0f} s, sampler {report['sampler']} ({report['steps'] or 'default'} steps"
-             f"{', stopping at t = ' + str(report['end_t']) if report.get('end_t') else ''}), "
+             f"{', stopping at t = ' + str(report['end_t']) if report.get('end_t') else ''}"
+             f"{', stroke ends retimed onto the speech by up to ' + str(report['retime']) + ' s' if report.get('retime') else ''}), "
              f"guidance {report['guidance']} (style), {report['audio_guidance']} (speech), "
              f"{report['beat_guidance']} (beats), style temperature "
              f"{report['temperature']}.", "",
@@ -330,16 +345,21 @@ def _write(report: dict, per_clip: list, labels: list, out: Path, hand_ids: list
     ratio = report["style_accuracy_ratio"]
     lines += ["", f"- FGD floor (validation ground truth vs training ground truth): {report['fgd_floor_valid_vs_train']:.3f}",
               _gain_line("model", "shuffled audio", report["beat_gain_over_shuffled_audio"]),
+              *([_gain_line("model, not retimed", "shuffled audio, not retimed", report["beat_gain_not_retimed"])]
+                if report.get("beat_gain_not_retimed") else []),
               _gain_line("ground truth", "ground truth, other audio", report["beat_gain_over_other_audio_gt"]),
               f"- Style accuracy of the model relative to ground truth: {ratio:.2f}x" if ratio is not None else
               "- Style accuracy of ground truth is 0: ratio undefined",
               *_samples_line(report["rows"]["model"]),
               *_events_line(report.get("beat_events")),
               f"- Diversity across seeds (model, cm per joint per frame): {report['rows']['model']['diversity']}",
-              f"- Beat alignment: mean over kinematic beats (stroke ends: minima of mean hand/forearm speed reached by a sudden stop, training.metrics.kinematic_beats) of "
+              f"- Beat alignment: mean over kinematic beats (stroke ends: minima of mean hand/forearm speed reached by a sudden stop, gesture_core.rhythm.kinematic_beats) of "
               f"exp(-d^2 / 2 sigma^2), sigma = {report['beat_sigma_s']} s, d = distance to the nearest audio onset "
               f"(spectral-flux peaks of the log-mel, threshold {metrics.ONSET_DELTA}). 'ground truth, other audio' scores "
               "the real motion against another clip's onsets: the metric's chance level.",
+              *(["- Retiming (gesture_core.rhythm): a bounded time warp moves the sampled stroke ends onto the onsets "
+                 "of the speech the clip was generated from (for 'shuffled audio', the other clip's); the 'not retimed' "
+                 "rows are the same samples before it, the network's own timing."] if report.get("retime") else []),
               "- Style accuracy (example): a classifier trained on training-split ground truth labels each clip; "
               "the target is the style of the example given. (take): target is the style of the take whose audio is used.",
               f"- Took {report['seconds']:.0f} s.", "", "![per-style accuracy](per_style_accuracy.png)",
@@ -431,6 +451,9 @@ def main(argv=None) -> int:
     ap.add_argument("--end-t", type=int, default=None,
                     help="timestep the sampling chain stops at, keeping its clean estimate (0 = all the way; "
                          "default: the checkpoint's)")
+    ap.add_argument("--retime", type=float, default=None,
+                    help="seconds the generator may move stroke ends onto the speech's onsets (0 = off; default: "
+                         "the checkpoint's)")
     ap.add_argument("--temperature", type=float, default=1.0,
                     help="style posterior temperature, as gesture generate's (0 = the example's mean embedding)")
     ap.add_argument("--fgd-steps", type=int, default=1500)
@@ -441,7 +464,7 @@ def main(argv=None) -> int:
         report = evaluate(args.checkpoint, args.data, args.out, args.seconds, args.max_clips, args.seeds,
                           args.sampler, args.steps, args.guidance, args.fgd_steps, audio_guidance=args.audio_guidance,
                           style_samples=args.style_samples, temperature=args.temperature,
-                          beat_guidance=args.beat_guidance, end_t=args.end_t)
+                          beat_guidance=args.beat_guidance, end_t=args.end_t, retime=args.retime)
     except GestureError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -12,11 +12,19 @@ import numpy as np
 import torch
 from torch import nn
 
-FPS = 60
+# where the beats are is defined once, in gesture_core.rhythm, shared with the generator's retiming
+from gesture_core.rhythm import (  # noqa: F401  (re-exported for the evaluation and the datasets)
+    FPS,
+    HAND_JOINTS,
+    ONSET_DELTA,
+    joint_speed,
+    kinematic_beats,
+    onset_times_from_mel,
+)
+
 BEAT_SIGMA_S = 0.1  # tolerance of the beat-alignment kernel, seconds (as in AIST++ / BEAT)
 FGD_WINDOW = 60  # frames per autoencoder window (GENEA numerical evaluation)
 FGD_LATENT = 32
-HAND_JOINTS = ("RightHand", "LeftHand", "RightForeArm", "LeftForeArm")
 FOOT_JOINTS = ("RightToeBase", "LeftToeBase", "RightFoot", "LeftFoot")
 
 
@@ -25,69 +33,6 @@ def root_relative(positions: np.ndarray, root_index: int = 0) -> np.ndarray:
     ground = positions[:, root_index : root_index + 1].copy()
     ground[..., 1] = 0.0
     return positions - ground
-
-
-def joint_speed(positions: np.ndarray, fps: float = FPS) -> np.ndarray:
-    """(F, J) speed in cm/s by central differences (edges one-sided)."""
-    vel = np.gradient(positions, 1.0 / fps, axis=0)
-    return np.linalg.norm(vel, axis=-1)
-
-
-# ---------------------------------------------------------------- beats
-
-
-def kinematic_beats(positions: np.ndarray, joint_ids: list[int], fps: float = FPS, look_s: float = 0.1,
-                    min_drop: float = 5.0, rel_drop: float = 0.5) -> np.ndarray:
-    """Times (s) of stroke ends: local minima of the mean hand/forearm speed that the motion stops into.
-
-    A minimum counts when, within ``look_s`` before it (and after the previous minimum), the speed fell by at
-    least ``min_drop`` cm/s or ``rel_drop`` times the clip's speed std, whichever is larger, and that fall is at
-    least the rise within ``look_s`` after it. A beat stroke accelerates into a firm stop; the minimum where the
-    next stroke starts out of a slow retraction (slow in, fast out) is not a beat, and the jitter of a nearly
-    still pose never falls far enough. No smoothing: it moves the minima. Measured on synthetic takes
-    against the strokes' true apexes (36 takes, 0.1 s tolerance): precision 0.82, recall 0.83; the previous rule
-    (scipy prominence on 5-frame-smoothed speed) found 0.40 / 0.52, 53 ms late, and most of its false beats
-    were stroke starts, which lie between onsets.
-    """
-    speed = joint_speed(positions, fps)[:, joint_ids].mean(axis=1)
-    look = max(1, int(round(look_s * fps)))
-    threshold = max(min_drop, rel_drop * float(speed.std()))
-    mins = np.flatnonzero((speed[1:-1] < speed[:-2]) & (speed[1:-1] <= speed[2:])) + 1
-    beats, prev = [], 0
-    for k, m in enumerate(mins):
-        nxt = mins[k + 1] if k + 1 < len(mins) else len(speed) - 1
-        fall = speed[max(prev, m - look) : m + 1].max() - speed[m]
-        rise = speed[m : min(nxt, m + look) + 1].max() - speed[m]
-        if fall >= threshold and fall >= rise:
-            beats.append(m)
-        prev = m
-    return np.asarray(beats, dtype=np.float64) / fps
-
-
-# Peak-picking threshold on the max-normalised spectral flux. librosa's usual 0.07 marks ~4 onsets/s in speech
-# (nearly every syllable), and then any motion beat is near one: synthetic ground truth scored 0.643 against its
-# own audio and 0.585 against another take's. At 0.25 (~2.3 strong onsets/s, the ones beats are timed to) the
-# same ground truth scored 0.549 vs 0.415 (11 validation clips of 8 s, the earlier beat detector); with the stroke-end
-# detector on the 40-minute corpus, 0.566 vs 0.435 (52 clips, paired gain 4.8 standard errors).
-ONSET_DELTA = 0.25
-
-
-def onset_times_from_mel(
-    log_mel: np.ndarray, fps: float = FPS, delta: float = ONSET_DELTA, wait_s: float = 0.1
-) -> np.ndarray:
-    """Audio onsets (s) from a per-frame log-mel spectrogram (F, n_mels): peaks of half-wave-rectified spectral flux."""
-    import librosa
-
-    mel = np.asarray(log_mel, dtype=np.float64)
-    if len(mel) < 3:
-        return np.zeros(0)
-    flux = np.concatenate([[0.0], np.maximum(np.diff(mel, axis=0), 0.0).mean(axis=1)])
-    if flux.max() <= 0:
-        return np.zeros(0)
-    flux /= flux.max()
-    w = max(1, int(round(wait_s * fps)))
-    frames = librosa.util.peak_pick(flux, pre_max=2, post_max=2, pre_avg=w, post_avg=w, delta=delta, wait=w)
-    return np.asarray(frames, dtype=np.float64) / fps
 
 
 def beat_alignment(audio_onsets: np.ndarray, motion_beats: np.ndarray, sigma: float = BEAT_SIGMA_S) -> float:

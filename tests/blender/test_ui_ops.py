@@ -6,6 +6,7 @@ tiny random-weight checkpoint saved through gesture_core.checkpoint.save_checkpo
 
 from __future__ import annotations
 
+import re
 import sys
 from pathlib import Path
 
@@ -386,13 +387,13 @@ def draw():
     log = []
     panels.GESTURE_PT_main.draw(types.SimpleNamespace(layout=Recorder(log)), ctx)
     return {name: [text, live] for name, text, live in log}
-s.beat_guidance, s.end_t = 2.0, 30
+s.beat_guidance, s.end_t, s.retime = 2.0, 30, 0.2
 own = {}
 for use in (True, False):
     s.use_model_guidance = use
     kw = properties.keywords(s)
-    own[str(use)] = {"drawn": draw(), "keywords": kw["beat_guidance"], "end_t": kw["end_t"]}
-s.use_model_guidance, s.beat_guidance, s.end_t = True, 1.0, 0
+    own[str(use)] = {"drawn": draw(), "keywords": kw["beat_guidance"], "end_t": kw["end_t"], "retime": kw["retime"]}
+s.use_model_guidance, s.beat_guidance, s.end_t, s.retime = True, 1.0, 0, 0.0
 cases["panel"] = own
 emit(cases)
 """
@@ -419,7 +420,8 @@ emit(cases)
     assert on["drawn"]["use_model_guidance"][0] == "Model's Guidance (off)"  # the tiny model recommends none
     assert on["keywords"] is None and off["keywords"] == 2.0  # None: generation takes the model's scale
     assert on["end_t"] is None and off["end_t"] == 30  # ... and its chain end
-    for name in ("guidance", "audio_guidance", "beat_guidance", "end_t"):  # greyed while the model's are used
+    assert on["retime"] is None and off["retime"] == pytest.approx(0.2)  # ... and its retiming
+    for name in ("guidance", "audio_guidance", "beat_guidance", "end_t", "retime"):  # greyed while the model's are used
         assert on["drawn"][name][1] is False and off["drawn"][name][1] is True, name
     assert on["drawn"]["seed"][1] is True and on["drawn"]["steps"][1] is True
     assert set(out) == set(want) | {"label_ok_check"}
@@ -505,10 +507,11 @@ def test_job_files_round_trip(tmp_path):
     job = backend.Job(audio_path="a.wav", style=backend.StyleSource(motion=gesture_motion(70), name="take"),
                       blend=backend.StyleSource(label="calm", name="calm"), seeds=[4, 5], audio_offset=0.25,
                       audio_duration=1.5, steps=7, guidance=2.0, audio_guidance=2.5, beat_guidance=1.5, end_t=40,
-                      checkpoint="c.safetensors")  # fmt: skip
+                      retime=0.2, checkpoint="c.safetensors")  # fmt: skip
     back = backend.job_from_file(backend.job_to_files(job, tmp_path))
     assert back.seeds == [4, 5] and back.audio_offset == 0.25 and back.audio_duration == 1.5 and back.steps == 7
     assert back.guidance == 2.0 and back.audio_guidance == 2.5 and back.beat_guidance == 1.5 and back.end_t == 40
+    assert back.retime == 0.2
     assert back.blend.label == "calm" and back.style.name == "take"
     assert np.array_equal(back.style.motion.rotations, job.style.motion.rotations)
     assert back.style.motion.skeleton.names == job.style.motion.skeleton.names
@@ -554,37 +557,48 @@ def test_jobs_guide_on_beats_as_the_cli_does(tmp_path):
     assert backend.checkpoint_guidance(tmp_path / "absent.safetensors") == dict.fromkeys(backend.GUIDANCE_KEYS, 1.0)
 
 
-def test_jobs_stop_the_chain_where_asked_or_where_the_model_recommends(tmp_path):
-    """A job's end_t reaches generation as `gesture generate --end-t` does; None is the checkpoint's, and a
-    timestep the model does not have is refused before any work."""
+# setting: (the checkpoint's recommendation, a value it refuses and the message, the panel's text of the model's)
+RECOMMENDED = {
+    "end_t": (50, 1000, "end_t must be a timestep from 0 to 999 of rec.safetensors, got 1000", "stop t 50"),
+    "retime": (0.3, 0.7, "retime must be a number of seconds from 0 (off) to 0.5, got 0.7", "retime 0.3 s"),
+}
+
+
+@pytest.mark.parametrize("key", list(RECOMMENDED))
+def test_jobs_end_the_chain_and_retime_as_asked_or_as_the_model_recommends(tmp_path, key):
+    """A job's end_t and retime reach generation as `gesture generate --end-t / --retime` do; None is the
+    checkpoint's, 0 is off, and a value out of range is refused before any work."""
     import soundfile as sf
     from test_checkpoint import make_tiny
     from test_generate import gesture_motion, speech_like
 
     from blender_addon import backend
+    from blender_addon.panels import _guidance_text
     from gesture_core.errors import ConfigError
     from gesture_core.generate import StyleSpec, generate
 
-    ckpt, *_ = make_tiny(tmp_path / "stop.safetensors", sampling={"end_t": 50})
-    sf.write(tmp_path / "s.wav", speech_like(1.2), 16000)
+    value, bad, message, text = RECOMMENDED[key]
+    ckpt, *_ = make_tiny(tmp_path / "rec.safetensors", sampling={key: value})
+    plain, *_ = make_tiny(tmp_path / "plain.safetensors")
+    sf.write(tmp_path / "s.wav", speech_like(3.0), 16000)
     style = gesture_motion(90)
     job = backend.Job(audio_path=str(tmp_path / "s.wav"), style=backend.StyleSource(motion=style, name="take"),
                       seeds=[3], steps=3, checkpoint=str(ckpt))  # fmt: skip
     kw = dict(checkpoint=str(ckpt), seed=3, steps=3)
     recommended = generate(str(tmp_path / "s.wav"), StyleSpec(clip=style), **kw)
-    full = generate(str(tmp_path / "s.wav"), StyleSpec(clip=style), end_t=0, **kw)
-    assert np.abs(full.rotations - recommended.rotations).max() > 1e-4
+    off = generate(str(tmp_path / "s.wav"), StyleSpec(clip=style), **{key: 0}, **kw)
+    assert np.abs(off.rotations - recommended.rotations).max() > 1e-4
     np.testing.assert_allclose(backend.run_job(job)[0].rotations, recommended.rotations, atol=1e-6)
-    job.end_t = 0
-    np.testing.assert_allclose(backend.run_job(job)[0].rotations, full.rotations, atol=1e-6)
-    backend.check_end_t(ckpt, 999)
-    backend.check_end_t(ckpt, None)
-    # the panel shows the model's chain end beside its guidance, read from the JSON without torch
-    from blender_addon.panels import _guidance_text
-
-    plain, *_ = make_tiny(tmp_path / "plain.safetensors")
-    assert backend.checkpoint_end_t(ckpt) == 50 and backend.checkpoint_end_t(plain) == 0
-    assert _guidance_text(backend.checkpoint_guidance(ckpt), backend.checkpoint_end_t(ckpt)) == "stop t 50"
-    assert _guidance_text({"guidance": 1.5, "audio_guidance": 1.0, "beat_guidance": 1.0}, 0) == "style 1.5"
-    with pytest.raises(ConfigError, match="end_t must be a timestep from 0 to 999 of stop.safetensors, got 1000"):
-        backend.check_end_t(ckpt, 1000)
+    setattr(job, key, 0)
+    np.testing.assert_allclose(backend.run_job(job)[0].rotations, off.rotations, atol=1e-6)
+    check = {"end_t": lambda v: backend.check_end_t(ckpt, v), "retime": backend.check_retime}[key]
+    check(None)  # the model's own, which loading checks
+    check(value)
+    with pytest.raises(ConfigError, match=re.escape(message)):
+        check(bad)
+    # the panel shows the model's settings beside its guidance, read from the JSON without torch
+    read = {"end_t": backend.checkpoint_end_t, "retime": backend.checkpoint_retime}[key]
+    assert read(ckpt) == value and read(plain) == 0 and read(tmp_path / "absent.safetensors") == 0
+    shown = _guidance_text(backend.checkpoint_guidance(ckpt), backend.checkpoint_end_t(ckpt), backend.checkpoint_retime(ckpt))
+    assert shown == text
+    assert _guidance_text({"guidance": 1.5, "audio_guidance": 1.0, "beat_guidance": 1.0}, 0, 0.0) == "style 1.5"
