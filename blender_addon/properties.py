@@ -106,7 +106,7 @@ class GESTURE_PG_settings(bpy.types.PropertyGroup):
                     "stops give smoother motion with fewer stray stops",
     )
     retime: FloatProperty(
-        name="Retime To Beats", default=0.0, min=0.0, max=0.5, step=5, precision=2, unit="TIME_ABSOLUTE",
+        name="Retime To Beats (s)", default=0.0, min=0.0, max=0.5, step=5, precision=2,
         description="Seconds the generated stroke ends may move onto the speech's onsets, by a bounded time warp "
                     "that keeps the poses (0: off, the sampled timing)",
     )
