@@ -250,8 +250,7 @@ def job_to_files(job: Job, folder) -> Path:
         k: getattr(job, k)
         for k in ("audio_path", "seeds", "audio_offset", "audio_duration", "blend_weight", "sampler", "steps",
                   "guidance", "audio_guidance", "beat_guidance", "end_t", "retime", "temperature", "first_pose",
-                  "checkpoint",
-                  "device", "audio_name")
+                  "checkpoint", "device", "audio_name")
     }  # fmt: skip
     d["style"] = style(job.style, "style")
     d["blend"] = style(job.blend, "blend")

@@ -90,7 +90,7 @@ class LoadedModel:
         diffusion.check_end_t to judge), else the checkpoint's (0 = none)."""
         return given if given is not None else int(self.sampling.get(END_T_KEY, 0))
 
-    def retime(self, given: float | None = None):
+    def retime(self, given: float | None = None) -> float:
         """The retiming shift (s): the given one where given (not None, for rhythm.check_retime to judge), else the
         checkpoint's (0 = off)."""
         return given if given is not None else float(self.sampling.get(RETIME_KEY, 0.0))

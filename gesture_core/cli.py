@@ -176,7 +176,7 @@ def prepare(job: Job, loaded) -> Prepared:
     from . import audio as audio_mod
     from .bvh import read_bvh
     from .generate import StyleSpec, _diffusion_for, _to_zeggs, check_steps, load_style_motion
-    from .rhythm import MAX_RETIME_S
+    from .rhythm import check_retime
 
     out = _check_out(job.out)
     if not job.audio:
@@ -210,8 +210,8 @@ def prepare(job: Job, loaded) -> Prepared:
     steps = check_steps(job.sampler, job.steps, n_train)
     if job.end_t is not None and not 0 <= job.end_t < n_train:
         raise UsageError(f"--end-t must be a timestep from 0 to {n_train - 1} of {loaded.path}, got {job.end_t}")
-    if job.retime is not None and not 0 <= job.retime <= MAX_RETIME_S:
-        raise UsageError(f"--retime must be a number of seconds from 0 (off) to {MAX_RETIME_S}, got {job.retime:g}")
+    if job.retime is not None:
+        check_retime(job.retime, "--retime")  # ConfigError: one line, exit code 2
     if job.temperature < 0:
         raise UsageError(f"--temperature must be >= 0, got {job.temperature:g}")
     if job.audio_guidance not in (None, 1.0) and not loaded.model.has_null_audio:

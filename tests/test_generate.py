@@ -413,7 +413,8 @@ def test_retime_moves_the_sampled_stroke_ends_onto_the_speech_by_flag_or_by_reco
     np.testing.assert_array_equal(out.timing, timing)
     np.testing.assert_array_equal(out.motion.rotations, expect.rotations)
     shift = np.abs(out.timing - np.arange(out.motion.n_frames))
-    assert 1.0 < shift.max() <= 0.3 * 60 + 1e-9  # it did move something, never further than allowed
+    assert shift.max() > 1.0, "the warp moved nothing"
+    assert shift.max() <= 18.0 + 1e-9, "a frame was shown further than 0.3 s from its own time"
     assert out.motion.n_frames == sampled.motion.n_frames
     np.testing.assert_allclose(out.features, motion_to_features(out.motion, plain.config.root_joint))
     np.testing.assert_array_equal(_gen(rec, wave, spec, temperature=0.0).motion.rotations, out.motion.rotations)
