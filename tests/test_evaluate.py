@@ -211,6 +211,12 @@ def test_retiming_is_evaluated_beside_the_samples_as_they_were_drawn(prepared, t
     md = (tmp_path / "rt" / "report.md").read_text()
     assert "stroke ends retimed onto the speech by up to 0.25 s" in md and "| model, not retimed |" in md
     assert "model, not retimed minus shuffled audio, not retimed" in md
+
+    def png_height(path):  # the IHDR chunk: width and height as big-endian ints from byte 16
+        return int.from_bytes(path.read_bytes()[20:24], "big")
+
+    # the onsets plot shows the sample before and after the warp: three panels instead of two
+    assert png_height(tmp_path / "rt" / "onsets_hand_speed.png") > 1.3 * png_height(tmp_path / "plain" / "onsets_hand_speed.png")
     assert main(["--checkpoint", str(ckpt), "--data", str(prepared), "--out", str(tmp_path / "bad"), "--seconds", "3",
                  "--max-clips", "2", "--seeds", "1", "--steps", "2", "--fgd-steps", "20", "--retime", "0.7"]) == 2
 

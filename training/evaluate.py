@@ -234,7 +234,8 @@ def evaluate(checkpoint, data, out, seconds: float = 10.0, max_clips: int | None
                 rows[row]["take_label"].append(t["label"])
                 rows[row]["onsets"].append(onsets[i])  # shuffled audio: scored against the segment's own audio
             if name == "model":
-                per_clip.append({"take": t["name"], "style": t["style"], "gt": gt, "model": pos, "onsets": onsets[i]})
+                per_clip.append({"take": t["name"], "style": t["style"], "gt": gt, "model": pos, "sampled": sampled,
+                                 "onsets": onsets[i]})
         for s, preds_s in enumerate(extra_preds, start=1):
             preds_s.append(classify(sample(audio, example, i + 10000 * s, b - a)))
         if i < 3 and seeds > 1:
@@ -414,16 +415,20 @@ def _plots(report: dict, per_clip: list, out: Path, hand_ids: list[int]) -> None
     plt.close(fig)
 
     clip = per_clip[0]
-    fig, axes = plt.subplots(2, 1, figsize=(10, 4.5), sharex=True)
-    for ax, key in zip(axes, ("gt", "model")):
+    panels = [("gt", "ground truth"), ("model", "model")]
+    if clip.get("sampled") is not None:  # retimed: the same sample before the warp, beside it
+        panels = [("gt", "ground truth"), ("sampled", "model as sampled"), ("model", "model, retimed onto the speech")]
+    fig, axes = plt.subplots(len(panels), 1, figsize=(10, 2.25 * len(panels)), sharex=True)
+    for ax, (key, title) in zip(axes, panels):
         speed = metrics.joint_speed(clip[key])[:, hand_ids].mean(1)
         t = np.arange(len(speed)) / metrics.FPS
         ax.plot(t, speed, lw=1, color="tab:blue", label="mean hand/forearm speed")
         for o in clip["onsets"]:
             ax.axvline(o, color="tab:red", lw=0.6, alpha=0.6)
+        for b in metrics.kinematic_beats(clip[key], hand_ids):
+            ax.plot(b, speed[min(len(speed) - 1, int(round(b * metrics.FPS)))], "k.", ms=4)
         ax.set_ylabel("cm/s")
-        ax.set_title(f"{'ground truth' if key == 'gt' else 'model'}: {clip['take']} ({clip['style']}); red = audio onsets",
-                     fontsize=9)
+        ax.set_title(f"{title}: {clip['take']} ({clip['style']}); red = audio onsets, dots = stroke ends", fontsize=9)
     axes[-1].set_xlabel("seconds")
     fig.tight_layout()
     fig.savefig(out / "onsets_hand_speed.png", dpi=110)
