@@ -3,11 +3,12 @@
 One definition of each, shared by generation (retiming) and evaluation (beat alignment), so what the generator
 aims at is exactly what the metric measures, and neither can drift from the other.
 
-Retiming (`beat_warp`, `retime`): a monotone time warp moves the generated motion's stroke ends onto the speech's
-onsets, the way an animator retimes a gesture onto the beat. The pose sequence is kept; only its timing changes,
-and only within bounds: no stroke end moves by more than ``max_shift`` frames and the playback rate stays within
-``max_rate`` (and its inverse) everywhere. The warp is piecewise linear between the matched stroke ends, so its rate
-changes only where the hands are at their slowest, where a change of speed is least visible.
+Retiming (`beat_warp`, `retime_to_speech`): a monotone time warp moves the generated motion's stroke ends onto the
+speech's onsets, the way an animator retimes a gesture onto the beat. The pose sequence is kept; only its timing
+changes, and only within bounds: no frame is shown more than ``max_shift`` frames from its own time and the playback
+rate stays within ``max_rate`` (and its inverse) everywhere. The frames around each matched stop are shifted whole,
+so the stop keeps its shape and the stroke-end detector still finds it: a warp that bent straight through the stops
+slowed their falls below its threshold and halved the gain (issue 4's notes).
 """
 
 from __future__ import annotations
