@@ -169,18 +169,22 @@ def evaluate(checkpoint, data, out, seconds: float = 10.0, max_clips: int | None
     remap = {lbl: i for i, lbl in enumerate(present)}
     clf = metrics.train_style_classifier(np.stack(desc), np.array([remap[v] for v in lab]), len(present))
 
+    def generated(audio, example, seed: int):
+        """generate_result with the evaluation's sampling settings."""
+        return generate_result(audio, StyleSpec(clip=example), loaded, seed=seed, sampler=sampler, steps=steps,
+                               guidance=guidance, audio_guidance=audio_guidance, temperature=temperature,
+                               beat_guidance=beat_guidance, end_t=end_t, retime=retime)
+
     def sample_with_events(audio, example, seed: int, n_frames: int):
-        """World joint positions (n_frames, J, 3) generated with the evaluation's sampling settings, the times
-        (s) of the stroke ends drawn first (models with beat events; none otherwise), and the positions as
-        sampled, before retiming (None when not retimed)."""
-        r = generate_result(audio, StyleSpec(clip=example), loaded, seed=seed, sampler=sampler, steps=steps,
-                            guidance=guidance, audio_guidance=audio_guidance, temperature=temperature,
-                            beat_guidance=beat_guidance, end_t=end_t, retime=retime)
+        """World joint positions (n_frames, J, 3), the times (s) of the stroke ends drawn first (models with beat
+        events; none otherwise), and the positions as sampled, before retiming (None when not retimed)."""
+        r = generated(audio, example, seed)
         sampled = r.sampled.world()[1][:n_frames] if r.sampled is not None else None
         return r.motion.world()[1][:n_frames], r.beats[r.beats < n_frames] / metrics.FPS, sampled
 
     def sample(audio, example, seed: int, n_frames: int) -> np.ndarray:
-        return sample_with_events(audio, example, seed, n_frames)[0]
+        """World joint positions only (the extra style samples and the diversity seeds)."""
+        return generated(audio, example, seed).motion.world()[1][:n_frames]
 
     def classify(pos: np.ndarray) -> int:
         wins = metrics.clip_windows(pos, STYLE_WINDOW, STYLE_WINDOW // 2) or [pos]
