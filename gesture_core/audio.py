@@ -13,6 +13,8 @@ Features per frame:
 - mfcc:   first 13 orthonormal DCT-II coefficients of that log-mel (natural log, not dB).
 - raw:    267 waveform samples (one frame period at 16 kHz, rounded up), centre at index 133;
           zero padded beyond either end of the audio.
+- fbank:  the 128-bin Kaldi fbank at 100 fps that the pretrained AudioSet AST reads (``fbank_window``), at its
+          own rate: fbank_length(n) rows stand for n motion frames.
 Silence is valid input: it gives the floor values, not NaN or -inf.
 """
 
@@ -266,6 +268,8 @@ class AudioFeatures:
     raw: np.ndarray  # (F, 267)
     fps: float = FPS
     duration: float = 0.0
+    # the 16 kHz samples of the same frames (sample 0 = frame 0), for front ends at their own rate (the fbank)
+    wave: np.ndarray | None = None
 
     @property
     def n_frames(self) -> int:
@@ -289,7 +293,12 @@ class AudioFeatures:
     def slice(self, a: int, b: int) -> AudioFeatures:
         """Frames a:b (same convention as Motion.slice), duration clipped to the slice."""
         n = len(range(*slice(a, b).indices(self.n_frames)))
-        return AudioFeatures(self.mel[a:b], self.energy[a:b], self.mfcc[a:b], self.raw[a:b], self.fps, n / self.fps)
+        wave = None
+        if self.wave is not None:
+            lo, hi = (round(f * SAMPLE_RATE / self.fps) for f in slice(a, b).indices(self.n_frames)[:2])
+            wave = self.wave[lo:hi]
+        return AudioFeatures(self.mel[a:b], self.energy[a:b], self.mfcc[a:b], self.raw[a:b], self.fps, n / self.fps,
+                             wave)
 
 
 def _features(wave16: np.ndarray, n_frames: int, fps: float, duration: float) -> AudioFeatures:
@@ -326,3 +335,56 @@ def features_for_file(path, n_frames: int | None = None, fps: float = FPS) -> Au
     if n_frames is None:
         n_frames = n_frames_for(len(mono), file_sr, fps)
     return _features(_resample(mono, file_sr, SAMPLE_RATE), n_frames, fps, len(mono) / file_sr)
+
+
+# ------------------------------------------------------------------------------ fbank (pretrained AST)
+
+FBANK_BINS = 128
+FBANK_FPS = 100
+FBANK_HOP = SAMPLE_RATE // FBANK_FPS  # 160 samples: 10 ms
+
+
+def kaldi_fbank(wave: np.ndarray, n_mels: int = FBANK_BINS) -> np.ndarray:
+    """(n, 128) Kaldi-style log mel fbank at 100 fps, normalised as the AudioSet AST expects:
+    (fbank + 4.2677393) / (2 * 4.5689974); n = 1 + (len - 400) // 160.
+
+    The settings the AST was trained with (torchaudio's kaldi.fbank as AST's recipe and Hugging Face's
+    ASTFeatureExtractor call it): samples in [-1, 1] (not 16-bit values), 25 ms Hann ('hanning') window,
+    10 ms hop, DC removed, pre-emphasis 0.97, no dither. tests/test_ast_port.py checks it against
+    ASTFeatureExtractor."""
+    win = WIN_LENGTH
+    wave = np.asarray(wave, np.float64)
+    if len(wave) < win:
+        wave = np.pad(wave, (0, win - len(wave)))
+    n = 1 + (len(wave) - win) // FBANK_HOP
+    frames = wave[np.arange(n)[:, None] * FBANK_HOP + np.arange(win)]
+    frames = frames - frames.mean(axis=1, keepdims=True)
+    frames = np.concatenate([frames[:, :1] * (1 - 0.97), frames[:, 1:] - 0.97 * frames[:, :-1]], axis=1)
+    hann = 0.5 - 0.5 * np.cos(2 * np.pi * np.arange(win) / (win - 1))
+    power = np.abs(np.fft.rfft(frames * hann, n=N_FFT, axis=1)) ** 2
+    mel = lambda f: 1127.0 * np.log1p(np.asarray(f) / 700.0)  # noqa: E731
+    edges = np.linspace(mel(20.0), mel(SAMPLE_RATE / 2), n_mels + 2)
+    fm = mel(np.arange(N_FFT // 2 + 1) * SAMPLE_RATE / N_FFT)
+    left, centre, right = edges[:-2, None], edges[1:-1, None], edges[2:, None]
+    bank = np.maximum(0.0, np.minimum((fm - left) / (centre - left), (right - fm) / (right - centre)))
+    fb = np.log(np.maximum(power @ bank.T, np.finfo(np.float32).eps))
+    return ((fb + 4.2677393) / (2 * 4.5689974)).astype(np.float32)
+
+
+def fbank_length(n_frames: int) -> int:
+    """fbank rows that stand for n_frames motion frames, round(n * 100 / 60): one count per window length, so
+    training batches stack and generation's windows match them."""
+    return max(1, int(round(n_frames * FBANK_FPS / FPS)))
+
+
+def fbank_window(wave: np.ndarray, a: int, b: int) -> np.ndarray:
+    """(fbank_length(b - a), 128) fbank of motion frames a..b-1 of a 16 kHz wave (sample 0 = frame 0; zeros outside
+    it): the one definition that generation, training and evaluation all feed the pretrained AST."""
+    lo = int(round(a * SAMPLE_RATE / FPS))
+    n = fbank_length(b - a)
+    hi = lo + FBANK_HOP * (n - 1) + WIN_LENGTH
+    seg = np.zeros(hi - lo, np.float32)
+    s0, s1 = max(lo, 0), min(hi, len(wave))
+    if s1 > s0:
+        seg[s0 - lo : s1 - lo] = wave[s0:s1]
+    return kaldi_fbank(seg)

@@ -248,6 +248,10 @@ class _AudioSource:
         if isinstance(audio, audio_mod.AudioFeatures):
             self.features = audio
             self.n_frames = audio.n_frames
+            self.wave = audio.wave
+            if "fbank" in self.kinds and self.wave is None:
+                raise ConfigError("this model reads the 100 fps fbank of the waveform: pass the audio as a file or "
+                                  "waveform, or AudioFeatures that carry their wave")
         elif isinstance(audio, (str, os.PathLike)):
             self.wave = audio_mod.load_audio(audio)
             self.n_frames = audio_mod.n_frames_for(len(self.wave), audio_mod.SAMPLE_RATE, FPS)
@@ -258,10 +262,10 @@ class _AudioSource:
     def window(self, a: int, b: int) -> dict[str, np.ndarray]:
         """{kind: (b - a, dim)} for frames a..b-1; frames outside the clip are silence."""
         if self.features is not None:
-            if "fbank" in self.kinds:
-                raise ConfigError("this model reads a 100 fps fbank: pass the audio as a file or waveform, not AudioFeatures")
-            out = {}
+            out = {"fbank": audio_mod.fbank_window(self.wave, a, b)} if "fbank" in self.kinds else {}
             for k in self.kinds:
+                if k == "fbank":
+                    continue
                 arr = self.features.as_array(k)
                 lo, hi = max(a, 0), min(b, arr.shape[0])
                 silent = self._silence(k, arr.shape[1])
@@ -280,12 +284,7 @@ class _AudioSource:
         )
         out = {k: feats.as_array(k) for k in self.kinds if k != "fbank"}
         if "fbank" in self.kinds:
-            lo, hi = int(round(a * audio_mod.SAMPLE_RATE / FPS)), int(round(b * audio_mod.SAMPLE_RATE / FPS))
-            seg = np.zeros(hi - lo, np.float32)
-            s0, s1 = max(lo, 0), min(hi, len(self.wave))
-            if s1 > s0:
-                seg[s0 - lo : s1 - lo] = self.wave[s0:s1]
-            out["fbank"] = kaldi_fbank(seg)
+            out["fbank"] = audio_mod.fbank_window(self.wave, a, b)
         return out
 
     def log_mel(self) -> np.ndarray:
@@ -305,33 +304,6 @@ class _AudioSource:
         if kind == "mfcc":
             return audio_mod.mfcc_from_log_mel(np.full((1, audio_mod.N_MELS), math.log(audio_mod.MEL_FLOOR), np.float32))[0]
         return np.zeros(dim, np.float32)
-
-
-def kaldi_fbank(wave: np.ndarray, n_mels: int = 128) -> np.ndarray:
-    """(n, 128) Kaldi-style log mel fbank at 100 fps, normalised as the AudioSet AST expects:
-    (fbank + 4.2677393) / (2 * 4.5689974).
-
-    The settings the AST was trained with (torchaudio's kaldi.fbank as AST's recipe and Hugging Face's
-    ASTFeatureExtractor call it): samples in [-1, 1] (not 16-bit values), 25 ms Hann ('hanning') window,
-    10 ms hop, DC removed, pre-emphasis 0.97, no dither. tests/test_ast_port.py checks it against
-    ASTFeatureExtractor. Only the pretrained-AST layout (ModelConfig.ast_pretrained, the paper preset) reads it."""
-    sr, win, hop, n_fft = audio_mod.SAMPLE_RATE, 400, 160, 512
-    wave = np.asarray(wave, np.float64)
-    if len(wave) < win:
-        wave = np.pad(wave, (0, win - len(wave)))
-    n = 1 + (len(wave) - win) // hop
-    frames = wave[np.arange(n)[:, None] * hop + np.arange(win)]
-    frames = frames - frames.mean(axis=1, keepdims=True)
-    frames = np.concatenate([frames[:, :1] * (1 - 0.97), frames[:, 1:] - 0.97 * frames[:, :-1]], axis=1)
-    hann = 0.5 - 0.5 * np.cos(2 * np.pi * np.arange(win) / (win - 1))
-    power = np.abs(np.fft.rfft(frames * hann, n=n_fft, axis=1)) ** 2
-    mel = lambda f: 1127.0 * np.log1p(np.asarray(f) / 700.0)  # noqa: E731
-    edges = np.linspace(mel(20.0), mel(sr / 2), n_mels + 2)
-    fm = mel(np.arange(n_fft // 2 + 1) * sr / n_fft)
-    left, centre, right = edges[:-2, None], edges[1:-1, None], edges[2:, None]
-    bank = np.maximum(0.0, np.minimum((fm - left) / (centre - left), (right - fm) / (right - centre)))
-    fb = np.log(np.maximum(power @ bank.T, np.finfo(np.float32).eps))
-    return ((fb + 4.2677393) / (2 * 4.5689974)).astype(np.float32)
 
 
 # ----------------------------------------------------------------------------------------- generation
@@ -417,9 +389,7 @@ def resolve_device(device) -> torch.device:
 
 def _model_geometry(cfg) -> tuple[int, int, tuple[str, ...]]:
     """(window W, seed frames S, audio feature kinds the model reads) of a ModelConfig."""
-    kinds = ["raw"] if cfg.audio_input == "raw" else ["energy", "mel"]
-    kinds.append("fbank" if cfg.ast_pretrained else "mel")
-    return int(cfg.window), int(cfg.seed_frames), tuple(dict.fromkeys(kinds))
+    return int(cfg.window), int(cfg.seed_frames), cfg.audio_kinds
 
 
 def _diffusion_for(loaded):

@@ -103,7 +103,7 @@ def test_fbank_matches_the_feature_extractor_the_ast_was_trained_with(tmp_path):
     import numpy as np
     from test_generate import speech_like
 
-    from gesture_core.generate import kaldi_fbank
+    from gesture_core.audio import kaldi_fbank
 
     wave = speech_like(2.0).astype(np.float32)
     ref = transformers.ASTFeatureExtractor()(wave, sampling_rate=16000, return_tensors="np")["input_values"][0]

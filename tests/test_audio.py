@@ -388,3 +388,23 @@ def test_real_speech_from_espeak(tmp_path):
     assert voiced.mean() > silence.max() + 3.0  # > 20x louder in RMS
     assert np.percentile(voiced, 75) > np.log(0.01)
     assert feats.mel[lead + 4 : -(lead + 4)].mean() > feats.mel[:lead].mean() + 5.0
+
+
+# ------------------------------------------------------------------------------------------- fbank
+
+
+def test_fbank_window_is_the_whole_clip_fbank_cut_on_its_grid():
+    """A window's fbank equals the rows of the whole clip's fbank where the grids meet (every 3 motion frames =
+    5 fbank rows), has one row count per window length whatever its start, and reads silence outside the clip:
+    so training windows (cut from a take) and generation windows (cut from a clip) feed the AST the same rows."""
+    rng = np.random.default_rng(0)
+    wave = (0.1 * rng.standard_normal(3 * A.SAMPLE_RATE)).astype(np.float32)
+    whole = A.kaldi_fbank(wave)
+    win = A.fbank_window(wave, 30, 90)  # frames 30..89 = samples 8000..24000: rows 50.. of the whole clip
+    assert win.shape == (A.fbank_length(60), A.FBANK_BINS) == (100, 128)
+    np.testing.assert_allclose(win, whole[50:150], atol=1e-5)
+    assert {A.fbank_window(wave, a, a + 97).shape[0] for a in range(-40, 60)} == {A.fbank_length(97)}
+    silent = A.kaldi_fbank(np.zeros(400, np.float32))[0]
+    before = A.fbank_window(wave, -60, 0)  # a second before the clip: silence, except the frames that reach into it
+    np.testing.assert_allclose(before[:-2], np.broadcast_to(silent, before[:-2].shape))
+    assert not np.allclose(before[-1], silent)

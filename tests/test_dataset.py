@@ -137,3 +137,27 @@ def test_beats_are_the_evaluations_stroke_ends_of_each_window(prepared_dir):
     assert "beats" not in _ds(prepared_dir)[0]
     with pytest.raises(DatasetError, match="NoSuchHand"):
         _ds(prepared_dir, beat_joints=("NoSuchHand",))
+
+
+def test_fbank_windows_are_what_generation_feeds_the_ast(prepared_dir):
+    """A model with the pretrained AST reads 'fbank': the dataset cuts it from the take's stored waveform for the
+    window and its context exactly as generation cuts it from the take's audio file (silence past the take's start)."""
+    from gesture_core.generate import _AudioSource
+    from training.prepare_zeggs import find_layout
+
+    ds = _ds(prepared_dir, audio_kinds=("energy", "mel", "fbank"))
+    _, clean = find_layout(ds.index["source"])
+    checked = 0
+    for p in range(0, 40, 3):
+        it = ds[p]
+        take = ds.takes[int(it["take"])]
+        f0 = int(it["start"]) - take["start"]
+        if f0 + 64 + 30 > take["end"] - take["start"]:
+            continue  # the file holds a few samples past the take's last frame, the corpus cuts them
+        src = _AudioSource(clean / take["source_wav"], ("fbank",))
+        want = src.window(f0 - 30, f0 + 64 + 30)["fbank"]
+        assert it["fbank"].shape == want.shape == (207, 128)
+        np.testing.assert_allclose(it["fbank"].numpy(), want, atol=1e-5)
+        checked += 1
+    assert checked >= 5
+    assert "fbank" not in _ds(prepared_dir)[0]  # read only by models that need it

@@ -20,7 +20,6 @@ from gesture_core.generate import (
     generate,
     generate_result,
     join_frames,
-    kaldi_fbank,
     style_embedding,
     window_starts,
     window_tapers,
@@ -117,11 +116,6 @@ def test_audio_windows_match_whole_clip_features():
     feat_src = _AudioSource(whole, ("mel", "energy"))
     np.testing.assert_allclose(feat_src.window(100, 130)["mel"][:20], whole.mel[100:120])
     assert isinstance(whole, AudioFeatures)
-
-
-def test_kaldi_fbank_shape():
-    fb = kaldi_fbank(speech_like(1.0))
-    assert fb.shape == (98, 128) and np.isfinite(fb).all()
 
 
 # ------------------------------------------------------------------------------------------ generation

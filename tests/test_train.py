@@ -381,3 +381,142 @@ def test_pose_basis_band_axes_are_fitted_around_each_take(prepared_dir):
         cov = a.T @ a
         offdiag[kind] = float((cov - torch.diag(cov.diag())).abs().max() / cov.diag().max())
     assert offdiag["take"] < 1e-4 < 0.01 < offdiag["pooled"], offdiag
+
+
+# ------------------------------------------------------------------------------ the paper's pretrained AST
+
+
+def _paper_cfg(prepared_dir, out, snapshot, *overrides):
+    from test_configs import PAPER_SMALL, SMALL_RUN
+
+    from training.train import load_config
+
+    return load_config(REPO / "training" / "configs" / "paper_gpu.json",
+                       [f"data={json.dumps(str(prepared_dir))}", f"out={json.dumps(str(out))}", *SMALL_RUN, *PAPER_SMALL,
+                        f"ast_weights={json.dumps(str(snapshot))}", "stop_after=0", *overrides])  # fmt: skip
+
+
+def _ast_tensors(state: dict, prefix: str) -> dict:
+    """Our AST's tensors in a model state dict, by our names."""
+    return {k[len(prefix):]: v for k, v in state.items() if k.startswith(prefix)}
+
+
+def test_pretrained_ast_loads_exactly_stays_frozen_then_trains(prepared_dir, tmp_path):
+    """ast_weights (a snapshot folder) is loaded before step 0: every AST tensor is the file's; ast_frozen_steps keeps
+    them so (raw weights and EMA) for those steps; after them they train."""
+    from test_configs import make_hf_snapshot
+
+    from gesture_core.checkpoint import load_checkpoint
+    from gesture_core.models.ast import AudioSpectrogramTransformer, load_hf_ast_weights
+    from training.train import train
+
+    snap = tmp_path / "snap"
+    make_hf_snapshot(snap, seed=3)
+    ref = AudioSpectrogramTransformer(mel_bins=128, max_frames=64, hidden=32, depth=2, heads=2)
+    load_hf_ast_weights(ref, snap / "model.safetensors")
+    want = ref.state_dict()
+    lr = ("warmup_steps=0", "lr=0.5")  # RAdam starts with plain gradient steps: at 1e-4 too small to change a float32
+    train(_paper_cfg(prepared_dir, tmp_path / "run", snap, "steps=2", "ast_frozen_steps=2", *lr))
+    from safetensors.torch import load_file
+
+    raw = _ast_tensors(load_file(str(tmp_path / "run" / "ckpt_0000002.train.safetensors")), "model.audio_encoder.freq_stream.")
+    ema = _ast_tensors(load_checkpoint(tmp_path / "run" / "final.safetensors").model.state_dict(), "audio_encoder.freq_stream.")
+    assert set(raw) == set(want)
+    assert all(torch.equal(raw[k], want[k]) and torch.equal(ema[k], want[k]) for k in want)
+    out = train(_paper_cfg(prepared_dir, tmp_path / "run", snap, "steps=3", "ast_frozen_steps=2", *lr), resume=True)
+    assert out["step"] == 3
+    raw = _ast_tensors(load_file(str(tmp_path / "run" / "ckpt_0000003.train.safetensors")), "model.audio_encoder.freq_stream.")
+    assert sum(not torch.equal(raw[k], want[k]) for k in want) > len(want) // 2  # thawed: the AST trains
+
+
+@pytest.mark.parametrize("case, needle", [
+    ("missing", r"nowhere.*AST weights not found"),
+    ("no file in folder", r"empty.*no model\.safetensors"),
+    ("config mismatch", r"config\.json.*hidden_size is 48, the model's AST has 32"),
+    ("missing tensor", r"model\.safetensors.*missing AST key 'encoder\.layer\.1\.output\.dense\.weight'"),
+    ("own AST", r"ast_weights is set, but the model has its own small AST"),
+    ("frozen without weights", r"ast_frozen_steps > 0 needs ast_weights"),
+    ("no wave in corpus", r"wave\.npy.*'fbank'"),
+    ("cuda", r"device = 'cuda', but this torch"),
+    ("amp", r"amp = 'fp8'"),
+])  # fmt: skip
+def test_paper_setup_errors_name_the_file_or_key_before_any_step(prepared_dir, tmp_path, case, needle):
+    """A missing or wrong AST weights file, a config asking for CUDA without it, a corpus without the inputs the
+    model reads: one GestureError naming the file or key, and no step runs (no log, no checkpoint)."""
+    import shutil
+
+    from safetensors.torch import load_file, save_file
+    from test_configs import make_hf_snapshot
+
+    from gesture_core.errors import GestureError
+    from training.train import train
+
+    if case == "cuda" and torch.cuda.is_available():
+        pytest.skip("this machine has CUDA")
+    snap, data, extra = tmp_path / "snap", prepared_dir, []
+    make_hf_snapshot(snap)
+    if case == "missing":
+        snap = tmp_path / "nowhere"
+    elif case == "no file in folder":
+        snap = tmp_path / "empty"
+        snap.mkdir()
+    elif case == "config mismatch":
+        (snap / "config.json").write_text(json.dumps({**json.loads((snap / "config.json").read_text()), "hidden_size": 48}))
+    elif case == "missing tensor":
+        sd = load_file(str(snap / "model.safetensors"))
+        save_file({k: v for k, v in sd.items() if "layer.1.output.dense.weight" not in k}, str(snap / "model.safetensors"))
+    elif case == "own AST":
+        extra = ["model.ast_pretrained=false", "model.ast_mel_bins=80", "model.ast_patch=[16,4]", "model.ast_stride=[16,4]",
+                 "ast_frozen_steps=0"]  # fmt: skip
+    elif case == "frozen without weights":
+        extra = ['ast_weights=""', "ast_frozen_steps=5"]
+    elif case == "no wave in corpus":
+        data = tmp_path / "old_corpus"
+        shutil.copytree(prepared_dir, data)
+        (data / "wave.npy").unlink()
+    elif case == "cuda":
+        extra = ['device="cuda"']
+    elif case == "amp":
+        extra = ['amp="fp8"']
+    cfg = _paper_cfg(data, tmp_path / "run", snap, *extra)
+    with pytest.raises(GestureError, match=needle):
+        train(cfg)
+    assert not (tmp_path / "run" / "log.csv").exists() and not list((tmp_path / "run").glob("ckpt_*"))
+
+
+def test_paper_checkpoint_generates_from_the_cli(prepared_dir, tmp_path):
+    """A paper-layout checkpoint (pretrained AST on the fbank) runs through `gesture generate`, which feeds it the
+    fbank of the file, and gives what generate() gives for the same waveform."""
+    import numpy as np
+    import soundfile as sf
+    from test_configs import make_hf_snapshot
+
+    from gesture_core.bvh import read_bvh
+    from gesture_core.cli import main as cli_main
+    from gesture_core.generate import StyleSpec, generate
+    from training.train import train
+
+    make_hf_snapshot(tmp_path / "snap")
+    train(_paper_cfg(prepared_dir, tmp_path / "run", tmp_path / "snap", "steps=1", "ast_frozen_steps=0"))
+    ckpt = tmp_path / "run" / "final.safetensors"
+    wave = (0.2 * np.sin(np.arange(24000) / 16000 * 2 * np.pi * 150) * (np.arange(24000) % 4000 < 2000)).astype(np.float32)
+    sf.write(tmp_path / "a.wav", wave, 16000)
+    args = ["generate", "--audio", str(tmp_path / "a.wav"), "--label", "Happy", "--checkpoint", str(ckpt), "--steps", "3",
+            "--out", str(tmp_path / "a.bvh"), "--quiet"]  # fmt: skip
+    assert cli_main(args) == 0
+    got = read_bvh(tmp_path / "a.bvh")
+    want = generate(wave, StyleSpec(label="Happy"), checkpoint=ckpt, steps=3)
+    assert got.n_frames == want.n_frames == 90
+    np.testing.assert_allclose(got.world()[1], want.world()[1], atol=0.05)  # BVH text rounding
+
+
+def test_ddp_ranks_stay_in_sync_when_the_ast_thaws(prepared_dir, tmp_path):
+    """The DDP wrapper is rebuilt when the frozen AST starts to train; both ranks keep bit-identical weights."""
+    import torch.multiprocessing as mp
+    from test_configs import make_hf_snapshot
+
+    make_hf_snapshot(tmp_path / "snap")
+    cfg = _paper_cfg(prepared_dir, tmp_path / "ddp", tmp_path / "snap", "steps=3", "ast_frozen_steps=1", 'amp="none"',
+                     "eval_every=0")
+    mp.spawn(_ddp_worker, args=(2, _free_port(), cfg, str(tmp_path)), nprocs=2, join=True)
+    assert json.loads((tmp_path / "rank0.json").read_text()) == json.loads((tmp_path / "rank1.json").read_text())

@@ -13,7 +13,9 @@ An item (``GestureWindows[p]``) is a dict of float32 tensors:
   on them (0 everywhere when the seed is dropped, so the model also learns to start cold).
 - ``mel`` / ``energy`` / ``raw`` (W + 2C, dim) audio features of the window plus C
   (``audio_context``) frames each side, silence past the ends of the take (as generation pads a
-  clip), normalised with the corpus' audio stats (``normalize_audio``).
+  clip), normalised with the corpus' audio stats (``normalize_audio``); ``fbank``
+  (fbank_length(W + 2C), 128) the pretrained AST's input for the same frames, cut from the take's
+  waveform by ``gesture_core.audio.fbank_window`` exactly as generation cuts it.
 - ``style``     (L, D) normalised features of a window from the same take, L random in
   [style_min, style_max] (paper Sec. 4.2), the same L for every item of one global batch (drawn
   from the batch number) so batches stack without padding; a take shorter than L gives its whole
@@ -33,9 +35,22 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset, Sampler
 
+from gesture_core import audio as gaudio
 from gesture_core.errors import DatasetError
 
 AUDIO_KINDS = ("mel", "energy", "raw")
+
+
+def check_audio_kinds(root, kinds) -> None:
+    """DatasetError naming the missing file when the corpus cannot feed every audio input a model reads
+    (``ModelConfig.audio_kinds``); corpora listing no ``audio_kinds`` were prepared with AUDIO_KINDS only."""
+    root = Path(root)
+    have = load_index(root).get("audio_kinds", AUDIO_KINDS)
+    for kind in kinds:
+        path = root / ("wave.npy" if kind == "fbank" else f"{kind}.npy")
+        if kind not in have or not path.is_file():
+            raise DatasetError(path, f"the model reads the audio input {kind!r}, which this corpus was prepared without "
+                               "(prepare it again with python -m training.prepare_zeggs)")
 
 
 def load_index(root) -> dict:
@@ -69,8 +84,6 @@ def silence(kind: str, dim: int) -> np.ndarray:
     """Feature values of silence, used past the ends of a take (as generation does past the ends of a clip)."""
     import math
 
-    from gesture_core import audio as gaudio
-
     if kind == "mel":
         return np.full(dim, math.log(gaudio.MEL_FLOOR), np.float32)
     if kind == "energy":
@@ -99,7 +112,9 @@ class GestureWindows(Dataset):
             raise ValueError(f"need 1 <= style_min <= style_max, got {style_min}, {style_max}")
         self.stride = int(stride) if stride else max(1, self.window // 4)
         self.motion = np.load(self.root / "motion.npy", mmap_mode="r")
-        self.audio = {k: np.load(self.root / f"{k}.npy", mmap_mode="r") for k in self.audio_kinds}
+        check_audio_kinds(self.root, self.audio_kinds)
+        self.audio = {k: np.load(self.root / f"{k}.npy", mmap_mode="r") for k in self.audio_kinds if k != "fbank"}
+        self.wave = np.load(self.root / "wave.npy", mmap_mode="r") if "fbank" in self.audio_kinds else None
         self.audio_stats = load_audio_stats(self.root) if normalize_audio else {}
         self._silence = {k: silence(k, a.shape[1]) for k, a in self.audio.items()}
         self.mean = np.asarray(self.stats.mean, dtype=np.float32)
@@ -184,6 +199,10 @@ class GestureWindows(Dataset):
             if st is not None:
                 win = (win - np.asarray(st.mean, np.float32)) / np.asarray(st.std, np.float32)
             item[k] = torch.from_numpy(np.ascontiguousarray(win, dtype=np.float32))
+        if self.wave is not None:
+            f0 = s - take["start"]
+            wave = self.wave[take["wave_start"] : take["wave_end"]]
+            item["fbank"] = torch.from_numpy(gaudio.fbank_window(wave, f0 - c, f0 + w + c))
         n_take = take["end"] - take["start"]
         length = min(self.style_length(p), n_take)
         st = take["start"] + int(rng.integers(0, n_take - length + 1))

@@ -54,6 +54,8 @@ class Corpus:
         self.index = index
         self.motion = np.load(folder / "motion.npy", mmap_mode="r")
         self.audio = {k: np.load(folder / f"{k}.npy", mmap_mode="r") for k in ("mel", "energy", "raw")}
+        # the takes' waveform, for models that read the fbank (corpora prepared before it was stored have none)
+        self.wave = np.load(folder / "wave.npy", mmap_mode="r") if (folder / "wave.npy").is_file() else None
         self.skeleton = Skeleton.from_dict(index["skeleton"])
         self.labels = index["labels"]
         self.takes = index["takes"]
@@ -68,13 +70,17 @@ class Corpus:
         return self.motion_of(take, a, b).world()[1]
 
     def audio_of(self, take: dict, a: int, b: int):
-        from gesture_core.audio import AudioFeatures, mfcc_from_log_mel
+        from gesture_core.audio import SAMPLE_RATE, AudioFeatures, mfcc_from_log_mel
 
         s = take["audio_start"]
         mel = np.asarray(self.audio["mel"][s + a : s + b])
+        wave = None
+        if self.wave is not None:
+            w0 = take["wave_start"]
+            wave = np.asarray(self.wave[w0 + round(a * SAMPLE_RATE / metrics.FPS) : w0 + round(b * SAMPLE_RATE / metrics.FPS)])
         return AudioFeatures(mel=mel, energy=np.asarray(self.audio["energy"][s + a : s + b]),
                              mfcc=mfcc_from_log_mel(mel), raw=np.asarray(self.audio["raw"][s + a : s + b]),
-                             duration=(b - a) / metrics.FPS)
+                             duration=(b - a) / metrics.FPS, wave=wave)
 
     def length(self, take: dict) -> int:
         return take["end"] - take["start"]

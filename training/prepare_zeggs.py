@@ -13,11 +13,14 @@ half-written corpus behind):
 
 - ``motion.npy``   (N, 1131) float32 pose features of all takes, concatenated
 - ``mel.npy`` (M, 80), ``energy.npy`` (M, 1), ``raw.npy`` (M, 267) float32 audio features
+- ``wave.npy``     (N_samples,) float32 16 kHz waveform of every take, concatenated (sample 0 of a take = its frame 0):
+  what the 100 fps fbank of the pretrained AST is cut from, window by window, as generation cuts it
 - ``stats.npz``    FeatureStats arrays (mean, std) of the pose features, no pickled objects
 - ``audio_stats.npz`` per audio kind ``KIND.mean`` / ``KIND.std`` (training split)
 - ``index.json``   format version, skeleton, root joint of the features (``--root-joint``), labels, and per take: name, source files, style,
-  label index, split, mirrored, motion [start, end), audio [audio_start, audio_end); plus
-  per-style frame ranges per split.
+  label index, split, mirrored, motion [start, end), audio [audio_start, audio_end), waveform
+  [wave_start, wave_end); ``audio_kinds``, the audio inputs the corpus can feed a model
+  (``ModelConfig.audio_kinds``); plus per-style frame ranges per split.
 
 The rows of ``info.csv`` whose ``anim_bvh`` ends in ``_mirror.bvh`` (ZeroEGGS' own mirrored
 copies) are folded into their source take: this script mirrors every take itself.
@@ -42,9 +45,10 @@ from gesture_core.errors import ConfigError, DatasetError, GestureError
 from gesture_core.motion import Motion
 from gesture_core.skeleton import Skeleton, zeggs, zeggs_labels
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: wave.npy, so models with the pretrained AST (fbank) can train
 FPS = 60
-AUDIO_KINDS = ("mel", "energy", "raw")
+AUDIO_KINDS = ("mel", "energy", "raw")  # stored per 60 fps frame
+CORPUS_KINDS = (*AUDIO_KINDS, "fbank")  # what a corpus of this version feeds a model ("fbank": cut from wave.npy)
 MAX_MISMATCH_S = 1.0  # audio vs motion length: beyond this (or MAX_MISMATCH_FRAC) the take is rejected
 MAX_MISMATCH_FRAC = 0.05
 _NAME_RE = re.compile(r"^(\d+)_([A-Za-z]+)_(\d+)$")
@@ -173,7 +177,7 @@ def _check_lengths(n_motion: int, n_audio: int, path: Path, max_s: float, max_fr
 
 
 def process_take(row: TakeRow, canon: Skeleton, max_s: float, max_frac: float, root_joint: str):
-    """(features, mirrored features, audio feature dict) for one take, trimmed to a common length."""
+    """(features, mirrored features, audio feature dict, 16 kHz wave) for one take, trimmed to a common length."""
     from gesture_core import audio as gaudio
     from gesture_core.bvh import read_bvh
     from gesture_core.features import mirror, motion_to_features, normalize_facing
@@ -201,7 +205,8 @@ def process_take(row: TakeRow, canon: Skeleton, max_s: float, max_frac: float, r
     for name, arr in [("motion", feats), ("mirrored motion", feats_m)] + list(audio.items()):
         if not np.all(np.isfinite(arr)):
             raise DatasetError(row.bvh if "motion" in name else row.wav, f"non-finite values in {name} features")
-    return feats, feats_m, audio
+    wave = np.ascontiguousarray(wave[: int(round(n * gaudio.SAMPLE_RATE / FPS))], dtype=np.float32)
+    return feats, feats_m, audio, wave
 
 
 def _concat_to_npy(path: Path, parts: list[Path]) -> int:
@@ -226,6 +231,7 @@ def prepare(src, out, max_mismatch_s: float = MAX_MISMATCH_S, max_mismatch_frac:
 
     root_joint: the joint that defines the features' root (default features.ROOT_JOINT, Hips; "Spine2" gives
     ZeroEGGS's own processed features)."""
+    from gesture_core import audio as gaudio
     from gesture_core.features import ROOT_JOINT, FeatureStats, feature_size
 
     root_joint = root_joint or ROOT_JOINT
@@ -244,12 +250,14 @@ def prepare(src, out, max_mismatch_s: float = MAX_MISMATCH_S, max_mismatch_frac:
     parts_dir = tmp / "parts"
     parts_dir.mkdir(parents=True)
     try:
-        takes, motion_parts, audio_parts = [], [], {k: [] for k in AUDIO_KINDS}
-        m_at = a_at = 0
+        takes, motion_parts, audio_parts, wave_parts = [], [], {k: [] for k in AUDIO_KINDS}, []
+        m_at = a_at = w_at = 0
         t0 = time.time()
         for i, row in enumerate(rows):
-            feats, feats_m, audio = process_take(row, canon, max_mismatch_s, max_mismatch_frac, root_joint)
+            feats, feats_m, audio, wave = process_take(row, canon, max_mismatch_s, max_mismatch_frac, root_joint)
             n = len(feats)
+            wave_parts.append(parts_dir / f"wave_{i:04d}.npy")
+            np.save(wave_parts[-1], wave)
             for k in AUDIO_KINDS:
                 p = parts_dir / f"{k}_{i:04d}.npy"
                 np.save(p, audio[k])
@@ -270,13 +278,17 @@ def prepare(src, out, max_mismatch_s: float = MAX_MISMATCH_S, max_mismatch_frac:
                     "end": m_at + n,
                     "audio_start": a_at,
                     "audio_end": a_at + n,
+                    "wave_start": w_at,
+                    "wave_end": w_at + len(wave),
                 })
                 m_at += n
             a_at += n
+            w_at += len(wave)
             log(f"[{i + 1}/{len(rows)}] {row.name}: {n} frames ({n / FPS:.1f} s), {time.time() - t0:.0f} s elapsed")
         _concat_to_npy(tmp / "motion.npy", motion_parts)
         for k in AUDIO_KINDS:
             _concat_to_npy(tmp / f"{k}.npy", audio_parts[k])
+        _concat_to_npy(tmp / "wave.npy", wave_parts)
         shutil.rmtree(parts_dir)
 
         motion = np.load(tmp / "motion.npy", mmap_mode="r")
@@ -306,6 +318,8 @@ def prepare(src, out, max_mismatch_s: float = MAX_MISMATCH_S, max_mismatch_frac:
             "fps": FPS,
             "feature_dim": int(feature_size(canon.n_joints)),
             "audio_dims": {k: int(np.load(tmp / f"{k}.npy", mmap_mode="r").shape[1]) for k in AUDIO_KINDS},
+            "audio_kinds": list(CORPUS_KINDS),
+            "wave_rate": gaudio.SAMPLE_RATE,
             "n_frames": m_at,
             "n_audio_frames": a_at,
             "labels": labels,

@@ -55,8 +55,11 @@ DEFAULTS: dict = {
     "loss": {},  # training.losses.LossWeights overrides
     "seed": 0,
     "device": "auto",  # auto | cpu | cuda
+    "amp": "none",  # none | bf16: autocast the forward pass to bfloat16 (GPUs since Ampere; CPU too, slowly)
     "threads": 0,  # torch CPU threads, 0 = leave torch's default
-    "num_workers": 0,
+    "num_workers": 0,  # data-loader processes; with CUDA their batches come in pinned memory
+    "ast_weights": "",  # pretrained AudioSet AST (HF layout: model.safetensors or a snapshot folder), loaded before step 0
+    "ast_frozen_steps": 0,  # keep those AST weights frozen for this many steps
     "log_every": 10,
     "eval_every": 500,
     "eval_batches": 4,
@@ -207,6 +210,51 @@ def lr_lambda_for(cfg: dict):
     return f
 
 
+def check_device(cfg: dict, local_rank: int = 0) -> tuple[str, bool]:
+    """(device type, bf16 autocast) from the config's device and amp, or ConfigError naming the key before any work."""
+    dev_type = cfg["device"]
+    if dev_type == "auto":
+        dev_type = "cuda" if torch.cuda.is_available() else "cpu"
+    if dev_type not in ("cpu", "cuda"):
+        raise ConfigError(f"device = {cfg['device']!r}: expected 'auto', 'cpu' or 'cuda'")
+    if dev_type == "cuda":
+        if not torch.cuda.is_available():
+            raise ConfigError(f"device = 'cuda', but this torch ({torch.__version__}, CUDA build {torch.version.cuda}) sees "
+                              "no CUDA GPU; set device=cpu (or auto)")
+        if local_rank >= torch.cuda.device_count():
+            raise ConfigError(f"LOCAL_RANK {local_rank}, but only {torch.cuda.device_count()} GPU(s) are visible")
+    if cfg["amp"] not in ("none", "bf16"):
+        raise ConfigError(f"amp = {cfg['amp']!r}: expected 'none' or 'bf16'")
+    amp = cfg["amp"] == "bf16"
+    if amp and dev_type == "cuda" and not torch.cuda.is_bf16_supported():
+        raise ConfigError(f"amp = 'bf16', but {torch.cuda.get_device_name(local_rank)} has no bfloat16 support; set amp=none")
+    return dev_type, amp
+
+
+def check_ast_options(cfg: dict, mcfg) -> int:
+    """The steps the pretrained AST stays frozen; ConfigError when ast_weights / ast_frozen_steps cannot apply."""
+    frozen = cfg["ast_frozen_steps"]
+    if isinstance(frozen, bool) or not isinstance(frozen, int) or frozen < 0:
+        raise ConfigError(f"ast_frozen_steps must be an integer >= 0, got {frozen!r}")
+    if not isinstance(cfg["ast_weights"], str):
+        raise ConfigError(f"ast_weights must be a path (a model.safetensors file or a snapshot folder), got {cfg['ast_weights']!r}")
+    if cfg["ast_weights"] and not mcfg.ast_pretrained:
+        raise ConfigError("ast_weights is set, but the model has its own small AST (model.ast_pretrained is false; "
+                          "the 'paper' preset has the pretrained layout)")
+    if frozen and not cfg["ast_weights"]:
+        raise ConfigError("ast_frozen_steps > 0 needs ast_weights: there are no pretrained weights to keep")
+    return frozen
+
+
+def throughput(steps: int, seconds: float, batch_size: int, device) -> dict:
+    """steps/s and samples/s over the last log interval, and the peak GPU memory so far (GiB) on CUDA."""
+    rate = steps / seconds if seconds > 0 else 0.0
+    out = {"steps_per_s": rate, "samples_per_s": rate * batch_size}
+    if device.type == "cuda":
+        out["gpu_peak_gib"] = torch.cuda.max_memory_allocated(device) / 2**30
+    return out
+
+
 def to_device(batch: dict, device) -> dict:
     return {k: v.to(device, non_blocking=True) for k, v in batch.items()}
 
@@ -334,9 +382,17 @@ def fit_pose_basis(model, ds, max_windows: int = 1000, seed: int = 0) -> float |
 def train(cfg: dict, resume: bool = False, command: list[str] | None = None) -> dict:
     """Run (or continue) training; returns a summary dict (final losses, paths, timings)."""
     from gesture_core.checkpoint import check_sampling, save_checkpoint
+    from gesture_core.models.ast import load_pretrained_ast
     from gesture_core.models.gesture_model import GestureModel
     from gesture_core.skeleton import Skeleton
-    from training.dataset import GestureWindows, StreamBatchSampler, collate, load_audio_stats, load_stats
+    from training.dataset import (
+        GestureWindows,
+        StreamBatchSampler,
+        check_audio_kinds,
+        collate,
+        load_audio_stats,
+        load_stats,
+    )
     from training.losses import LossWeights, ReconLoss, total_loss
     from training.metrics import HAND_JOINTS as BEAT_JOINTS
 
@@ -345,15 +401,12 @@ def train(cfg: dict, resume: bool = False, command: list[str] | None = None) -> 
     rank = int(os.environ.get("RANK", "0"))
     local_rank = int(os.environ.get("LOCAL_RANK", "0"))
     ddp = world > 1
-    if cfg["device"] == "auto":
-        dev_type = "cuda" if torch.cuda.is_available() else "cpu"
-    else:
-        dev_type = cfg["device"]
+    dev_type, amp = check_device(cfg, local_rank)
     if dev_type == "cuda":
-        if not torch.cuda.is_available():
-            raise ConfigError("device=cuda but CUDA is not available")
         device = torch.device("cuda", local_rank)
         torch.cuda.set_device(device)
+        torch.backends.cuda.matmul.allow_tf32 = True  # float32 matmuls on tensor cores: the usual training choice
+        torch.backends.cudnn.allow_tf32 = True
     else:
         device = torch.device("cpu")
     if ddp and not dist.is_initialized():
@@ -371,12 +424,18 @@ def train(cfg: dict, resume: bool = False, command: list[str] | None = None) -> 
     # --- model, diffusion, data
     mcfg = data_root_joint(build_model_config(cfg), cfg)
     check_sampling(cfg["sampling"], mcfg)  # a bad key fails now, not at the first checkpoint
+    kinds = mcfg.audio_kinds
+    check_audio_kinds(cfg["data"], kinds)  # a corpus without the model's inputs fails before any work
+    frozen_steps = check_ast_options(cfg, mcfg)
     weights = LossWeights.from_dict(cfg["loss"])
     torch.manual_seed(cfg["seed"])
     model = GestureModel(mcfg).to(device)
+    if cfg["ast_weights"] and not resume:  # a resumed run has them, trained, in its state
+        loaded_from = load_pretrained_ast(model.audio_encoder.freq_stream, cfg["ast_weights"])
+        if master:
+            print(f"pretrained AST: {loaded_from}")
     stats = load_stats(cfg["data"])
     audio_stats = load_audio_stats(cfg["data"]) if cfg["normalize_audio"] else {}
-    kinds = tuple(getattr(mcfg, "audio_kinds", ("mel", "energy", "raw")))
     ds_args = dict(window=int(mcfg.window), seed_frames=int(mcfg.seed_frames), style_min=cfg["style_min"],
                    style_max=cfg["style_max"], audio_context=cfg["audio_context"], stride=cfg["window_stride"] or None,
                    seed_drop=1.0 - float(mcfg.seed_prob), batch_size=cfg["batch_size"], seed=cfg["seed"], audio_kinds=kinds,
@@ -393,7 +452,12 @@ def train(cfg: dict, resume: bool = False, command: list[str] | None = None) -> 
         print(f"pose basis: {mcfg.latent_dim} directions keep {100 * kept:.2f}% of the variance")
     recon = ReconLoss(stats, skeleton, weights)
     step_module = TrainStep(model, cfg["audio_context"], kinds)
-    runner = nn.parallel.DistributedDataParallel(step_module, device_ids=[local_rank] if dev_type == "cuda" else None) if ddp else step_module
+
+    def wrap():
+        """DDP over the parameters that train now (built again when the AST thaws)."""
+        if not ddp:
+            return step_module
+        return nn.parallel.DistributedDataParallel(step_module, device_ids=[local_rank] if dev_type == "cuda" else None)
 
     opt = torch.optim.RAdam(model.parameters(), lr=cfg["lr"], betas=tuple(cfg["betas"]), weight_decay=cfg["weight_decay"])
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lr_lambda_for(cfg))
@@ -409,6 +473,9 @@ def train(cfg: dict, resume: bool = False, command: list[str] | None = None) -> 
         step = int(meta["step"])
         if master:
             print(f"resumed from {prefix.name} at step {step}")
+    frozen = step < frozen_steps
+    model.audio_encoder.freq_stream.requires_grad_(not frozen)
+    runner = wrap()
 
     # --- logging (rank 0): CSV (rows past the resumed step dropped), TensorBoard, tqdm
     writer = csv_rows = None
@@ -443,6 +510,7 @@ def train(cfg: dict, resume: bool = False, command: list[str] | None = None) -> 
         labels, embs = label_embeddings(ema_model, ds, cfg["label_windows"], device, cfg["seed"]) if cfg["label_windows"] > 0 else ([], None)
         info = {"command": command or sys.argv, "seed": cfg["seed"], "steps": step, "total_steps": cfg["steps"],
                 "preset": cfg["model"].get("preset"), "batch_size": cfg["batch_size"], "world_size": world,
+                "device": dev_type, "amp": cfg["amp"], "ast_weights": cfg["ast_weights"] or None,
                 "data": str(cfg["data"]), "data_source": ds.index.get("source"), "ema_decay": cfg["ema_decay"],
                 "elapsed_s": round(elapsed + time.time() - t_start, 1), "last_losses": last_logs}
         save_checkpoint(out / f"{name}.safetensors", ema_model, mcfg, stats, skeleton=skeleton, labels=labels,
@@ -459,6 +527,14 @@ def train(cfg: dict, resume: bool = False, command: list[str] | None = None) -> 
                 for suffix in (".safetensors", ".json", ".config.json", ".train.safetensors", ".train.json"):
                     (out / f"{stem}{suffix}").unlink(missing_ok=True)
 
+    def step_loss(module, batch: dict):
+        """(loss, logs) of one batch: the forward pass autocast to bfloat16 with amp, the loss in float32."""
+        with torch.autocast(dev_type, dtype=torch.bfloat16, enabled=amp):
+            o = module(batch)
+        o = {k: v.float() for k, v in o.items()}
+        return total_loss(o["eps_hat"], o["eps"], o["x0_hat"], batch["motion"], o["abar"], 1.0 - batch["seed_mask"][..., 0],
+                          recon, o["mu"], o["logvar"], step, o.get("prior_nll"), o.get("beat_logits"), batch.get("beats"))
+
     @torch.no_grad()
     def evaluate() -> float | None:
         if val_ds is None:
@@ -469,10 +545,7 @@ def train(cfg: dict, resume: bool = False, command: list[str] | None = None) -> 
         vals = []
         for k in range(cfg["eval_batches"]):
             items = [val_ds[k * cfg["batch_size"] + i] for i in range(rank, cfg["batch_size"], world)]
-            vb = to_device(collate(items), device)
-            o = step_module(vb)
-            loss, _ = total_loss(o["eps_hat"], o["eps"], o["x0_hat"], vb["motion"], o["abar"], 1.0 - vb["seed_mask"][..., 0],
-                                 recon, o["mu"], o["logvar"], step, o.get("prior_nll"), o.get("beat_logits"), vb.get("beats"))
+            loss, _ = step_loss(step_module, to_device(collate(items), device))
             vals.append(float(loss))
         torch.set_rng_state(cpu_state)
         runner.train()
@@ -481,7 +554,8 @@ def train(cfg: dict, resume: bool = False, command: list[str] | None = None) -> 
     # --- the loop
     sampler = StreamBatchSampler(cfg["batch_size"], start_step=step, total_steps=cfg["steps"], rank=rank, world=world)
     loader = torch.utils.data.DataLoader(ds, batch_sampler=sampler, collate_fn=collate, num_workers=cfg["num_workers"],
-                                         pin_memory=dev_type == "cuda", persistent_workers=cfg["num_workers"] > 0)
+                                         pin_memory=dev_type == "cuda", persistent_workers=cfg["num_workers"] > 0,
+                                         prefetch_factor=4 if cfg["num_workers"] > 0 else None)
     elapsed = float(meta.get("elapsed_s", 0.0)) if resume else 0.0
     t_start = time.time()
     last_logs: dict = {}
@@ -493,17 +567,23 @@ def train(cfg: dict, resume: bool = False, command: list[str] | None = None) -> 
 
         bar = tqdm(total=cfg["steps"], initial=step, desc="train", dynamic_ncols=True)
     runner.train()
-    t_prev = time.time()
+    t_prev = t_log = time.time()
+    step_log = step
     for batch in loader:
         if step >= cfg["steps"]:
             break
+        if frozen and step >= frozen_steps:  # the pretrained AST thaws
+            frozen = False
+            model.audio_encoder.freq_stream.requires_grad_(True)
+            del runner
+            runner = wrap()
+            runner.train()
+            if master:
+                print(f"step {step}: the pretrained AST trains from now on")
         # reseed from (seed, step, rank): the timesteps, noise and dropout of a step never depend on history
         torch.manual_seed((cfg["seed"] * 1_000_003 + step) * 64 + rank)
         batch = to_device(batch, device)
-        o = runner(batch)
-        score = 1.0 - batch["seed_mask"][..., 0]
-        loss, logs = total_loss(o["eps_hat"], o["eps"], o["x0_hat"], batch["motion"], o["abar"], score, recon,
-                                o["mu"], o["logvar"], step, o.get("prior_nll"), o.get("beat_logits"), batch.get("beats"))
+        loss, logs = step_loss(runner, batch)
         if not math.isfinite(logs["total"]):
             raise FloatingPointError(f"loss became {logs['total']} at step {step}: {logs}")
         opt.zero_grad(set_to_none=True)
@@ -526,10 +606,18 @@ def train(cfg: dict, resume: bool = False, command: list[str] | None = None) -> 
                 bar.update(1)
                 bar.set_postfix(loss=f"{logs['total']:.4f}", noise=f"{logs['noise']:.4f}")
             if step % cfg["log_every"] == 0 or step == cfg["steps"]:
-                for k, v in logs.items():
+                speed = throughput(step - step_log, now - t_log, cfg["batch_size"], device)
+                step_log, t_log = step, now
+                for k, v in {**logs, **speed}.items():
                     writer.add_scalar(f"train/{k}", v, step)
                 csv_rows.append({"step": step, "time_s": round(elapsed + now - t_start, 2),
-                                 "step_s": round(step_times[-1], 4), **{k: f"{v:.6g}" for k, v in logs.items()}})
+                                 "step_s": round(step_times[-1], 4), **{k: f"{v:.6g}" for k, v in logs.items()},
+                                 **{k: f"{v:.4g}" for k, v in speed.items()}})
+                line = (f"step {step}/{cfg['steps']}: loss {logs['total']:.4f}, {speed['steps_per_s']:.2f} steps/s, "
+                        f"{speed['samples_per_s']:.1f} samples/s")
+                if "gpu_peak_gib" in speed:
+                    line += f", peak GPU memory {speed['gpu_peak_gib']:.2f} GiB"
+                (bar.write if bar is not None else print)(line)
         if cfg["eval_every"] and step % cfg["eval_every"] == 0:
             vl = evaluate()
             if master and vl is not None:

@@ -136,6 +136,69 @@ def _hf_to_ours(n_layers: int, layout: str) -> dict[str, list[str]]:
     return m
 
 
+def find_hf_ast_file(path) -> str:
+    """The safetensors file a user names: the file itself, a snapshot folder holding model.safetensors, or a Hugging
+    Face cache folder (models--MIT--ast-...) whose refs/main (else newest snapshot) holds it."""
+    path = os.fspath(path)
+    if os.path.isfile(path):
+        return path
+    if not os.path.isdir(path):
+        raise CheckpointError(path, "AST weights not found (expected model.safetensors or a folder holding it)")
+    if os.path.isfile(os.path.join(path, "model.safetensors")):
+        return os.path.join(path, "model.safetensors")
+    snaps = os.path.join(path, "snapshots")
+    ref = os.path.join(path, "refs", "main")
+    names = sorted(os.listdir(snaps), key=lambda n: os.path.getmtime(os.path.join(snaps, n))) if os.path.isdir(snaps) else []
+    if os.path.isfile(ref):
+        with open(ref) as f:
+            names.append(f.read().strip())
+    for name in reversed(names):
+        cand = os.path.join(snaps, name, "model.safetensors")
+        if os.path.isfile(cand):
+            return cand
+    raise CheckpointError(path, "no model.safetensors in this folder (a snapshot folder or a Hugging Face cache "
+                          "folder of the AST holds one; python -m training.fetch_ast downloads it)")
+
+
+# HF AST config.json field -> what our module has for it
+_HF_CONFIG_FIELDS = {
+    "hidden_size": lambda m: m.hidden,
+    "num_hidden_layers": lambda m: len(m.blocks),
+    "num_attention_heads": lambda m: m.blocks[0].attn.heads if len(m.blocks) else None,
+    "intermediate_size": lambda m: m.blocks[0].mlp.fc1.out_features if len(m.blocks) else None,
+    "num_mel_bins": lambda m: m.mel_bins,
+    "max_length": lambda m: m.max_frames,
+    "patch_size": lambda m: m.patch_embed.kernel_size[0],
+    "frequency_stride": lambda m: m.patch_embed.stride[0],
+    "time_stride": lambda m: m.patch_embed.stride[1],
+}
+
+
+def check_hf_ast_config(module: AudioSpectrogramTransformer, weights_file) -> None:
+    """When a config.json lies beside the weights, its sizes must be the module's: a mismatch names the field."""
+    import json
+
+    cfg_path = os.path.join(os.path.dirname(os.fspath(weights_file)), "config.json")
+    if not os.path.isfile(cfg_path):
+        return
+    try:
+        with open(cfg_path) as f:
+            hf = json.load(f)
+    except (OSError, ValueError) as exc:
+        raise CheckpointError(cfg_path, f"unreadable AST config ({exc})") from exc
+    for key, ours in _HF_CONFIG_FIELDS.items():
+        if key in hf and hf[key] != ours(module):
+            raise CheckpointError(cfg_path, f"{key} is {hf[key]!r}, the model's AST has {ours(module)!r}")
+
+
+def load_pretrained_ast(module: AudioSpectrogramTransformer, path) -> str:
+    """find_hf_ast_file + check_hf_ast_config + load_hf_ast_weights; returns the file loaded."""
+    file = find_hf_ast_file(path)
+    check_hf_ast_config(module, file)
+    load_hf_ast_weights(module, file)
+    return file
+
+
 def load_hf_ast_weights(module: AudioSpectrogramTransformer, path) -> list[str]:
     """Load a Hugging Face AST safetensors file (with or without the 'audio_spectrogram_transformer.' prefix,
     transformers 4 or 5 key layout) into `module`; returns the file's keys that were not used (e.g. classifier).

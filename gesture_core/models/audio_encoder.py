@@ -25,6 +25,15 @@ def time_kernels(window: int) -> tuple[int, int, int, int]:
     return (1, 3, 5, window - 6)
 
 
+def ast_for(cfg) -> AudioSpectrogramTransformer:
+    """The frequency stream a ModelConfig asks for (the pretrained layout: no dropout, HF's LayerNorm eps)."""
+    return AudioSpectrogramTransformer(
+        mel_bins=cfg.ast_mel_bins, max_frames=cfg.ast_frames, patch=tuple(cfg.ast_patch), stride=tuple(cfg.ast_stride),
+        hidden=cfg.ast_hidden, depth=cfg.ast_depth, heads=cfg.ast_heads,
+        dropout=0.0 if cfg.ast_pretrained else cfg.dropout, eps=1e-12 if cfg.ast_pretrained else 1e-6,
+    )  # fmt: skip
+
+
 class TimeDomainStream(nn.Module):
     """Four Conv1d (64-128-256-512 channels) + GELU + dropout along frames, then three linears to d_out."""
 
@@ -51,17 +60,7 @@ class DualStreamAudioEncoder(nn.Module):
         self.input_kind, self.pretrained = cfg.audio_input, cfg.ast_pretrained
         in_dim = RAW_DIM if cfg.audio_input == "raw" else cfg.n_mels + 1
         self.time_stream = TimeDomainStream(in_dim, cfg.d_audio, cfg.audio_window, tuple(cfg.audio_channels), cfg.dropout)
-        self.freq_stream = AudioSpectrogramTransformer(
-            mel_bins=cfg.ast_mel_bins,
-            max_frames=cfg.ast_frames,
-            patch=tuple(cfg.ast_patch),
-            stride=tuple(cfg.ast_stride),
-            hidden=cfg.ast_hidden,
-            depth=cfg.ast_depth,
-            heads=cfg.ast_heads,
-            dropout=0.0 if cfg.ast_pretrained else cfg.dropout,
-            eps=1e-12 if cfg.ast_pretrained else 1e-6,
-        )
+        self.freq_stream = ast_for(cfg)
         d_cat = cfg.d_audio + cfg.ast_hidden
         self.fuse = nn.Sequential(
             nn.LayerNorm(d_cat), nn.Linear(d_cat, cfg.d_audio), nn.SiLU(), nn.Linear(cfg.d_audio, cfg.d_audio)

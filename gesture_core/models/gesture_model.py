@@ -203,6 +203,17 @@ class ModelConfig:
                 raise ConfigError(f"ModelConfig.{name} = {getattr(self, name)!r}: {why}")
 
     @property
+    def audio_kinds(self) -> tuple[str, ...]:
+        """The audio features this model reads, decided here only: the time stream's ("raw", or "energy" + "mel"),
+        the AST's ("fbank", the 100 fps Kaldi fbank, for the pretrained layout; else "mel"), and "mel" for beat events.
+        Preparation, the dataset, the training step and generation all ask this."""
+        kinds = ["raw"] if self.audio_input == "raw" else ["energy", "mel"]
+        kinds.append("fbank" if self.ast_pretrained else "mel")
+        if self.beat_events:
+            kinds.append("mel")
+        return tuple(dict.fromkeys(kinds))
+
+    @property
     def c_dim(self) -> int:
         """Width of the per-frame condition the DiT reads (see style_to_dit)."""
         return self.d_cond + (self.d_style if self.style_to_dit else 0) + (BEAT_CHANNELS if self.beat_events else 0)

@@ -45,12 +45,14 @@ def _quat_err(a, b):
     return float(np.abs(np.abs(np.sum(a * b, axis=-1)) - 1.0).max())
 
 
-def test_batch_builds_a_scene_equal_to_the_cli(assets, tmp_path):  # noqa: F811
+@pytest.mark.parametrize("model", ["ckpt", "ckpt_paper"])
+def test_batch_builds_a_scene_equal_to_the_cli(assets, tmp_path, model):  # noqa: F811
+    """The same job gives the same keys as the CLI's BVH, also for the paper's layout (pretrained AST on the fbank)."""
     from gesture_core.bvh import read_bvh
     from gesture_core.cli import main as cli_main
 
     cli_bvh = tmp_path / "cli.bvh"
-    common = ["--audio", assets["wav"], "--style", assets["bvh"], "--checkpoint", assets["ckpt"], "--seed", "3"]
+    common = ["--audio", assets["wav"], "--style", assets["bvh"], "--checkpoint", assets[model], "--seed", "3"]
     assert cli_main(["generate", *common, "--out", str(cli_bvh), "--quiet"]) == 0
     out = tmp_path / "out.blend"
     png = tmp_path / "sheet.png"

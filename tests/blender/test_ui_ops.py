@@ -33,6 +33,7 @@ def assets(tmp_path_factory):
 
     d = tmp_path_factory.mktemp("assets")
     ckpt, *_ = make_tiny(d / "tiny.safetensors")
+    make_tiny(d / "paper_layout.safetensors", **PAPER_LAYOUT)
     sr = 44100
     t = np.arange(int(2.0 * sr)) / sr
     wave = 0.3 * np.clip(np.sin(2 * np.pi * 3 * t), 0, None) ** 2 * np.sin(2 * np.pi * 180 * t)
@@ -40,7 +41,13 @@ def assets(tmp_path_factory):
     write_bvh(gesture_motion(150, sway=5.0), d / "style.bvh")
     (d / "broken.wav").write_bytes(b"RIFF\x10\x00\x00\x00WAVEjunkjunkjunk")
     return {k: str(d / v) for k, v in
-            dict(ckpt="tiny.safetensors", wav="speech.wav", bvh="style.bvh", broken="broken.wav").items()}  # fmt: skip
+            dict(ckpt="tiny.safetensors", wav="speech.wav", bvh="style.bvh", broken="broken.wav",
+                 ckpt_paper="paper_layout.safetensors").items()}  # fmt: skip
+
+
+# the paper preset's audio layout on the tiny model: the pretrained AST reads the 100 fps fbank of the waveform
+PAPER_LAYOUT = dict(ast_pretrained=True, ast_mel_bins=128, ast_patch=(16, 16), ast_stride=(10, 10), ast_frames=64,
+                    ast_hidden=32, ast_heads=2)
 
 
 # Shared scene: the style BVH imported with Blender's importer, our ZeroEGGS armature with a user action,
@@ -121,8 +128,13 @@ def run_op():
 """
 
 
-def test_generate_operator_keys_the_strip(assets, tmp_path):
+@pytest.mark.parametrize("model", ["tiny", "paper layout"])
+def test_generate_operator_keys_the_strip(assets, tmp_path, model):
+    """A trimmed sound strip drives the model (its fbank too, for the paper's pretrained-AST layout); keys equal the
+    job run directly, and nothing else in the scene changes."""
     require_sound_strips()
+    if model == "paper layout":
+        assets = {**assets, "ckpt": assets["ckpt_paper"]}
     body = (
         SETUP
         + """
