@@ -2,6 +2,8 @@
 
 Run: .venv/bin/python bench/generate.py [--quick] [--threads N]   (N torch threads per row, default 1: on a
 2-core machine shared with anything else, 2 OpenMP threads spin at barriers and run several times slower)
+Where CUDA is present, GPU rows follow the CPU ones (the bundled model's defaults, the paper preset with dpmpp-12
+and with every one of DDPM's 1000 steps); their peak memory is the GPU's (torch.cuda.max_memory_allocated).
 
 Random-weight models (speed does not depend on training), style from a stored label embedding, CPU. Preset
 "bundled" is the architecture of the bundled model (the config in its checkpoint JSON; with audio dropout
@@ -53,7 +55,9 @@ ROWS = [
 ]
 QUICK_ROWS = [("fast", "dpmpp", 12, 1.0, 1.0, 60.0), ("fast", "ddpm", 1000, 1.0, 1.0, 3.0),
               ("bundled", "dpmpp", 12, 1.0, 1.0, 60.0), ("bundled", "dpmpp", 12, 1.5, 1.0, 60.0),
-              ("bundled", "dpmpp", 12, 1.5, 1.0, 60.0, 0.25)]
+              ("bundled", "dpmpp", 12, 1.5, 1.0, 60.0, 0.25), ("paper", "dpmpp", 12, 1.0, 1.0, 10.0)]
+GPU_ROWS = [("bundled", "dpmpp", 12, 1.5, 1.0, 60.0, 0.25), ("fast", "ddpm", 1000, 1.0, 1.0, 20.0),
+            ("paper", "dpmpp", 12, 1.0, 1.0, 60.0), ("paper", "ddpm", 1000, 1.0, 1.0, 20.0)]
 
 
 def model_config(preset: str, audio_guidance: float):
@@ -81,6 +85,7 @@ def child(preset: str, sampler: str, steps: int, guidance: float, audio_guidance
     from gesture_core.skeleton import zeggs
 
     torch.set_num_threads(int(os.environ.get("BENCH_THREADS", "1")))
+    device = os.environ.get("BENCH_DEVICE", "cpu")
     torch.manual_seed(0)
     cfg = model_config(preset, audio_guidance)
     model = GestureModel(cfg)
@@ -91,7 +96,7 @@ def child(preset: str, sampler: str, steps: int, guidance: float, audio_guidance
     loaded = LoadedModel(
         model, cfg, FeatureStats(np.zeros(cfg.pose_dim), np.ones(cfg.pose_dim)), zeggs(), ["Neutral"],
         torch.randn(1, cfg.d_style), training_info={"preset": preset},
-    )  # fmt: skip
+    ).to(torch.device(device))  # fmt: skip
     rng = np.random.default_rng(0)
     style = StyleSpec(label="Neutral")
 
@@ -101,12 +106,19 @@ def child(preset: str, sampler: str, steps: int, guidance: float, audio_guidance
     generate_result(wave(cfg.window / 60), style, checkpoint=loaded, sampler=sampler, steps=min(steps, 20),
                     guidance=guidance, audio_guidance=audio_guidance, retime=retime)  # fmt: skip
     before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    if device == "cuda":
+        torch.cuda.synchronize()
+        torch.cuda.reset_peak_memory_stats()
     w = wave(seconds)
     t0 = time.perf_counter()
     r = generate_result(w, style, checkpoint=loaded, sampler=sampler, steps=steps, guidance=guidance,
                         audio_guidance=audio_guidance, retime=retime)
+    if device == "cuda":
+        torch.cuda.synchronize()
     dt = time.perf_counter() - t0
     after = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    if device == "cuda":  # the GPU's peak, not the host's
+        before, after = 0, torch.cuda.max_memory_allocated() / 1024
     n_win = len(r.windows)
     n_win_60 = len(window_starts(round(SECONDS * 60), cfg.window, join_frames(cfg.window)))
     per60 = dt / n_win * n_win_60 if seconds < SECONDS else dt * SECONDS / seconds
@@ -114,7 +126,7 @@ def child(preset: str, sampler: str, steps: int, guidance: float, audio_guidance
         "preset": preset, "sampler": sampler, "steps": steps, "guidance": guidance, "audio_guidance": audio_guidance,
         "retime": retime, "seconds": seconds,
         "windows": n_win, "windows_60": n_win_60, "time": dt, "per60": per60, "rss_mib": (after - before) / 1024,
-        "params": sum(p.numel() for p in model.parameters()), "threads": torch.get_num_threads(),
+        "params": sum(p.numel() for p in model.parameters()), "threads": torch.get_num_threads(), "device": device,
     }  # fmt: skip
 
 
@@ -127,43 +139,51 @@ def main() -> int:
     ap.add_argument("--quick", action="store_true", help="a few rows only")
     ap.add_argument("--threads", type=int, default=1, help="torch threads per row (default 1)")
     args = ap.parse_args()
-    rows = QUICK_ROWS if args.quick else ROWS
+    import torch
+
+    rows = [(r, "cpu") for r in (QUICK_ROWS if args.quick else ROWS)]
+    if torch.cuda.is_available():
+        rows += [(r, "cuda") for r in GPU_ROWS]
     threads = str(args.threads)
     results = []
-    for preset, sampler, steps, guidance, audio_guidance, seconds, *rest in rows:
+    for (preset, sampler, steps, guidance, audio_guidance, seconds, *rest), device in rows:
         retime = rest[0] if rest else 0.0
         cmd = [sys.executable, __file__, "--child", preset, sampler, str(steps), str(guidance), str(audio_guidance),
                str(seconds), str(retime)]  # fmt: skip
-        out = subprocess.run(cmd, capture_output=True, text=True, env={**os.environ, "PYTHONPATH": str(REPO), "BENCH_THREADS": threads})
+        env = {**os.environ, "PYTHONPATH": str(REPO), "BENCH_THREADS": threads, "BENCH_DEVICE": device}
+        out = subprocess.run(cmd, capture_output=True, text=True, env=env)
         line = next((x for x in out.stdout.splitlines() if x.startswith("RESULT ")), None)
         if line is None:
             print(f"row {preset}/{sampler}/{steps} failed:\n{out.stderr[-2000:]}", file=sys.stderr)
             return 1
         results.append(json.loads(line[7:]))
-        print(f"  done {preset} {sampler} {steps}: {results[-1]['per60']:.2f} s / 60 s", file=sys.stderr)
-    ref = {r["preset"]: r["per60"] for r in results if r["sampler"] == "ddpm" and r["steps"] == 1000}
-    fast_ddpm = ref.get("fast")
+        print(f"  done {preset} {sampler} {steps} on {device}: {results[-1]['per60']:.2f} s / 60 s", file=sys.stderr)
+    ref = {(r["preset"], r["device"]): r["per60"] for r in results if r["sampler"] == "ddpm" and r["steps"] == 1000}
+    fast_ddpm = ref.get(("fast", "cpu"))
     load = ", ".join(f"{v:.1f}" for v in os.getloadavg())
     print(f"\nGeneration speed on this machine ({os.cpu_count()} CPUs, torch threads {results[0]['threads']}, "
           f"load average now {load}: other processes share these cores, so times are upper bounds),")
     print("random-weight models, one label style, seconds per 60 s of audio (RTF = generation time / audio time)")
     print("peak mem = ru_maxrss increase during the timed run (fresh process, after one warm-up window)\n")
-    hdr = f"{'preset':<7} {'params':>7} {'sampler':<7} {'steps':>5} {'cfg':>4} {'acfg':>4} {'retime':>6} {'s/60s audio':>11} {'RTF':>6} " \
+    gpu = f", GPU rows on {torch.cuda.get_device_name(0)}" if torch.cuda.is_available() else ""
+    print(f"CPU rows on {os.cpu_count()} CPUs{gpu}\n")
+    hdr = f"{'device':<6} {'preset':<7} {'params':>7} {'sampler':<7} {'steps':>5} {'cfg':>4} {'acfg':>4} {'retime':>6} {'s/60s audio':>11} {'RTF':>6} " \
           f"{'peak mem':>9} {'vs DDPM-1000':>12}  note"  # fmt: skip
     print(hdr)
     print("-" * len(hdr))
     for r in results:
-        base = ref.get(r["preset"], fast_ddpm)
+        base = ref.get((r["preset"], r["device"]), ref.get(("fast", r["device"]), fast_ddpm))
         speed = base / r["per60"] if base else math.nan
         note = ""
         if r["seconds"] < SECONDS:
             note = f"scaled: {r['seconds']:g} s = {r['windows']} windows timed, x {r['windows_60']}/{r['windows']}"
-        if r["preset"] not in ref and base:
+        if (r["preset"], r["device"]) not in ref and base:
             note += (", " if note else "") + "speed-up vs fast DDPM-1000"
-        print(f"{r['preset']:<7} {r['params'] / 1e6:>6.1f}M {r['sampler']:<7} {r['steps']:>5} {r['guidance']:>4g} "
+        print(f"{r['device']:<6} {r['preset']:<7} {r['params'] / 1e6:>6.1f}M {r['sampler']:<7} {r['steps']:>5} {r['guidance']:>4g} "
               f"{r['audio_guidance']:>4g} {r['retime']:>6g} "
               f"{r['per60']:>11.2f} {r['per60'] / SECONDS:>6.3f} {r['rss_mib']:>7.0f}Mi {speed:>11.0f}x  {note}")  # fmt: skip
     fast_few = [r for r in results if r["preset"] == "fast" and r["sampler"] == "dpmpp" and r["steps"] == 12
+                and r["device"] == "cpu"
                 and r["guidance"] == 1 and r["audio_guidance"] == 1 and not r["retime"]]
     if fast_few:
         ok = fast_few[0]["per60"] <= 6.0

@@ -14,8 +14,7 @@ angvel          3J    angular velocity of the local rotations, in the parent's (
 The *root* is a ground-level character frame: the root joint's world position projected on y = 0, turned
 (about +Y only) towards that joint's forward axis (+Z of its world rotation) projected on the ground,
 normalised and lightly smoothed over time (Gaussian, sigma ``FACING_SMOOTH_SIGMA`` frames) so that jitter
-does not shake the whole body frame. The root joint is ``ROOT_JOINT`` (Hips) unless a caller passes
-another; ZeroEGGS's processed data use ``ZEGGS_ROOT_JOINT`` (Spine2), with the same layout.
+does not shake the whole body frame. The root joint is ``ROOT_JOINT`` (Hips) unless a caller passes another.
 
 Velocities are **backward differences**: ``v[t] = (x[t] - x[t-1]) * fps`` for t >= 1, and frame 0
 repeats frame 1 (a lone frame gets zeros). Angular velocities are the axis-angle of
@@ -23,6 +22,12 @@ repeats frame 1 (a lone frame gets zeros). Angular velocities are the axis-angle
 ``features_to_motion`` the exact inverse: ``yaw[t] = yaw[t-1] + w[t] / fps`` and
 ``P[t] = P[t-1] + R(yaw[t]) v[t] / fps``, so a round trip is exact up to float32 storage.
 Frame 0's root velocity is never integrated: ``start_position`` / ``start_yaw`` replace it.
+
+``root_joint=ZEGGS_ROOT_JOINT`` (Spine2) reproduces ZeroEGGS's own ``preprocess_animation`` instead (same
+layout): the root is Spine2 on the ground but faces the *Hips'* ground forward, unsmoothed; root velocities are
+expressed in the *previous* frame's root (``P[t] = P[t-1] + R(yaw[t-1]) v[t] / fps`` inverts it); frame 0 of
+every velocity is ``v[1] - (v[3] - v[2])`` (clips under 4 frames repeat ``v[1]``). ``fps`` is ``Motion.fps``,
+which ``read_bvh`` snaps to a whole rate within 1e-4 (ZeroEGGS uses the written Frame Time).
 """
 
 from __future__ import annotations
@@ -52,13 +57,18 @@ ROOT_JOINT = "Hips"
 
 Why not ZeroEGGS's own choice (``ZEGGS_ROOT_JOINT``): its processed features put the root under the chest, so a
 standing speaker's torso sway moves the root, and the hips and planted feet stay put only through the exact
-cancellation of an integrated root velocity and yaw rate with the Hips' local offset and rotation. Generated
-velocities never cancel exactly, and the error integrates: the bundled model trained on Spine2 features moved
-its hips at 0.41 cm/s and its toes at 0.94 (ground truth 0.00 and 0.11), foot sliding 0.80 cm/s. With the Hips
-root, hips that stay put give a root velocity of exactly zero and sway lives in bounded local rotations: the
-same training on Hips features gave hips 0.00, toes 0.22, foot sliding 0.16 (ground truth 0.08)."""
+cancellation of an integrated root velocity (and yaw rate) with the Hips' local offset and rotation. Generated
+velocities never cancel exactly, and the error integrates: the bundled model trained on Spine2-rooted features
+(then faced along Spine2, smoothed) moved its hips at 0.41 cm/s and its toes at 0.94 (ground truth 0.00 and 0.11),
+foot sliding 0.80 cm/s. With the Hips root, hips that stay put give a root velocity of exactly zero and sway lives
+in bounded local rotations: the same training on Hips features gave hips 0.00, toes 0.22, foot sliding 0.16
+(ground truth 0.08)."""
 ZEGGS_ROOT_JOINT = "Spine2"
-"""The root of ZeroEGGS's processed features (``stats.npz``); checkpoints that store no root joint used it."""
+"""The root of ZeroEGGS's processed features (``stats.npz``); checkpoints that store no root joint used it.
+
+Passing it as ``root_joint`` also selects ZeroEGGS's conventions (module docstring): that mode exists only to match
+its data, and the root joint is what corpora and checkpoints record, so no second setting can disagree with it."""
+_ZEGGS_FACING_JOINT = "Hips"  # ZeroEGGS turns its Spine2 root towards the Hips' forward axis
 HEAD_JOINT = "Head"
 """The joint whose forward direction defines a sequence's facing (``normalize_facing``)."""
 FACING_SMOOTH_SIGMA = 4.0
@@ -158,26 +168,42 @@ def _smooth_headings(u: np.ndarray, sigma: float) -> np.ndarray:
     return s
 
 
-def _backward_diff(x: np.ndarray, fps: float) -> np.ndarray:
+def _fill_first(v: np.ndarray, extrapolate: bool) -> None:
+    """Frame 0 of a backward difference (len >= 2): ZeroEGGS's v[1] - (v[3] - v[2]), else (or too short) v[1]."""
+    v[0] = v[1] - (v[3] - v[2]) if extrapolate and len(v) >= 4 else v[1]
+
+
+def _backward_diff(x: np.ndarray, fps: float, extrapolate: bool = False) -> np.ndarray:
     v = np.zeros_like(x)
     if len(x) > 1:
         v[1:] = (x[1:] - x[:-1]) * fps
-        v[0] = v[1]
+        _fill_first(v, extrapolate)
     return v
 
 
-def _angular_velocity(q: np.ndarray, fps: float) -> np.ndarray:
+def _angular_velocity(q: np.ndarray, fps: float, extrapolate: bool = False) -> np.ndarray:
     """(F, ..., 4) unit quaternions -> (F, ..., 3) axis-angle rate of q[t] q[t-1]^-1 (backward)."""
     w = np.zeros(q.shape[:-1] + (3,))
     if len(q) > 1:
         w[1:] = quat_to_axis_angle(quat_mul(q[1:], quat_conj(q[:-1]))) * fps
-        w[0] = w[1]
+        _fill_first(w, extrapolate)
     return w
 
 
-def _root_from_world(world_rot: np.ndarray, world_pos: np.ndarray, j: int) -> tuple[np.ndarray, np.ndarray]:
+def _previous(n: int) -> np.ndarray:
+    """Index of each frame's previous frame (frame 0 its own): ZeroEGGS's frame for root velocities."""
+    return np.maximum(np.arange(n) - 1, 0)
+
+
+def _root_from_world(skel: Skeleton, world_rot, world_pos, root_joint: str) -> tuple[np.ndarray, np.ndarray]:
+    """Root ground positions and unwrapped yaw (see the module docstring for the two conventions)."""
+    j = _joint(skel, root_joint, "the character root")
+    zeggs = root_joint == ZEGGS_ROOT_JOINT
+    jf = _joint(skel, _ZEGGS_FACING_JOINT, "ZeroEGGS's root facing") if zeggs else j
     pos = world_pos[:, j] * _GROUND
-    heading = _smooth_headings(_ground_headings(quat_rotate(world_rot[:, j], _FORWARD)), FACING_SMOOTH_SIGMA)
+    heading = _ground_headings(quat_rotate(world_rot[:, jf], _FORWARD))
+    if not zeggs:
+        heading = _smooth_headings(heading, FACING_SMOOTH_SIGMA)
     yaw = np.unwrap(np.arctan2(heading[:, 0], heading[:, 2]))
     return pos, yaw
 
@@ -185,12 +211,11 @@ def _root_from_world(world_rot: np.ndarray, world_pos: np.ndarray, j: int) -> tu
 def root_trajectory(motion: Motion, root_joint: str = ROOT_JOINT) -> tuple[np.ndarray, np.ndarray]:
     """The character root per frame: (positions (F, 3) on y = 0, unwrapped yaw (F,) rad about +Y).
 
-    ``features_to_motion(motion_to_features(m), skel, start_position=pos[0], start_yaw=yaw[0])``
+    ``features_to_motion(motion_to_features(m, r), skel, start_position=pos[0], start_yaw=yaw[0], root_joint=r)``
     puts the motion back where it was.
     """
-    j = _joint(motion.skeleton, root_joint, "the character root")
     wr, wp = forward_kinematics(quat_normalize(motion.rotations), motion.positions, motion.skeleton.parents)
-    return _root_from_world(wr, wp, j)
+    return _root_from_world(motion.skeleton, wr, wp, root_joint)
 
 
 # --- features ---------------------------------------------------------------------------------------
@@ -198,17 +223,18 @@ def root_trajectory(motion: Motion, root_joint: str = ROOT_JOINT) -> tuple[np.nd
 
 def motion_to_features(motion: Motion, root_joint: str = ROOT_JOINT) -> np.ndarray:
     """(F, 6 + 15 J) float32 features of a motion (layout and difference scheme: module docstring), the root
-    defined by ``root_joint`` (a model reads features with the root it was trained on: ModelConfig.root_joint)."""
+    defined by ``root_joint`` (a model reads features with the root it was trained on: ModelConfig.root_joint;
+    ``ZEGGS_ROOT_JOINT`` gives ZeroEGGS's own features)."""
     skel, fps = motion.skeleton, float(motion.fps)
     n = motion.n_frames
     if n == 0:
         raise ValueError("cannot compute pose features of a motion with no frames")
     if not (np.isfinite(motion.positions).all() and np.isfinite(motion.rotations).all()):
         raise ValueError("motion holds non-finite positions or rotations")
-    j_root = _joint(skel, root_joint, "the character root")
+    zeggs = root_joint == ZEGGS_ROOT_JOINT
     rot = quat_normalize(motion.rotations)
     wr, wp = forward_kinematics(rot, motion.positions, skel.parents)
-    root_pos, yaw = _root_from_world(wr, wp, j_root)
+    root_pos, yaw = _root_from_world(skel, wr, wp, root_joint)
     root_inv = quat_conj(_yaw_quat(yaw))
 
     loc_pos = motion.positions.copy()
@@ -218,7 +244,10 @@ def motion_to_features(motion: Motion, root_joint: str = ROOT_JOINT) -> np.ndarr
 
     root_vel = np.zeros((n, 3))
     root_ang = np.zeros((n, 3))
-    if n > 1:
+    if n > 1 and zeggs:  # world velocity, frame 0 extrapolated, then seen from the previous frame's root
+        root_vel = quat_rotate(root_inv[_previous(n)], _backward_diff(root_pos, fps, True))
+        root_ang[:, 1] = _backward_diff(yaw, fps, True)
+    elif n > 1:
         root_vel[1:] = quat_rotate(root_inv[1:], root_pos[1:] - root_pos[:-1]) * fps
         root_vel[0] = root_vel[1]
         root_ang[1:, 1] = np.diff(yaw) * fps
@@ -229,8 +258,8 @@ def motion_to_features(motion: Motion, root_joint: str = ROOT_JOINT) -> np.ndarr
         root_ang,
         loc_pos.reshape(n, -1),
         quat_to_6d(loc_rot).reshape(n, -1),
-        _backward_diff(loc_pos, fps).reshape(n, -1),
-        _angular_velocity(loc_rot, fps).reshape(n, -1),
+        _backward_diff(loc_pos, fps, zeggs).reshape(n, -1),
+        _angular_velocity(loc_rot, fps, zeggs).reshape(n, -1),
     ]
     return np.concatenate(parts, axis=1).astype(np.float32)
 
@@ -242,12 +271,18 @@ def _as_numpy(x) -> np.ndarray:
 
 
 def features_to_motion(
-    feats, skeleton: Skeleton, fps: float = 60, start_position=None, start_yaw: float = 0.0
+    feats,
+    skeleton: Skeleton,
+    fps: float = 60,
+    start_position=None,
+    start_yaw: float = 0.0,
+    root_joint: str = ROOT_JOINT,
 ) -> Motion:
     """Rebuild a Motion from (F, 6 + 15 J) features by integrating the root from a known start.
 
     The root starts at ``start_position`` (default origin) turned by ``start_yaw`` (rad about +Y)
-    and then follows the root velocities (backward differences, see module docstring). Only the
+    and then follows the root velocities (backward differences, see module docstring; ``root_joint``
+    names the features' root only to pick ZeroEGGS's previous-frame convention for Spine2). Only the
     yaw rate and the ground-plane velocity are integrated: by construction the other root
     components are zero, and ignoring them keeps a generated root upright and on the ground.
     Rotations come from 6D by Gram-Schmidt. Hips = root transform x Hips-local; joints with
@@ -264,7 +299,8 @@ def features_to_motion(
     yaw = np.full(n, float(start_yaw))
     yaw[1:] += np.cumsum(f[1:, sl["root_angvel"]][:, 1] / fps)
     q_root = _yaw_quat(yaw)
-    step = quat_rotate(q_root, f[:, sl["root_vel"]] * _GROUND) / fps
+    q_step = q_root[_previous(n)] if root_joint == ZEGGS_ROOT_JOINT else q_root
+    step = quat_rotate(q_step, f[:, sl["root_vel"]] * _GROUND) / fps
     step[0] = 0.0
     start = np.zeros(3) if start_position is None else np.asarray(start_position, dtype=np.float64).reshape(3)
     root_pos = start + np.cumsum(step, axis=0)
@@ -448,12 +484,12 @@ class FeatureStats:
 # --- differentiable world positions for training losses -----------------------------------------
 
 
-def features_to_world_torch(feats, skeleton: Skeleton, fps: float = 60.0) -> dict:
+def features_to_world_torch(feats, skeleton: Skeleton, fps: float = 60.0, root_joint: str = ROOT_JOINT) -> dict:
     """Unnormalised features (B, T, D) tensor -> world quantities, differentiably, for losses.
 
     The root is integrated over the window from the origin facing +Z (the same scheme as
-    ``features_to_motion`` with a zero start, which it matches), so positions are relative to
-    the window's first root frame. Returns ``positions`` (B, T, J, 3) world joint positions,
+    ``features_to_motion`` with a zero start and the same ``root_joint``, which it matches), so
+    positions are relative to the window's first root frame. Returns ``positions`` (B, T, J, 3) world joint positions,
     ``facing`` (B, T, 3) the root's world facing direction, ``rot6d`` (B, T, J, 6) world joint
     rotations in 6D.
     """
@@ -471,9 +507,10 @@ def features_to_world_torch(feats, skeleton: Skeleton, fps: float = 60.0) -> dic
     dyaw = torch.cat([zero, feats[:, 1:, sl["root_angvel"].start + 1] / fps], dim=1)
     yaw = torch.cumsum(dyaw, dim=1)
     c, s = torch.cos(yaw), torch.sin(yaw)
-    vx, vz = feats[..., 0], feats[..., 2]
-    step_x = torch.cat([zero, (c * vx + s * vz)[:, 1:] / fps], dim=1)
-    step_z = torch.cat([zero, (-s * vx + c * vz)[:, 1:] / fps], dim=1)
+    vx, vz = feats[:, 1:, 0], feats[:, 1:, 2]
+    cs, ss = (c[:, :-1], s[:, :-1]) if root_joint == ZEGGS_ROOT_JOINT else (c[:, 1:], s[:, 1:])  # the step's frame
+    step_x = torch.cat([zero, (cs * vx + ss * vz) / fps], dim=1)
+    step_z = torch.cat([zero, (-ss * vx + cs * vz) / fps], dim=1)
     zeros_bt = torch.zeros_like(yaw)
     root = torch.stack([torch.cumsum(step_x, dim=1), zeros_bt, torch.cumsum(step_z, dim=1)], dim=-1)
     ones_bt = torch.ones_like(yaw)

@@ -536,7 +536,7 @@ def generate_result(
     if seed_first is not None:  # start from the given pose, blending into the generated motion
         out[:S] = crossfade(seed_first.cpu().numpy(), out[:S])
     feats = np.asarray(loaded.stats.denormalize(out[:F]), dtype=np.float32)
-    motion = features_to_motion(feats, loaded.skeleton, fps=FPS)
+    motion = features_to_motion(feats, loaded.skeleton, fps=FPS, root_joint=loaded.config.root_joint)
     windows = [(a, min(a + W, F)) for a in starts]
     beat_frames = np.flatnonzero(beats.cpu().numpy()[:F]) if beats is not None else np.zeros(0, np.int64)
     timing, sampled = None, None

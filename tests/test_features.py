@@ -2,11 +2,15 @@
 
 from __future__ import annotations
 
+import hashlib
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
 
 from gesture_core import features as F
+from gesture_core.bvh import read_bvh
 from gesture_core.errors import SkeletonError
 from gesture_core.motion import Motion
 from gesture_core.rotations import (
@@ -14,6 +18,7 @@ from gesture_core.rotations import (
     matrix_to_6d,
     quat_mul,
     quat_normalize,
+    quat_rotate,
     quat_to_6d,
     quat_to_matrix,
     sixd_to_matrix,
@@ -22,6 +27,7 @@ from gesture_core.skeleton import Skeleton, zeggs, zeggs_mean_pose
 
 J = 75
 FPS = 60
+EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
 
 
 def _yaw_q(yaw):
@@ -106,7 +112,7 @@ def test_round_trip_world_positions_exact():
 def test_swaying_on_planted_hips_leaves_the_hips_root_still():
     """A speaker who sways the spine over hips that stay put: rooted at the Hips every root velocity is exactly
     zero (noise in a generated root velocity integrates into drift of the whole body, planted feet included),
-    rooted at ZeroEGGS's Spine2 the root follows the sway. Both round-trip exactly."""
+    rooted at ZeroEGGS's Spine2 the root follows the sway (facing the still Hips). Both round-trip exactly."""
     n = 240
     m = _standing(n)
     t = np.arange(n) / FPS
@@ -117,10 +123,12 @@ def test_swaying_on_planted_hips_leaves_the_hips_root_still():
     sl = F.feature_slices(J)
     hips, chest = F.motion_to_features(m), F.motion_to_features(m, F.ZEGGS_ROOT_JOINT)
     assert np.abs(hips[:, :6]).max() == 0.0
-    assert np.abs(chest[:, sl["root_vel"]]).max() > 1.0 and np.abs(chest[:, sl["root_angvel"]]).max() > 0.02
+    assert np.abs(chest[:, sl["root_vel"]]).max() > 1.0 and np.abs(chest[:, sl["root_angvel"]]).max() == 0.0
     for root in (F.ROOT_JOINT, F.ZEGGS_ROOT_JOINT):
         pos, yaw = F.root_trajectory(m, root)
-        back = F.features_to_motion(F.motion_to_features(m, root), m.skeleton, start_position=pos[0], start_yaw=yaw[0])
+        back = F.features_to_motion(
+            F.motion_to_features(m, root), m.skeleton, start_position=pos[0], start_yaw=yaw[0], root_joint=root
+        )
         assert np.abs(_world_pos(back) - _world_pos(m)).max() < 1e-3, root
 
 
@@ -162,6 +170,53 @@ def test_backward_difference_scheme():
     assert np.array_equal(f[0, sl["angvel"]], f[1, sl["angvel"]])
     # constant local rotations of non-root joints -> zero local angular velocity
     assert np.abs(f[:, sl["angvel"]].reshape(n, J, 3)[:, 1:]).max() < 1e-6
+
+
+def test_zeroeggs_mode_conventions():
+    """Spine2 selects ZeroEGGS's scheme: Spine2 on the ground facing the Hips' forward, unsmoothed; root velocity
+    in the previous frame's root; frame 0 of every velocity v1 - (v3 - v2); short clips repeat v1."""
+    n = 60
+    t = np.arange(n) / FPS
+    rot = np.tile(_mean_pose(), (n, 1, 1))
+    rot[:, 0] = quat_mul(_yaw_q(0.6 * t + 0.9 * t**2), rot[:, 0])  # an accelerating turn of the Hips
+    m = Motion.from_root(zeggs(), FPS, np.stack([30 * t, 86 + np.sin(t), 0 * t], -1), rot)
+    r = F.ZEGGS_ROOT_JOINT
+    f = F.motion_to_features(m, r).astype(np.float64)
+    sl = F.feature_slices(J)
+    pos, yaw = F.root_trajectory(m, r)
+    assert np.allclose(pos, _world_pos(m)[:, m.skeleton.index("Spine2")] * [1, 0, 1])
+    assert np.allclose(np.diff(yaw) * FPS, 0.6 + 0.9 * (t[1:] + t[:-1]), atol=1e-8)  # up to the clip's ends
+    world_vel = np.diff(pos, axis=0) * FPS
+    assert np.allclose(f[1:, sl["root_vel"]], quat_rotate(_yaw_q(-yaw[:-1]), world_vel), atol=1e-4)
+    assert np.allclose(f[1:, sl["root_angvel"]][:, 1], np.diff(yaw) * FPS, atol=1e-5)
+    w0 = world_vel[0] - (world_vel[2] - world_vel[1])  # world velocities of frames 1..3 extrapolated to frame 0
+    assert np.allclose(f[0, sl["root_vel"]], quat_rotate(_yaw_q(-yaw[0]), w0), atol=1e-4)
+    for k in ("root_angvel", "vel", "angvel"):
+        assert np.allclose(f[0, sl[k]], f[1, sl[k]] - (f[3, sl[k]] - f[2, sl[k]]), atol=1e-4), k
+    for k in (2, 3):
+        g = F.motion_to_features(m.slice(0, k), r)
+        assert np.array_equal(g[0, :6], g[1, :6]) and np.array_equal(g[0, sl["angvel"]], g[1, sl["angvel"]])
+    assert np.all(F.motion_to_features(m.slice(0, 1), r)[:, sl["vel"]] == 0)
+
+
+def test_zeroeggs_mode_round_trip():
+    """features_to_motion(root_joint=Spine2) integrates each step in the previous frame's root: the round trip is
+    as exact as the Hips one, from the true start or any other; the torch path agrees; the Hips rule would drift."""
+    m = _wavy(300, seed=3)
+    r = F.ZEGGS_ROOT_JOINT
+    f = F.motion_to_features(m, r)
+    pos, yaw = F.root_trajectory(m, r)
+    back = F.features_to_motion(f, m.skeleton, start_position=pos[0], start_yaw=yaw[0], root_joint=r)
+    assert np.abs(_world_pos(back) - _world_pos(m)).max() < 1e-3
+    assert np.abs(F.motion_to_features(back, r) - f).max() < 2e-3
+    moved = F.features_to_motion(f, m.skeleton, start_position=[50.0, 0.0, -20.0], start_yaw=2.0, root_joint=r)
+    assert np.abs(F.motion_to_features(moved, r) - f).max() < 2e-3
+    hips_rule = F.features_to_motion(f, m.skeleton, start_position=pos[0], start_yaw=yaw[0])
+    assert np.abs(_world_pos(hips_rule) - _world_pos(m)).max() > 0.1
+    out = F.features_to_world_torch(torch.from_numpy(f)[None].double(), m.skeleton, root_joint=r)
+    assert (
+        np.abs(out["positions"][0].numpy() - _world_pos(F.features_to_motion(f, m.skeleton, root_joint=r))).max() < 1e-6
+    )
 
 
 def test_translation_channels_are_animated_and_differentiated():
@@ -365,3 +420,25 @@ def test_mean_pose_features_match_zeroeggs_stats(zeggs_dir):
     # joints that never translate have zero local-velocity std in the dataset, as in our scheme
     std_vel = stats["anim_output_std"][sl["vel"]].reshape(J, 3)
     assert np.all(std_vel[1:] < 1e-6) and np.all(std_vel[0] > 1.0)
+
+
+@pytest.mark.parametrize("clip", ["style_happy", "style_oration", "style_sad"])
+def test_zeroeggs_mode_reproduces_zeroeggs_preprocessing(zeggs_dir, clip):
+    """Spine2 features equal ZeroEGGS's own preprocess_animation output (reference_features/README.md), per group
+    within 1e-4 of its scale in ZeroEGGS's stats.npz (largest per-dimension std: what normalisation divides by). Not
+    the clips' own spread: they are near-still and ZeroEGGS's float32 rotations leave ~2e-4 cm/s noise in velocities."""
+    npz = zeggs_dir / "reference_features" / "zeggs_preprocess_examples.npz"
+    if not npz.is_file():
+        pytest.skip(f"{npz} is absent")
+    ref = np.load(npz)
+    path = EXAMPLES / f"{clip}.bvh"
+    assert hashlib.sha256(path.read_bytes()).hexdigest() == str(ref[f"{clip}_sha256"]), (
+        f"{path} is not the file the reference read"
+    )
+    want = ref[clip].astype(np.float64)
+    got = F.motion_to_features(read_bvh(path), F.ZEGGS_ROOT_JOINT).astype(np.float64)
+    assert got.shape == want.shape
+    std = np.load(zeggs_dir / "stats.npz")["anim_output_std"].astype(np.float64)
+    res = {k: (np.abs(got[:, s] - want[:, s]).max(), std[s].max()) for k, s in F.feature_slices(J).items()}
+    msg = "; ".join(f"{k} {d:.2g} ({d / sc:.1e} x {sc:.3g})" for k, (d, sc) in res.items())
+    assert all(d < 1e-4 * sc for d, sc in res.values()), msg

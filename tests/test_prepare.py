@@ -259,6 +259,6 @@ def test_root_joint_is_recorded_and_selectable(prepared, tmp_path):
     a = np.load(out / "motion.npy")[take["start"] : take["end"]]
     b = np.load(tmp_path / "z" / "motion.npy")[take["start"] : take["end"]]
     assert np.abs(a[:, :6] - b[:, :6]).max() > 0.1
-    assert np.abs(motion_to_features(features_to_motion(b, zeggs())) - a).max() < 2e-3  # the same motion
+    assert np.abs(motion_to_features(features_to_motion(b, zeggs(), root_joint=ZEGGS_ROOT_JOINT)) - a).max() < 2e-3  # the same motion
     with pytest.raises(ConfigError, match="Pelvis"):
         prepare(src, tmp_path / "bad", root_joint="Pelvis", log=lambda *a: None)

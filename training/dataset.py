@@ -134,9 +134,11 @@ class GestureWindows(Dataset):
 
     def _take_beats(self, joint_names: tuple[str, ...]) -> list[np.ndarray]:
         """Per take, a 0/1 array over its frames with 1 at each stroke end of the given joints."""
-        from gesture_core.features import features_to_motion
+        from gesture_core.features import ZEGGS_ROOT_JOINT, features_to_motion
         from gesture_core.skeleton import Skeleton
         from training.metrics import FPS, kinematic_beats
+
+        root = self.index.get("root_joint", ZEGGS_ROOT_JOINT)  # corpora from before it was recorded: Spine2
 
         skeleton = Skeleton.from_dict(self.index["skeleton"])
         missing = [n for n in joint_names if n not in skeleton.names]
@@ -146,7 +148,7 @@ class GestureWindows(Dataset):
         out = []
         for take in self.takes:
             feats = np.asarray(self.motion[take["start"] : take["end"]], dtype=np.float32)
-            positions = features_to_motion(feats, skeleton).world()[1]
+            positions = features_to_motion(feats, skeleton, root_joint=root).world()[1]
             frames = np.rint(kinematic_beats(positions, ids) * FPS).astype(np.int64)
             marks = np.zeros(len(feats), np.float32)
             marks[frames] = 1.0

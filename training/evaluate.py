@@ -57,6 +57,7 @@ class Corpus:
         # the takes' waveform, for models that read the fbank (corpora prepared before it was stored have none)
         self.wave = np.load(folder / "wave.npy", mmap_mode="r") if (folder / "wave.npy").is_file() else None
         self.skeleton = Skeleton.from_dict(index["skeleton"])
+        self.root_joint = index.get("root_joint", "Spine2")  # the features' root (older corpora: ZeroEGGS's)
         self.labels = index["labels"]
         self.takes = index["takes"]
 
@@ -64,7 +65,7 @@ class Corpus:
         from gesture_core.features import features_to_motion
 
         feats = np.asarray(self.motion[take["start"] + a : take["start"] + b])
-        return features_to_motion(feats, self.skeleton)
+        return features_to_motion(feats, self.skeleton, root_joint=self.root_joint)
 
     def positions(self, take: dict, a: int, b: int) -> np.ndarray:
         return self.motion_of(take, a, b).world()[1]

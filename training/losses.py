@@ -114,8 +114,10 @@ def near_beats(beats: torch.Tensor, before: int, after: int) -> torch.Tensor:
 class ReconLoss:
     """Eq. (6) on unnormalised features; holds the stats and skeleton so the loop stays short."""
 
-    def __init__(self, stats, skeleton, weights: LossWeights, fps: float = 60.0):
-        from gesture_core.features import feature_slices
+    def __init__(self, stats, skeleton, weights: LossWeights, fps: float = 60.0, root_joint: str | None = None):
+        from gesture_core.features import ROOT_JOINT, feature_slices
+
+        self.root_joint = root_joint or ROOT_JOINT  # the corpus' (training.train passes it)
 
         self.sl = feature_slices(skeleton.n_joints)
         self.skeleton = skeleton
@@ -131,7 +133,7 @@ class ReconLoss:
     def _world(self, feats: torch.Tensor) -> dict:
         from gesture_core.features import features_to_world_torch
 
-        return features_to_world_torch(feats, self.skeleton, fps=self.fps)
+        return features_to_world_torch(feats, self.skeleton, fps=self.fps, root_joint=self.root_joint)
 
     def __call__(self, x0_hat: torch.Tensor, x0: torch.Tensor, frame_w: torch.Tensor,
                  beats: torch.Tensor | None = None) -> dict[str, torch.Tensor]:

@@ -231,8 +231,9 @@ def check_device(cfg: dict, local_rank: int = 0) -> tuple[str, bool]:
     return dev_type, amp
 
 
-def check_ast_options(cfg: dict, mcfg) -> int:
-    """The steps the pretrained AST stays frozen; ConfigError when ast_weights / ast_frozen_steps cannot apply."""
+def check_ast_options(cfg: dict, mcfg, resume: bool = False) -> int:
+    """The steps the pretrained AST stays frozen; ConfigError (CheckpointError naming the path) when ast_weights /
+    ast_frozen_steps cannot apply, before the model is built."""
     frozen = cfg["ast_frozen_steps"]
     if isinstance(frozen, bool) or not isinstance(frozen, int) or frozen < 0:
         raise ConfigError(f"ast_frozen_steps must be an integer >= 0, got {frozen!r}")
@@ -243,6 +244,10 @@ def check_ast_options(cfg: dict, mcfg) -> int:
                           "the 'paper' preset has the pretrained layout)")
     if frozen and not cfg["ast_weights"]:
         raise ConfigError("ast_frozen_steps > 0 needs ast_weights: there are no pretrained weights to keep")
+    if cfg["ast_weights"] and not resume:
+        from gesture_core.models.ast import find_hf_ast_file
+
+        find_hf_ast_file(cfg["ast_weights"])  # a wrong path fails now, not after building a 200M-parameter model
     return frozen
 
 
@@ -407,6 +412,7 @@ def train(cfg: dict, resume: bool = False, command: list[str] | None = None) -> 
         torch.cuda.set_device(device)
         torch.backends.cuda.matmul.allow_tf32 = True  # float32 matmuls on tensor cores: the usual training choice
         torch.backends.cudnn.allow_tf32 = True
+        torch.backends.cudnn.benchmark = True  # fixed window shapes: let cuDNN pick its fastest convolutions
     else:
         device = torch.device("cpu")
     if ddp and not dist.is_initialized():
@@ -426,7 +432,7 @@ def train(cfg: dict, resume: bool = False, command: list[str] | None = None) -> 
     check_sampling(cfg["sampling"], mcfg)  # a bad key fails now, not at the first checkpoint
     kinds = mcfg.audio_kinds
     check_audio_kinds(cfg["data"], kinds)  # a corpus without the model's inputs fails before any work
-    frozen_steps = check_ast_options(cfg, mcfg)
+    frozen_steps = check_ast_options(cfg, mcfg, resume)
     weights = LossWeights.from_dict(cfg["loss"])
     torch.manual_seed(cfg["seed"])
     model = GestureModel(mcfg).to(device)
@@ -450,7 +456,7 @@ def train(cfg: dict, resume: bool = False, command: list[str] | None = None) -> 
     kept = fit_pose_basis(model, ds, seed=cfg["seed"])  # before EMA / DDP copy the buffers (resume reloads it)
     if master and kept is not None:
         print(f"pose basis: {mcfg.latent_dim} directions keep {100 * kept:.2f}% of the variance")
-    recon = ReconLoss(stats, skeleton, weights)
+    recon = ReconLoss(stats, skeleton, weights, root_joint=mcfg.root_joint)
     step_module = TrainStep(model, cfg["audio_context"], kinds)
 
     def wrap():
