@@ -161,3 +161,25 @@ def test_fbank_windows_are_what_generation_feeds_the_ast(prepared_dir):
         checked += 1
     assert checked >= 5
     assert "fbank" not in _ds(prepared_dir)[0]  # read only by models that need it
+
+
+def test_evaluation_clips_carry_their_waveform_for_the_fbank(prepared_dir):
+    """training.evaluate hands generation AudioFeatures of a segment; with the corpus' waveform beside them a
+    pretrained-AST model gets the fbank of exactly that segment of the take's audio."""
+    import json
+
+    from gesture_core.audio import fbank_window, load_audio
+    from gesture_core.generate import _AudioSource
+    from training.evaluate import Corpus
+    from training.prepare_zeggs import find_layout
+
+    index = json.loads((prepared_dir / "index.json").read_text())
+    corpus = Corpus(prepared_dir, index)
+    take = next(t for t in index["takes"] if not t["mirrored"])
+    feats = corpus.audio_of(take, 30, 150)
+    assert feats.n_frames == 120 and len(feats.wave) == 120 * 16000 // 60
+    _, clean = find_layout(index["source"])
+    whole = load_audio(clean / take["source_wav"])
+    got = _AudioSource(feats, ("mel", "fbank")).window(-10, 130)["fbank"]
+    want = fbank_window(whole[30 * 16000 // 60 : 150 * 16000 // 60], -10, 130)  # the segment alone, silence around
+    np.testing.assert_allclose(got, want, atol=1e-6)

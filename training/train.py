@@ -55,7 +55,7 @@ DEFAULTS: dict = {
     "loss": {},  # training.losses.LossWeights overrides
     "seed": 0,
     "device": "auto",  # auto | cpu | cuda
-    "amp": "none",  # none | bf16: autocast the forward pass to bfloat16 (GPUs since Ampere; CPU too, slowly)
+    "amp": "none",  # none | bf16: autocast the forward pass to bfloat16 on CUDA (GPUs since Ampere); CPUs train in float32
     "threads": 0,  # torch CPU threads, 0 = leave torch's default
     "num_workers": 0,  # data-loader processes; with CUDA their batches come in pinned memory
     "ast_weights": "",  # pretrained AudioSet AST (HF layout: model.safetensors or a snapshot folder), loaded before step 0
@@ -225,8 +225,8 @@ def check_device(cfg: dict, local_rank: int = 0) -> tuple[str, bool]:
             raise ConfigError(f"LOCAL_RANK {local_rank}, but only {torch.cuda.device_count()} GPU(s) are visible")
     if cfg["amp"] not in ("none", "bf16"):
         raise ConfigError(f"amp = {cfg['amp']!r}: expected 'none' or 'bf16'")
-    amp = cfg["amp"] == "bf16"
-    if amp and dev_type == "cuda" and not torch.cuda.is_bf16_supported():
+    amp = cfg["amp"] == "bf16" and dev_type == "cuda"  # CPUs without bfloat16 units emulate it, many times slower
+    if amp and not torch.cuda.is_bf16_supported():
         raise ConfigError(f"amp = 'bf16', but {torch.cuda.get_device_name(local_rank)} has no bfloat16 support; set amp=none")
     return dev_type, amp
 
@@ -454,6 +454,8 @@ def train(cfg: dict, resume: bool = False, command: list[str] | None = None) -> 
     except GestureError:
         val_ds = None
     kept = fit_pose_basis(model, ds, seed=cfg["seed"])  # before EMA / DDP copy the buffers (resume reloads it)
+    if master and cfg["amp"] == "bf16" and not amp:
+        print("amp = 'bf16' applies on CUDA only: this run trains in float32 on the CPU")
     if master and kept is not None:
         print(f"pose basis: {mcfg.latent_dim} directions keep {100 * kept:.2f}% of the variance")
     recon = ReconLoss(stats, skeleton, weights, root_joint=mcfg.root_joint)
