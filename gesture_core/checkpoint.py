@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from .audio import AUDIO_DIM
 from .errors import CheckpointError, ConfigError, SkeletonError
 from .skeleton import Skeleton, zeggs
 
@@ -218,16 +219,23 @@ def save_checkpoint(
     return path
 
 
+MAX_JSON_BYTES = 16 * 2**20
+
+
 def read_checkpoint_json(path) -> dict:
     """The JSON sidecar of a checkpoint, checked for presence, syntax and format version."""
     path = Path(path)
     jp = json_path_for(path)
     if not jp.is_file():
         raise CheckpointError(jp, f"checkpoint JSON missing (expected beside {path.name})")
+    if jp.stat().st_size > MAX_JSON_BYTES:
+        raise CheckpointError(jp, f"checkpoint JSON is {jp.stat().st_size / 2**20:.0f} MiB; a checkpoint's is a few KiB")
     try:
         meta = json.loads(jp.read_text())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
         raise CheckpointError(jp, f"checkpoint JSON unreadable: {e}") from None
+    except RecursionError:
+        raise CheckpointError(jp, "checkpoint JSON is nested too deeply to be a checkpoint's") from None
     if not isinstance(meta, dict):
         raise CheckpointError(jp, "checkpoint JSON is not an object")
     ver = meta.get("format_version")
@@ -271,8 +279,8 @@ def load_checkpoint(path=None, device="cpu") -> LoadedModel:
     except ConfigError as e:
         raise CheckpointError(jp, f"bad sampling defaults: {e}") from None
 
-    model = GestureModel(config)
-    expected = model.state_dict()
+    with torch.device("meta"):  # shapes only: a config asking for a huge model allocates nothing before the check
+        expected = GestureModel(config).state_dict()
     got = {k[len(_MODEL) :]: v for k, v in tensors.items() if k.startswith(_MODEL)}
     missing = sorted(set(expected) - set(got))
     extra = sorted(set(got) - set(expected))
@@ -283,22 +291,34 @@ def load_checkpoint(path=None, device="cpu") -> LoadedModel:
     for k, ref in expected.items():
         if tuple(got[k].shape) != tuple(ref.shape):
             raise CheckpointError(path, f"tensor {k!r} has shape {tuple(got[k].shape)}, the config needs {tuple(ref.shape)}")
+    bad = next((k for k, v in tensors.items() if v.is_floating_point() and not torch.isfinite(v).all()), None)
+    if bad is not None:
+        raise CheckpointError(path, f"tensor {bad!r} holds NaN or infinite values")
+    model = GestureModel(config)
     model.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in got.items()}, strict=True)
     model.eval()
 
     for key in (_STATS_MEAN, _STATS_STD):
         if key not in tensors:
             raise CheckpointError(path, f"missing tensor {key!r} (pose normalisation)")
+    _check_stats(path, "pose normalisation", tensors[_STATS_MEAN], tensors[_STATS_STD], config.pose_dim)
     stats = FeatureStats(tensors[_STATS_MEAN].numpy(), tensors[_STATS_STD].numpy())
-    labels = list(meta.get("labels", []))
+    labels = meta.get("labels", [])
+    if not isinstance(labels, list) or not all(isinstance(n, str) for n in labels):
+        raise CheckpointError(jp, "labels must be a list of names")
     label_emb = tensors.get(_LABEL_EMB)
-    if labels and (label_emb is None or label_emb.ndim != 2 or label_emb.shape[0] != len(labels)):
-        raise CheckpointError(path, f"label embeddings do not match the {len(labels)} labels in the JSON")
+    if labels and (label_emb is None or tuple(label_emb.shape) != (len(labels), config.d_style)):
+        raise CheckpointError(path, f"label embeddings ({tuple(label_emb.shape) if label_emb is not None else 'none'}) "
+                              f"do not match the {len(labels)} labels x {config.d_style} style dimensions")
     audio_stats = {}
-    for kind in meta.get("audio_stats", []):
+    kinds = meta.get("audio_stats", [])
+    if not isinstance(kinds, list) or not all(isinstance(k, str) for k in kinds):
+        raise CheckpointError(jp, "audio_stats must be a list of audio feature kinds")
+    for kind in kinds:
         m, s = tensors.get(f"{_AUDIO}{kind}.mean"), tensors.get(f"{_AUDIO}{kind}.std")
         if m is None or s is None:
             raise CheckpointError(path, f"missing audio normalisation tensors for {kind!r}")
+        _check_stats(path, f"{kind} audio normalisation", m, s, AUDIO_DIM.get(kind))
         audio_stats[kind] = FeatureStats(m.numpy(), s.numpy())
     known = {_STATS_MEAN, _STATS_STD, _LABEL_EMB} | {f"{_AUDIO}{k}.{w}" for k in audio_stats for w in ("mean", "std")}
     stray = sorted(k for k in tensors if not k.startswith(_MODEL) and k not in known)
@@ -318,6 +338,15 @@ def load_checkpoint(path=None, device="cpu") -> LoadedModel:
         format_version=meta["format_version"],
     )
     return loaded.to(device)
+
+
+def _check_stats(path, what: str, mean: torch.Tensor, std: torch.Tensor, dim: int | None) -> None:
+    """Normalisation tensors a model can use: 1-D of the model's width, std positive (NaN checked with the rest)."""
+    want = (dim,) if dim else tuple(mean.shape)
+    if mean.ndim != 1 or tuple(mean.shape) != want or tuple(std.shape) != want:
+        raise CheckpointError(path, f"{what}: mean {tuple(mean.shape)} and std {tuple(std.shape)}, the model needs {want}")
+    if not bool((std > 0).all()):
+        raise CheckpointError(path, f"{what}: std has values <= 0")
 
 
 def _short(names: list[str], n: int = 5) -> str:

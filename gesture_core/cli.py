@@ -1,7 +1,9 @@
 """`gesture` command line: generate motion from speech (one job or a CSV batch) and inspect checkpoints.
 
 Every input problem ends the program with exit code 2 and ONE line on stderr naming the file and the
-problem; no output file is written (results go to a temporary file that is renamed only on success).
+problem, before any generation; no output file is written (results go to a temporary file that is renamed only
+on success), and an output never replaces one of the job's inputs. In a batch, a job that fails while it runs
+is reported with its CSV line and the others still run (unless --stop-on-error); the exit code is then 1.
 """
 
 from __future__ import annotations
@@ -10,6 +12,7 @@ import argparse
 import csv
 import json
 import os
+import secrets
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -18,6 +21,7 @@ EXIT_USAGE = 2
 EXIT_FAILURE = 1
 EXIT_CANCELLED = 130
 OUT_EXTS = (".bvh", ".npz")
+TMP_PREFIX = ".gesture-"  # temporary outputs: .gesture-PID-RANDOM.tmp.EXT beside the output
 
 CSV_COLUMNS = {
     "audio": "speech audio file (required)",
@@ -64,6 +68,7 @@ class _Parser(argparse.ArgumentParser):
 
 @dataclass
 class Job:
+    line: int = 0  # a batch row's line in its CSV (the header is line 1), for messages
     audio: str | None = None
     style: str | None = None
     style_range: tuple[int, int] | None = None
@@ -81,6 +86,11 @@ class Job:
     retime: float | None = None  # None: the checkpoint's (0, off, where it names none)
     temperature: float = 1.0
     first_pose: str | None = None
+    csv: str = ""  # the batch CSV the row comes from
+
+    @property
+    def where(self) -> str:
+        return f"{self.csv}, line {self.line}"
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -102,6 +112,8 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--out", help="output .bvh or .npz")
     g.add_argument("--csv", help="batch mode: CSV of jobs (see below)")
     g.add_argument("--out-dir", help="batch mode: folder for the outputs")
+    g.add_argument("--stop-on-error", action="store_true",
+                   help="batch mode: stop at the first job that fails while running (default: run the others)")
     g.add_argument("--checkpoint", help="model checkpoint (.safetensors with .json beside it); default: bundled model")
     g.add_argument("--seed", type=int, default=0)
     g.add_argument("--sampler", default="dpmpp", help="ddpm (every step, as the paper) | ddim | dpmpp (fast, default)")
@@ -149,6 +161,9 @@ def _float(value, what: str) -> float:
 
 
 def _check_out(out: str | None) -> Path:
+    """The output path, checked before any work: a .bvh / .npz name in a folder this process can write."""
+    import tempfile
+
     if not out:
         raise UsageError("--out is required (an output .bvh or .npz)")
     path = Path(out)
@@ -157,7 +172,32 @@ def _check_out(out: str | None) -> Path:
     parent = path.parent if str(path.parent) else Path(".")
     if not parent.is_dir():
         raise UsageError(f"{out}: output directory {str(parent)!r} does not exist")
+    if path.exists() and not path.is_file():
+        raise UsageError(f"{out}: exists and is not a regular file (a folder or a device); choose another name")
+    try:  # the temporary file generation will write must be creatable there
+        fd, probe = tempfile.mkstemp(dir=os.path.realpath(parent), prefix=TMP_PREFIX + "probe-")
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as e:
+        raise UsageError(f"{out}: cannot write in {str(parent)!r}: {e.strerror or e}") from None
     return path
+
+
+def _same_file(a, b) -> bool:
+    """Whether two paths name one file (links and .. resolved; hard links too, when both exist)."""
+    if os.path.realpath(a) == os.path.realpath(b):
+        return True
+    try:
+        return os.path.samefile(a, b)
+    except OSError:
+        return False
+
+
+def _check_not_an_input(out: Path, inputs: dict) -> None:
+    """An output never replaces one of the job's own inputs (the style example, the audio, the checkpoint...)."""
+    for what, path in inputs.items():
+        if path and _same_file(out, path):
+            raise UsageError(f"{out}: the output is the job's {what}; it would be overwritten: choose another --out")
 
 
 def _is_bvh_ref(value: str) -> bool:
@@ -175,10 +215,30 @@ def prepare(job: Job, loaded) -> Prepared:
     """Check and load a job's inputs; raises UsageError or a gesture_core error (all mapped to exit 2)."""
     from . import audio as audio_mod
     from .bvh import read_bvh
-    from .generate import StyleSpec, _diffusion_for, _to_zeggs, check_steps, load_style_motion
+    from .checkpoint import json_path_for
+    from .generate import (
+        StyleSpec,
+        _diffusion_for,
+        _to_zeggs,
+        check_scale,
+        check_seed,
+        check_steps,
+        check_temperature,
+        load_style_motion,
+    )
     from .rhythm import check_retime
 
     out = _check_out(job.out)
+    blend_file = job.blend if job.blend is not None and _is_bvh_ref(job.blend) else None
+    _check_not_an_input(out, {"audio": job.audio, "style example": job.style, "blend style": blend_file,
+                              "first pose": job.first_pose, "checkpoint": loaded.path,
+                              "checkpoint JSON": json_path_for(loaded.path) if loaded.path else None})
+    check_seed(job.seed, "--seed")
+    check_temperature(job.temperature, "--temperature")
+    for flag, value in (("--guidance", job.guidance), ("--audio-guidance", job.audio_guidance),
+                        ("--beat-guidance", job.beat_guidance)):
+        if value is not None:
+            check_scale(value, flag)
     if not job.audio:
         raise UsageError("--audio is required")
     if not Path(job.audio).exists():
@@ -212,8 +272,6 @@ def prepare(job: Job, loaded) -> Prepared:
         raise UsageError(f"--end-t must be a timestep from 0 to {n_train - 1} of {loaded.path}, got {job.end_t}")
     if job.retime is not None:
         check_retime(job.retime, "--retime")  # ConfigError: one line, exit code 2
-    if job.temperature < 0:
-        raise UsageError(f"--temperature must be >= 0, got {job.temperature:g}")
     if job.audio_guidance not in (None, 1.0) and not loaded.model.has_null_audio:
         raise UsageError(f"--audio-guidance needs a model trained with audio dropout; {loaded.path} was trained "
                          "without it")
@@ -236,7 +294,8 @@ def write_output(result, out: Path) -> None:
 
     from .bvh import write_bvh
 
-    tmp = out.with_name(f".{out.stem}.tmp{os.getpid()}{out.suffix}")
+    remove_stale_temps(out.parent)
+    tmp = out.with_name(f"{TMP_PREFIX}{os.getpid()}-{secrets.token_hex(4)}.tmp{out.suffix}")  # short: any name fits
     try:
         if out.suffix.lower() == ".bvh":
             write_bvh(result.motion, tmp)
@@ -261,6 +320,20 @@ def write_output(result, out: Path) -> None:
     finally:
         if tmp.exists():
             tmp.unlink()
+
+
+def remove_stale_temps(folder: Path) -> None:
+    """Remove temporary outputs left in folder by gesture processes that were killed (their PID is gone)."""
+    for tmp in folder.glob(f"{TMP_PREFIX}*-*.tmp*"):
+        pid = tmp.name[len(TMP_PREFIX) :].split("-", 1)[0]
+        if not pid.isascii() or not pid.isdigit() or int(pid) == os.getpid():
+            continue
+        try:
+            os.kill(int(pid), 0)
+        except ProcessLookupError:
+            tmp.unlink(missing_ok=True)
+        except (PermissionError, OverflowError, OSError):
+            pass  # alive (another user's), or not a PID of ours
 
 
 def run_job(p: Prepared, loaded, device, quiet: bool) -> None:
@@ -315,6 +388,7 @@ def read_jobs(csv_path: str, out_dir: str) -> list[Job]:
         raise UsageError("--csv needs --out-dir")
     if not Path(out_dir).is_dir():
         raise UsageError(f"{out_dir}: output directory does not exist")
+    root = os.path.realpath(out_dir)
     try:
         with open(path, newline="", encoding="utf-8-sig") as fh:
             rows = list(csv.DictReader(fh))
@@ -333,8 +407,10 @@ def read_jobs(csv_path: str, out_dir: str) -> list[Job]:
 
     jobs = []
     for n, row in enumerate(rows, start=2):
-        cell = {k.strip(): (v or "").strip() for k, v in row.items() if k is not None}
         where = f"{csv_path}, line {n}"
+        if None in row:
+            raise UsageError(f"{where}: {len(row) - 1 + len(row[None])} cells, but the header names {len(row) - 1}")
+        cell = {k.strip(): (v or "").strip() for k, v in row.items()}
         try:
             rng = None
             if cell.get("style_range"):
@@ -344,6 +420,8 @@ def read_jobs(csv_path: str, out_dir: str) -> list[Job]:
                        _int(cell.get("style_range_end") or -1, "style_range_end"))
             blend = cell.get("blend") or None
             job = Job(
+                line=n,
+                csv=csv_path,
                 audio=rel(cell["audio"]) if cell.get("audio") else None,
                 style=rel(cell["style"]) if cell.get("style") else None,
                 style_range=rng,
@@ -366,11 +444,18 @@ def read_jobs(csv_path: str, out_dir: str) -> list[Job]:
             raise UsageError(f"{where}: {e}") from None
         if not job.out:
             raise UsageError(f"{where}: the out column is empty")
+        target = os.path.realpath(job.out)
+        if os.path.isabs(cell["out"]) or os.path.commonpath([root, target]) != root:
+            raise UsageError(f"{where}: out {cell['out']!r} lies outside --out-dir {out_dir}; give a path inside it")
+        if _same_file(job.out, path):
+            raise UsageError(f"{where}: out {cell['out']!r} is the CSV itself")
         jobs.append(job)
-    outs = [j.out for j in jobs]
-    dup = sorted({o for o in outs if outs.count(o) > 1})
-    if dup:
-        raise UsageError(f"{csv_path}: several rows write the same output: {', '.join(dup)}")
+    seen: dict[str, int] = {}
+    for j in jobs:
+        key = os.path.realpath(j.out)
+        if key in seen:
+            raise UsageError(f"{j.where}: writes the same output as line {seen[key]}: {j.out}")
+        seen[key] = j.line
     return jobs
 
 
@@ -416,17 +501,45 @@ def cmd_generate(args) -> int:
     device = resolve_device(args.device)
     loaded = resolve_checkpoint(args.checkpoint, device)
     prepared = []
-    for n, job in enumerate(jobs):
+    for job in jobs:
         try:
             prepared.append(prepare(job, loaded))
         except (UsageError, GestureError) as e:
             if not args.csv:
                 raise
-            raise UsageError(f"{args.csv}, job {n + 1}: {_one_line(e)}") from None
-    for p in prepared:
-        run_job(p, loaded, device, args.quiet)
-        if args.csv:
-            print(p.out)
+            raise UsageError(f"{job.where}: {_one_line(e)}") from None
+    if not args.csv:
+        run_job(prepared[0], loaded, device, args.quiet)
+        return 0
+    return run_batch(prepared, loaded, device, args)
+
+
+def run_batch(prepared: list[Prepared], loaded, device, args) -> int:
+    """Run every checked job; one failing while it runs is reported with its line and the rest still run (unless
+    --stop-on-error). stdout lists the outputs written; exit code 1 when any job failed."""
+    from .errors import Cancelled
+
+    failed = []
+    for k, p in enumerate(prepared):
+        try:
+            run_job(p, loaded, device, args.quiet)
+        except (Cancelled, KeyboardInterrupt):
+            raise
+        except Exception as e:  # a run-time failure of this job: say so, keep the others
+            failed.append(str(p.job.line))
+            print(f"gesture: error: {p.job.where}: {type(e).__name__}: {_one_line(e)} ({p.out} not written)",
+                  file=sys.stderr)
+            if args.stop_on_error:
+                rest = [str(q.job.line) for q in prepared[k + 1 :]]
+                if rest:
+                    print(f"gesture: --stop-on-error: line(s) {', '.join(rest)} not run", file=sys.stderr)
+                break
+            continue
+        print(p.out)
+    if failed:
+        print(f"gesture: {len(failed)} of {len(prepared)} job(s) failed (line(s) {', '.join(failed)}); the outputs "
+              "listed on stdout were written", file=sys.stderr)
+        return EXIT_FAILURE
     return 0
 
 

@@ -39,6 +39,7 @@ from __future__ import annotations
 
 import math
 import os
+import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -56,6 +57,7 @@ from .skeleton import Skeleton
 
 FPS = 60
 MIN_STYLE_FRAMES = 60  # one second: shorter examples carry too little of a style to encode
+MAX_STYLE_SECONDS = 60  # longer examples are cut: a minute shows a style, and memory stays bounded at any frame rate
 AUDIO_CONTEXT = 30  # frames of audio context either side of a window (0.5 s)
 SCHEDULE_ANCHOR = 8  # frames between exactly fused style embeddings inside a schedule transition
 SAMPLERS = ("ddpm", "ddim", "dpmpp")
@@ -171,11 +173,16 @@ def _resample_motion(motion: Motion, fps: float) -> Motion:
     return motion.at_frames(np.arange(n) * motion.fps / fps, fps=fps)
 
 
+class StyleTrimmed(UserWarning):
+    """A style example (or its range) longer than MAX_STYLE_SECONDS: only its first MAX_STYLE_SECONDS are used."""
+
+
 def load_style_motion(clip, frame_range=None, skeleton: Skeleton | None = None, min_frames: int = MIN_STYLE_FRAMES):
     """A style example as a 60 fps, facing-normalised Motion on the ZeroEGGS skeleton.
 
     frame_range = (start, end) in the clip's own frames, end exclusive (-1 = to the end). Raises BVHError,
-    SkeletonError or ConfigError (range outside the clip or shorter than min_frames) naming the file.
+    SkeletonError or ConfigError (range outside the clip or shorter than min_frames) naming the file; warns
+    StyleTrimmed when the example is cut to its first MAX_STYLE_SECONDS.
     """
     from .bvh import read_bvh
     from .features import normalize_facing
@@ -191,6 +198,11 @@ def load_style_motion(clip, frame_range=None, skeleton: Skeleton | None = None, 
         if not (0 <= a < b <= motion.n_frames):
             raise ConfigError(f"{where}: style range {a}..{frame_range[1]} lies outside the clip's {motion.n_frames} frames")
         motion = motion.slice(a, b)
+    keep = max(1, int(round(MAX_STYLE_SECONDS * motion.fps)))  # cut before resampling, which allocates
+    if motion.n_frames > keep:
+        warnings.warn(f"{where}: style example is {motion.n_frames / motion.fps:.1f} s long; only its first "
+                      f"{MAX_STYLE_SECONDS} s are used", StyleTrimmed, stacklevel=2)
+        motion = motion.slice(0, keep)
     motion = _resample_motion(motion, FPS)
     if motion.n_frames < min_frames:
         raise ConfigError(
@@ -381,7 +393,12 @@ def resolve_checkpoint(checkpoint, device=None):
 def resolve_device(device) -> torch.device:
     if device is None or str(device) == "cpu":
         return torch.device("cpu")
-    dev = torch.device(device)
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, TypeError):
+        raise ConfigError(f"device must be cpu, cuda or cuda:N, got {device!r}") from None
+    if dev.type not in ("cpu", "cuda"):
+        raise ConfigError(f"device must be cpu, cuda or cuda:N, got {device!r}")
     if dev.type == "cuda" and not torch.cuda.is_available():
         raise ConfigError("CUDA was requested but is not available on this machine (use --device cpu)")
     return dev
@@ -394,6 +411,32 @@ def _model_geometry(cfg) -> tuple[int, int, tuple[str, ...]]:
 
 def _diffusion_for(loaded):
     return loaded.model.diffusion
+
+
+MAX_SEED = 2**63 - 1  # torch generators take 64-bit seeds; the style and beat streams add small offsets
+MAX_TEMPERATURE = 10.0  # the style posterior's std times 10 is already far outside anything trained
+MAX_SCALE = 100.0  # guidance scales beyond this only amplify the network's error
+
+
+def check_seed(seed, what: str = "seed") -> int:
+    """A seed as an int, or ConfigError naming it: an integer from 0 to 2**63 - 1."""
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or not 0 <= seed <= MAX_SEED:
+        raise ConfigError(f"{what} must be an integer from 0 to 2**63 - 1, got {seed!r}")
+    return int(seed)
+
+
+def check_temperature(value, what: str = "temperature") -> float:
+    """The style posterior temperature as a float, or ConfigError naming it: a finite number from 0 to 10."""
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.number)) or not 0 <= value <= MAX_TEMPERATURE:
+        raise ConfigError(f"{what} must be a number from 0 (the example's mean) to {MAX_TEMPERATURE:g}, got {value!r}")
+    return float(value)
+
+
+def check_scale(value, what: str = "guidance") -> float:
+    """A classifier-free guidance scale as a float, or ConfigError naming it: a finite number from 0 to 100."""
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.number)) or not 0 <= value <= MAX_SCALE:
+        raise ConfigError(f"{what} must be a number from 0 to {MAX_SCALE:g} (1 = off), got {value!r}")
+    return float(value)
 
 
 def check_steps(sampler: str, steps, total_steps: int) -> int:
@@ -430,17 +473,17 @@ def generate_result(
     """generate() plus the per-frame features and window layout (see the module docstring)."""
     from .features import features_to_motion, motion_to_features
 
+    seed, temperature = check_seed(seed), check_temperature(temperature)
     loaded = resolve_checkpoint(checkpoint, device)
     scale = loaded.guidance_scales(guidance=guidance, audio_guidance=audio_guidance, beat_guidance=beat_guidance)
-    guidance, audio_guidance, beat_guidance = scale["guidance"], scale["audio_guidance"], scale["beat_guidance"]
+    guidance, audio_guidance, beat_guidance = (check_scale(scale[k], k) for k in ("guidance", "audio_guidance",
+                                                                                  "beat_guidance"))
     model = loaded.model
     dev = _model_device(model)
     diffusion = _diffusion_for(loaded)
     n_steps = check_steps(sampler, steps, int(diffusion.steps))
     end_t = check_end_t(loaded.end_t(end_t), int(diffusion.steps))
     retime = rhythm.check_retime(loaded.retime(retime))
-    if temperature < 0:
-        raise ConfigError(f"temperature must be >= 0, got {temperature}")
     if beat_guidance != 1.0 and not loaded.config.beat_events:
         raise ConfigError(f"beat guidance {beat_guidance} needs a model with beat events; {loaded.path or 'the given model'} "
                           "has none (ModelConfig.beat_events = false)")

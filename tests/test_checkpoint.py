@@ -247,3 +247,58 @@ def test_checkpoint_from_before_a_config_key_existed_loads_as_written(tmp_path):
     with torch.no_grad():
         want = model.eval().denoise(x, torch.tensor([300]), c)
         assert torch.equal(loaded.model.eval().denoise(x, torch.tensor([300]), c), want)
+
+
+def _edit_json(path, fn):
+    jp = json_path_for(path)
+    meta = json.loads(jp.read_text())
+    fn(meta)
+    jp.write_text(json.dumps(meta))
+
+
+@pytest.mark.parametrize("case, needle", [
+    ("deep json", "nested too deeply"),
+    ("huge config", "shape"),
+    ("stats shape", "pose normalisation: mean"),
+    ("stats std", "std has values <= 0"),
+    ("label shape", "label embeddings"),
+    ("nan weight", "NaN or infinite"),
+    ("audio stats shape", "mel audio normalisation"),
+])  # fmt: skip
+def test_broken_checkpoints_are_refused_at_load_naming_the_file(tmp_path, capsys, case, needle):
+    """Each is found when the checkpoint loads (so also by `gesture info`), with exit 2 and one line naming the file;
+    a config asking for a huge model is refused from the shapes alone, before anything that size is allocated."""
+    import resource
+
+    from gesture_core.cli import main
+
+    path, *_ = make_tiny(tmp_path / "m.safetensors")
+    if case == "deep json":
+        jp = json_path_for(path)
+        jp.write_text(jp.read_text()[:-1] + ', "x": ' + "[" * 100000 + "]" * 100000 + "}")
+    elif case == "huge config":
+        _edit_json(path, lambda m: m["config"].update(hidden=2**17, heads=2, frame_dim=2**17))  # ~100 GB of weights
+    elif case == "stats shape":
+        _edit_tensors(path, lambda t: t.update({"stats.mean": t["stats.mean"][:100]}))
+    elif case == "stats std":
+        _edit_tensors(path, lambda t: t["stats.std"].__setitem__(5, 0.0))
+    elif case == "label shape":
+        _edit_tensors(path, lambda t: t.update({"labels.embeddings": t["labels.embeddings"][:, :3].contiguous()}))
+    elif case == "nan weight":
+        _edit_tensors(path, lambda t: next(v for k, v in t.items() if k.startswith("model.") and v.is_floating_point())
+                      .view(-1).__setitem__(0, float("nan")))
+    elif case == "audio stats shape":  # the log-mel's normalisation of 7 bands, not 80
+
+        def add_mel(t):
+            t["audio_stats.mel.mean"], t["audio_stats.mel.std"] = torch.zeros(7), torch.ones(7)
+
+        _edit_tensors(path, add_mel)
+        _edit_json(path, lambda m: m.update(audio_stats=["mel"]))
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    with pytest.raises(CheckpointError, match=needle) as exc:
+        load_checkpoint(path)
+    assert str(path.name) in str(exc.value) or json_path_for(path).name in str(exc.value)
+    assert resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - rss < 2**20  # < 1 GiB (kB units)
+    assert main(["info", "--checkpoint", str(path)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and needle.split()[0] in err

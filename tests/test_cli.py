@@ -183,7 +183,7 @@ def test_batch_csv(files, capsys, tmp_path):
         p.unlink()
     csv.write_text("audio,label,out,steps\nspeech.wav,Agreement,ok.bvh,2\nspeech.wav,Nope,bad.bvh,2\n")
     rc, _, err = run(capsys, "generate", "--csv", csv, "--out-dir", out_dir, "--checkpoint", files["ckpt"], "--quiet")
-    assert rc == 2 and "job 2" in err and "Nope" in err and len(err.strip().splitlines()) == 1
+    assert rc == 2 and "line 3" in err and "Nope" in err and len(err.strip().splitlines()) == 1
     assert list(out_dir.iterdir()) == []
     csv.write_text("audio,colour,out\nspeech.wav,red,x.bvh\n")
     rc, _, err = run(capsys, "generate", "--csv", csv, "--out-dir", out_dir, "--checkpoint", files["ckpt"])
@@ -300,3 +300,142 @@ def test_python_m_entry_point(files, tmp_path):
     p = subprocess.run([sys.executable, "-m", "gesture_core", "info", "--checkpoint", files["ckpt"]],
                        capture_output=True, text=True, env=env, timeout=120)  # fmt: skip
     assert p.returncode == 0 and "parameters" in p.stdout
+
+
+# ------------------------------------------------------------------------------------- hostile or careless input
+
+
+@pytest.mark.parametrize("which", ["style", "audio", "blend", "first_pose"])
+def test_an_output_never_replaces_an_input(files, capsys, tmp_path, which):
+    """--out naming one of the job's own inputs (also through .. or a symlink) is refused before any work, and
+    the input is left as it was."""
+    import shutil
+
+    d = tmp_path / "in"
+    (d / "sub").mkdir(parents=True)
+    style, style2, audio = d / "style.bvh", d / "style2.bvh", d / "speech.npz"  # audio by content, any name
+    shutil.copy(files["style"], style)
+    shutil.copy(files["style2"], style2)
+    shutil.copy(files["wav"], audio)
+    (d / "alias.bvh").symlink_to(style2)
+    out, target = {"style": (d / "sub" / ".." / "style.bvh", style), "audio": (audio, audio),
+                   "blend": (d / "alias.bvh", style2), "first_pose": (style2, style2)}[which]  # fmt: skip
+    extra = {"blend": ["--blend", str(style2)], "first_pose": ["--first-pose", str(style2)]}.get(which, [])
+    before = target.read_bytes()
+    rc, _, err = run(capsys, "generate", "--audio", audio, "--style", style, "--out", out, "--checkpoint", files["ckpt"],
+                     "--steps", "2", "--quiet", *extra)  # fmt: skip
+    assert rc == 2 and "would be overwritten" in err and len(err.strip().splitlines()) == 1, err
+    assert target.read_bytes() == before
+
+
+def test_csv_outputs_stay_inside_out_dir_and_are_compared_as_files(files, capsys, tmp_path):
+    import shutil
+
+    d = tmp_path / "batch"
+    (d / "out" / "sub").mkdir(parents=True)
+    shutil.copy(files["wav"], d / "speech.wav")
+    shutil.copy(files["style"], d / "style.bvh")
+    csv = d / "jobs.csv"
+    for out_cell, needle in [("../../escape.bvh", "outside --out-dir"), (str(tmp_path / "abs.bvh"), "outside --out-dir"),
+                             ("../style.bvh", "outside --out-dir")]:  # fmt: skip
+        csv.write_text(f"audio,style,out,steps\nspeech.wav,style.bvh,{out_cell},2\n")
+        rc, _, err = run(capsys, "generate", "--csv", csv, "--out-dir", d / "out", "--checkpoint", files["ckpt"], "--quiet")
+        assert rc == 2 and needle in err and "line 2" in err, err
+    assert not (tmp_path / "escape.bvh").exists() and not (tmp_path / "abs.bvh").exists()
+    csv.write_text("audio,style,out,steps\nspeech.wav,style.bvh,x.bvh,2\nspeech.wav,style.bvh,sub/../x.bvh,2\n")
+    rc, _, err = run(capsys, "generate", "--csv", csv, "--out-dir", d / "out", "--checkpoint", files["ckpt"], "--quiet")
+    assert rc == 2 and "line 3: writes the same output as line 2" in err
+    csv.write_text("audio,style,out,steps\nspeech.wav,style.bvh,x.bvh,2,surplus\n")
+    rc, _, err = run(capsys, "generate", "--csv", csv, "--out-dir", d / "out", "--checkpoint", files["ckpt"], "--quiet")
+    assert rc == 2 and "line 2: 5 cells, but the header names 4" in err
+    assert list((d / "out").rglob("*.bvh")) == []
+
+
+def test_a_row_failing_at_run_time_does_not_stop_the_others(files, capsys, tmp_path, monkeypatch):
+    """Every row is checked first; one that then fails while it runs is named by its line, the other rows are
+    written, and the exit code says something failed. --stop-on-error stops there and says what did not run."""
+    import shutil
+
+    import gesture_core.cli as cli
+
+    d = tmp_path / "b"
+    (d / "out").mkdir(parents=True)
+    shutil.copy(files["wav"], d / "speech.wav")
+    csv = d / "jobs.csv"
+    csv.write_text("audio,label,out,seed,steps\n" + "".join(f"speech.wav,Agreement,r{i}.bvh,{i},2\n" for i in range(3)))
+    real = cli.run_job
+
+    def flaky(p, *a, **k):
+        if p.job.seed == 1:
+            raise RuntimeError("out of memory")
+        return real(p, *a, **k)
+
+    monkeypatch.setattr(cli, "run_job", flaky)
+    rc, out, err = run(capsys, "generate", "--csv", csv, "--out-dir", d / "out", "--checkpoint", files["ckpt"], "--quiet")
+    assert rc == 1
+    assert sorted(p.name for p in (d / "out").iterdir()) == ["r0.bvh", "r2.bvh"]
+    assert out.split() == [str(d / "out" / "r0.bvh"), str(d / "out" / "r2.bvh")]
+    assert f"{csv}, line 3: RuntimeError: out of memory" in err and "1 of 3 job(s) failed (line(s) 3)" in err
+    for p in (d / "out").iterdir():
+        p.unlink()
+    rc, out, err = run(capsys, "generate", "--csv", csv, "--out-dir", d / "out", "--checkpoint", files["ckpt"], "--quiet",
+                       "--stop-on-error")  # fmt: skip
+    assert rc == 1 and [p.name for p in (d / "out").iterdir()] == ["r0.bvh"] and "line(s) 4 not run" in err
+
+
+@pytest.mark.parametrize("flags, needle", [
+    (["--guidance", "nan"], "--guidance must be a number from 0 to 100"),
+    (["--guidance", "inf"], "--guidance must be a number"),
+    (["--audio-guidance=-inf"], "--audio-guidance must be a number"),
+    (["--temperature", "inf"], "--temperature must be a number from 0"),
+    (["--temperature", "1e30"], "--temperature must be a number from 0"),
+    (["--temperature", "nan"], "--temperature must be a number from 0"),
+    (["--seed", str(2**70)], "--seed must be an integer from 0 to 2**63 - 1"),
+    (["--seed=-1"], "--seed must be an integer from 0"),
+    (["--device", "foo"], "device must be cpu, cuda or cuda:N, got 'foo'"),
+])  # fmt: skip
+def test_numeric_flags_are_checked_before_any_work(files, capsys, tmp_path, monkeypatch, flags, needle):
+    import gesture_core.generate as gen
+
+    monkeypatch.setattr(gen, "generate_result", lambda *a, **k: pytest.fail("generation ran"))
+    out = tmp_path / "o.bvh"
+    rc, _, err = run(capsys, *gen_args(files, out, *flags))
+    assert rc == 2 and needle in err and len(err.strip().splitlines()) == 1, err
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("case", ["directory", "read-only folder", "proc"])
+def test_unwritable_outputs_are_refused_before_generation(files, capsys, tmp_path, monkeypatch, case):
+    import gesture_core.generate as gen
+
+    monkeypatch.setattr(gen, "generate_result", lambda *a, **k: pytest.fail("generation ran"))
+    if case == "directory":
+        out = tmp_path / "d.bvh"
+        out.mkdir()
+        needle = "not a regular file"
+    elif case == "read-only folder":
+        if os.geteuid() == 0:
+            pytest.skip("root writes into read-only folders")
+        ro = tmp_path / "ro"
+        ro.mkdir()
+        ro.chmod(0o500)
+        out, needle = ro / "o.bvh", "cannot write in"
+    else:
+        out, needle = Path("/proc/x.bvh"), "cannot write in"
+    rc, _, err = run(capsys, *gen_args(files, out))
+    assert rc == 2 and needle in err and len(err.strip().splitlines()) == 1, err
+
+
+def test_temp_files_are_short_and_a_killed_run_leaves_none_for_long(files, capsys, tmp_path):
+    """A 250-character output name can be written (its temporary name is short); the temporary file a killed run
+    left behind is removed by the next run that writes into the folder."""
+    out = tmp_path / ("x" * 246 + ".bvh")
+    rc, _, err = run(capsys, *gen_args(files, out))
+    assert rc == 0, err
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    stale = tmp_path / f".gesture-{dead.pid}-abcd1234.tmp.bvh"
+    stale.write_text("half a take")
+    rc, _, err = run(capsys, *gen_args(files, tmp_path / "next.bvh"))
+    assert rc == 0, err
+    assert not stale.exists() and sorted(p.name for p in tmp_path.iterdir()) == sorted([out.name, "next.bvh"])
