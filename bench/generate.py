@@ -2,7 +2,10 @@
 
 Run: .venv/bin/python bench/generate.py [--quick] [--threads N]   (N torch threads per row, default 1: on a
 2-core machine shared with anything else, 2 OpenMP threads spin at barriers and run several times slower)
-Where CUDA is present, GPU rows follow the CPU ones (the bundled model's defaults, the paper preset with dpmpp-12
+Then, as users run it: the whole `gesture generate` process on 60 s of speech with the bundled model's defaults
+(default threads, and one thread), on a quiet machine and while another process keeps every core busy, beside
+the spinning OpenMP policy that was torch's default; and the Blender add-on's Generate operator
+(bench/operator_e2e.py). Where CUDA is present, GPU rows follow the CPU ones (the bundled model's defaults, the paper preset with dpmpp-12
 and with every one of DDPM's 1000 steps); their peak memory is the GPU's (torch.cuda.max_memory_allocated).
 
 Random-weight models (speed does not depend on training), style from a stored label embedding, CPU. Preset
@@ -130,6 +133,52 @@ def child(preset: str, sampler: str, steps: int, guidance: float, audio_guidance
     }  # fmt: skip
 
 
+def busy_cores() -> subprocess.Popen:
+    """Another process that keeps every core busy (float matmuls on all threads), as Blender or a second job does."""
+    code = "import torch\nx = torch.randn(512, 512)\nwhile True:\n    x = torch.tanh(x @ x)\n"
+    return subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+
+
+def as_users_run_it() -> list[tuple[str, float]]:
+    """(case, wall seconds) of the whole `gesture generate` process for 60 s of speech, and of the add-on operator."""
+    import tempfile
+
+    import numpy as np
+    import soundfile as sf
+
+    from gesture_core.audio import load_audio
+
+    tmp = Path(tempfile.mkdtemp())
+    wav = tmp / "speech60.wav"
+    sf.write(wav, np.resize(load_audio(REPO / "examples" / "speech.wav"), int(SECONDS * 16000)), 16000)
+    cmd = [sys.executable, "-m", "gesture_core", "generate", "--audio", str(wav), "--style",
+           str(REPO / "examples" / "style_oration.bvh"), "--out", str(tmp / "take.bvh"), "--quiet"]  # fmt: skip
+    base = {k: v for k, v in os.environ.items() if k not in ("OMP_NUM_THREADS", "OMP_WAIT_POLICY", "BENCH_THREADS")}
+    cases = [("defaults, quiet machine", {}, False), ("1 thread, quiet machine", {"OMP_NUM_THREADS": "1"}, False),
+             ("defaults, cores busy", {}, True), ("1 thread, cores busy", {"OMP_NUM_THREADS": "1"}, True),
+             ("spinning OpenMP (OMP_WAIT_POLICY=ACTIVE), cores busy", {"OMP_WAIT_POLICY": "ACTIVE"}, True)]  # fmt: skip
+    out = []
+    for name, env, busy in cases:
+        other = busy_cores() if busy else None
+        try:
+            t0 = time.perf_counter()
+            subprocess.run(cmd, check=True, env={**base, **env, "PYTHONPATH": str(REPO)}, capture_output=True)
+            out.append((name, time.perf_counter() - t0))
+        finally:
+            if other is not None:
+                other.kill()
+                other.wait()
+        print(f"  done: {name}: {out[-1][1]:.1f} s", file=sys.stderr)
+    op = subprocess.run([sys.executable, str(REPO / "bench" / "operator_e2e.py")], capture_output=True, text=True,
+                        env={**base, "PYTHONPATH": str(REPO)})  # fmt: skip
+    line = next((x for x in op.stdout.splitlines() if x.startswith("whole operator")), None)
+    if line is not None:
+        out.append(("Blender Generate operator, quiet machine (bpy module)", float(line.split()[2])))
+    else:
+        print(f"operator bench failed: {op.stderr[-1000:]}", file=sys.stderr)
+    return out
+
+
 def main() -> int:
     if len(sys.argv) > 1 and sys.argv[1] == "--child":
         p, s, k, g, ag, sec, rt = sys.argv[2:9]
@@ -138,6 +187,7 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="a few rows only")
     ap.add_argument("--threads", type=int, default=1, help="torch threads per row (default 1)")
+    ap.add_argument("--no-users", action="store_true", help="skip the whole-process and add-on timings")
     args = ap.parse_args()
     import torch
 
@@ -188,6 +238,13 @@ def main() -> int:
     if fast_few:
         ok = fast_few[0]["per60"] <= 6.0
         print(f"\nfloor (fast + dpmpp-12, 60 s of audio in <= 6 s): {'PASS' if ok else 'FAIL'} ({fast_few[0]['per60']:.2f} s)")
+    if not args.no_users:
+        users = as_users_run_it()
+        print(f"\nAs users run it: 60 s of speech, the bundled model's defaults, whole process ({os.cpu_count()} CPUs)")
+        one = dict(users).get("1 thread, cores busy")
+        for name, dt in users:
+            vs = f"   {one / dt:.2f}x one thread's speed on busy cores" if one and "busy" in name else ""
+            print(f"  {name:<55} {dt:>6.1f} s  {SECONDS / dt:>5.1f}x real time{vs}")
     return 0
 
 

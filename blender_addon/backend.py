@@ -28,7 +28,10 @@ from pathlib import Path
 
 import numpy as np
 
+from gesture_core.cores import share_cpu_cores
 from gesture_core.errors import AudioError, Cancelled, CheckpointError, ConfigError, GestureError
+
+share_cpu_cores()  # before torch loads, here or in the worker process (which inherits it): Blender is busy too
 
 REQUIRED_MODULES = ("torch", "numpy", "soundfile", "librosa", "safetensors")
 PIP_HINT = "pip install torch numpy soundfile librosa safetensors"

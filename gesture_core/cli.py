@@ -575,7 +575,13 @@ def cmd_info(args) -> int:
 
 
 def main(argv=None) -> int:
+    from .cores import share_cpu_cores
     from .errors import Cancelled, GestureError
+
+    share_cpu_cores()  # before torch loads: a busy machine must not make the job slower than one thread
+    import warnings
+
+    warnings.showwarning = _note  # notes (e.g. a style example cut to its first minute): one line each
 
     try:
         args = build_parser().parse_args(argv)
@@ -595,6 +601,10 @@ def main(argv=None) -> int:
     except Exception as e:  # an internal failure: still one line, but a different exit code
         print(f"gesture: internal error: {type(e).__name__}: {_one_line(e)}", file=sys.stderr)
         return EXIT_FAILURE
+
+
+def _note(message, category, filename, lineno, file=None, line=None) -> None:
+    print(f"gesture: note: {' '.join(str(message).split())}", file=sys.stderr)
 
 
 def _one_line(e: BaseException) -> str:

@@ -439,3 +439,25 @@ def test_temp_files_are_short_and_a_killed_run_leaves_none_for_long(files, capsy
     rc, _, err = run(capsys, *gen_args(files, tmp_path / "next.bvh"))
     assert rc == 0, err
     assert not stale.exists() and sorted(p.name for p in tmp_path.iterdir()) == sorted([out.name, "next.bvh"])
+
+
+def test_the_cli_asks_openmp_to_sleep_not_spin_unless_the_user_chose():
+    """Spinning OpenMP threads made a job 5x slower than one thread when the cores were shared: `gesture` sets
+    OMP_WAIT_POLICY=PASSIVE before torch loads, and leaves a policy the user set alone."""
+    code = ("import os, sys; from gesture_core.cli import main; rc = main(['info']); "
+            "print(os.environ['OMP_WAIT_POLICY'], 'torch' in sys.modules)")  # fmt: skip
+    env = {k: v for k, v in os.environ.items() if k != "OMP_WAIT_POLICY"}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, cwd=REPO, timeout=120)
+    assert out.stdout.split()[-2:] == ["PASSIVE", "True"], out.stderr[-500:]
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env={**env, "OMP_WAIT_POLICY": "ACTIVE"},
+                         cwd=REPO, timeout=120)  # fmt: skip
+    assert out.stdout.split()[-2:] == ["ACTIVE", "True"], out.stderr[-500:]
+
+
+def test_a_long_style_example_is_cut_to_its_first_minute_with_a_note(files, capsys, tmp_path):
+    long = tmp_path / "long.bvh"
+    write_bvh(gesture_motion(61 * 60), long)
+    rc, _, err = run(capsys, "generate", "--audio", files["wav"], "--style", long, "--out", tmp_path / "o.bvh",
+                     "--checkpoint", files["ckpt"], "--steps", "2", "--quiet")  # fmt: skip
+    assert rc == 0
+    assert err.strip().splitlines() == [f"gesture: note: {long}: style example is 61.0 s long; only its first 60 s are used"]
