@@ -21,6 +21,7 @@ Silence is valid input: it gives the floor values, not NaN or -inf.
 from __future__ import annotations
 
 import os
+import stat
 import struct
 from dataclasses import dataclass
 
@@ -45,6 +46,11 @@ ENERGY_FLOOR = 1e-5  # RMS floor before the log (-100 dBFS), matching MEL_FLOOR
 # FFT method) and streams in memory linear in the length.
 RES_TYPE = "soxr_hq"
 _BLOCK = 8192  # frames per STFT block: bounds temporary memory to ~60 MB for any length
+# What a usable file holds: 4 h of speech; samples per byte beyond FLAC's most compressible (digital silence in
+# its largest blocks, ~4700); float samples within 100x full scale (they should lie in [-1, 1]).
+MAX_SECONDS = 4 * 3600
+MAX_SAMPLES_PER_BYTE = 10_000
+MAX_AMPLITUDE = 100.0
 
 _KINDS = ("mel", "energy", "mfcc", "raw", "mel_energy")
 
@@ -94,12 +100,16 @@ def _check_wave(
         raise AudioError(
             where, f"audio is too short: {n} sample(s) at {sr} Hz is less than half a frame (1/{2 * fps:g} s)"
         )
-    bad = ~np.isfinite(wave)
-    if bad.any():
-        first = int(np.argmax(bad))
-        raise AudioError(
-            where, f"contains {int(bad.sum())} NaN/inf sample(s), the first at sample {first} ({first / sr:.3f} s)"
-        )
+    if not (wave.max() <= MAX_AMPLITUDE and wave.min() >= -MAX_AMPLITUDE):  # NaN fails too
+        bad = ~np.isfinite(wave)
+        if bad.any():
+            first = int(np.argmax(bad))
+            raise AudioError(
+                where, f"contains {int(bad.sum())} NaN/inf sample(s), the first at sample {first} ({first / sr:.3f} s)"
+            )
+        first = int(np.argmax(np.abs(wave) > MAX_AMPLITUDE))
+        raise AudioError(where, f"sample {first} ({first / sr:.3f} s) is {wave[first]:.3g}: float samples should lie "
+                                f"in [-1, 1], at most +-{MAX_AMPLITUDE:g} is accepted")
     return wave
 
 
@@ -142,17 +152,35 @@ def _read_file(path) -> tuple[np.ndarray, int]:
     import soundfile as sf
 
     path = os.fspath(path)
-    if not os.path.exists(path):
-        raise AudioError(path, "file does not exist")
-    if os.path.isdir(path):
+    try:
+        st = os.stat(path)  # before opening: opening a FIFO blocks, reading /dev/zero never ends
+    except FileNotFoundError:
+        raise AudioError(path, "file does not exist") from None
+    except OSError as e:
+        raise AudioError(path, f"cannot be opened ({e.strerror or e})") from None
+    if stat.S_ISDIR(st.st_mode):
         raise AudioError(path, "is a directory, not an audio file")
-    size = os.path.getsize(path)
+    if not stat.S_ISREG(st.st_mode):
+        raise AudioError(path, "not a regular file (a device, FIFO or socket)")
+    size = st.st_size
     if size == 0:
         raise AudioError(path, "file is empty (0 bytes)")
     try:
         with sf.SoundFile(path) as f:
-            sr, declared = f.samplerate, f.frames
-            data = f.read(dtype="float32", always_2d=True)
+            sr, declared, channels = f.samplerate, f.frames, f.channels
+            if declared * channels > MAX_SAMPLES_PER_BYTE * size:
+                raise AudioError(path, f"the header declares {declared} frames x {channels} channel(s), more than "
+                                       f"its {size} bytes can hold (corrupt header?)")
+            if declared > MAX_SECONDS * max(sr, 1):
+                raise AudioError(path, f"the header declares {declared / max(sr, 1) / 3600:.1f} h of audio; at most "
+                                       f"{MAX_SECONDS // 3600} h is accepted")
+            if declared * channels <= 4 * size:  # any PCM, and FLAC of speech
+                data = f.read(dtype="float32", always_2d=True)
+            else:  # highly compressed: blocks, so memory follows what is decoded, not what the header says
+                blocks = []
+                while not blocks or len(blocks[-1]):  # the last read comes back empty
+                    blocks.append(f.read(1 << 20, dtype="float32", always_2d=True))
+                data = np.concatenate(blocks)
     except sf.LibsndfileError as e:
         msg = str(e.error_string) if hasattr(e, "error_string") else str(e)
         if "recognised" in msg or "recognized" in msg:

@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 import os
 import re
+import stat
 from pathlib import Path
 
 import numpy as np
@@ -24,12 +25,25 @@ _CHUNK = 1024  # frames per Euler-conversion batch
 _MOTION_RE = re.compile(r"^[ \t]*MOTION\b", re.MULTILINE)
 _FRAMES_RE = re.compile(r"[ \t]*Frames[ \t]*:[ \t]*(\S*)[ \t]*\r?$")
 _FRAME_TIME_RE = re.compile(r"[ \t]*Frame[ \t]+Time[ \t]*:[ \t]*(\S*)[ \t]*\r?$")
+_NUMBER_RE = re.compile(r"[+-]?(?:[0-9]+\.?[0-9]*|\.[0-9]+)(?:[eE][+-]?[0-9]+)?")  # plain decimal
+_COUNT_RE = re.compile(r"[0-9]{1,12}")  # ASCII digits only: str.isdigit() also takes '²', which int() refuses
+# Bounds on what a usable file holds: mocap needs far less, and past them the motion math overflows.
+MAX_VALUE = 1e6  # |offset|, |position| (cm: 10 km) and |angle| (degrees: ~2800 turns)
+MIN_FPS, MAX_FPS = 1.0, 1000.0
+MAX_FILE_BYTES = 200_000_000  # ~23 minutes of the 75-joint rig at 60 fps; parsing takes ~5x this in memory
 
 
 def read_bvh(path) -> Motion:
     """Read a BVH file into a Motion whose skeleton carries the file's channels and End Sites."""
     path = Path(path)
     try:
+        st = os.stat(path)  # before opening: opening a FIFO blocks, reading /dev/zero never ends
+        if stat.S_ISDIR(st.st_mode):
+            raise BVHError(path, "is a directory, not a BVH file")
+        if not stat.S_ISREG(st.st_mode):
+            raise BVHError(path, "not a regular file (a device, FIFO or socket)")
+        if st.st_size > MAX_FILE_BYTES:
+            raise BVHError(path, f"file is {st.st_size / 1e6:.0f} MB; at most {MAX_FILE_BYTES / 1e6:.0f} MB is read")
         data = path.read_bytes()
     except FileNotFoundError:
         raise BVHError(path, "file not found") from None
@@ -93,12 +107,11 @@ def _parse_hierarchy(text: str, path, motion_found: bool) -> _Hierarchy:
 
     def number(what):
         tok, line = nxt(what)
-        try:
-            v = float(tok)
-        except ValueError:
-            raise BVHError(path, f"expected a number for {what}, got {tok!r}", line) from None
-        if not math.isfinite(v):
-            raise BVHError(path, f"{what} is not finite ({tok})", line)
+        v, bad = _number(tok)
+        if bad == "non-numeric":
+            raise BVHError(path, f"expected a number for {what}, got {tok[:40]!r}", line)
+        if bad:
+            raise BVHError(path, f"{what} is {bad} ({tok[:40]}; |value| must be <= {MAX_VALUE:,.0f})", line)
         return v
 
     stack: list[tuple[str, str, int]] = []  # (kind, name, line of '{'); kind "joint" or "end"
@@ -142,7 +155,7 @@ def _parse_hierarchy(text: str, path, motion_found: bool) -> _Hierarchy:
                 h.offsets[joint_stack[-1]] = off
         elif key == "CHANNELS" and kind == "joint":
             ctok, cline = nxt("the channel count")
-            if not ctok.isdigit() or int(ctok) > 6:
+            if not _COUNT_RE.fullmatch(ctok) or int(ctok) > 6:
                 raise BVHError(path, f"CHANNELS count must be 0-6, got {ctok!r}", cline)
             chans = []
             for _ in range(int(ctok)):
@@ -187,6 +200,19 @@ def _parse_hierarchy(text: str, path, motion_found: bool) -> _Hierarchy:
 # --- motion block --------------------------------------------------------------------------------
 
 
+def _number(tok: str) -> tuple[float | None, str | None]:
+    """(value, problem or None): float() alone also takes '1_0' and non-ASCII digits, which BVH numbers are not."""
+    try:
+        v = float(tok)
+    except ValueError:
+        return None, "non-numeric"
+    if not math.isfinite(v):
+        return v, "non-finite"
+    if not _NUMBER_RE.fullmatch(tok):
+        return v, "non-numeric"
+    return v, "out of range" if abs(v) > MAX_VALUE else None
+
+
 def _header_value(line, regex, label, path, lineno):
     m = regex.match(line)
     if m is None:
@@ -201,12 +227,12 @@ def _diagnose_rows(lines, first_line, n_cols, path):
         if not toks:
             continue
         for t in toks:
-            try:
-                v = float(t)
-            except ValueError:
-                raise BVHError(path, f"non-numeric value {t[:40]!r} in frame data", first_line + i) from None
-            if not math.isfinite(v):
-                raise BVHError(path, f"non-finite value {t!r} in frame data", first_line + i)
+            bad = _number(t)[1]
+            if bad == "out of range":
+                raise BVHError(path, f"value {t} in frame data is out of range (|value| <= {MAX_VALUE:,.0f} cm or "
+                                     "degrees)", first_line + i)
+            if bad:
+                raise BVHError(path, f"{bad} value {t[:40]!r} in frame data", first_line + i)
         if len(toks) != n_cols:
             raise BVHError(
                 path, f"frame row has {len(toks)} values, the hierarchy's channels need {n_cols}", first_line + i
@@ -228,7 +254,7 @@ def _parse_rows(body: str, first_line: int, n_cols: int, path) -> np.ndarray:
         data = np.loadtxt(lines, dtype=np.float64, comments=None, ndmin=2)
     except ValueError:
         _diagnose_rows(lines, first_line, n_cols, path)
-    if data.shape[1] != n_cols or not np.isfinite(data).all():
+    if data.shape[1] != n_cols or not (data.max() <= MAX_VALUE and data.min() >= -MAX_VALUE):  # NaN fails too
         _diagnose_rows(lines, first_line, n_cols, path)
     return data
 
@@ -261,19 +287,23 @@ def parse_bvh_text(text: str, path="<memory>") -> Motion:
         raise BVHError(path, "missing 'Frames:' line after MOTION", motion_line)
     frames_line = header[0][1]
     frames_tok = _header_value(header[0][0], _FRAMES_RE, "Frames:", path, frames_line)
-    if not frames_tok.isdigit():
-        raise BVHError(path, f"'Frames:' must be a whole number, got {frames_tok!r}", frames_line)
+    if not _COUNT_RE.fullmatch(frames_tok):
+        raise BVHError(path, f"'Frames:' must be a whole number, got {frames_tok[:40]!r}", frames_line)
     n_frames = int(frames_tok)
     if len(header) < 2:
         raise BVHError(path, "missing 'Frame Time:' line after 'Frames:'", frames_line)
     ft_line = header[1][1]
     ft_tok = _header_value(header[1][0], _FRAME_TIME_RE, "Frame Time:", path, ft_line)
-    try:
-        frame_time = float(ft_tok)
-    except ValueError:
-        raise BVHError(path, f"'Frame Time:' is not a number ({ft_tok!r})", ft_line) from None
+    frame_time, bad = _number(ft_tok)
+    if bad == "non-numeric":
+        raise BVHError(path, f"'Frame Time:' is not a number ({ft_tok[:40]!r})", ft_line)
     if not (math.isfinite(frame_time) and frame_time > 0):
-        raise BVHError(path, f"'Frame Time:' must be positive, got {ft_tok}", ft_line)
+        raise BVHError(path, f"'Frame Time:' must be positive, got {ft_tok[:40]}", ft_line)
+    fps = _fps_from_frame_time(frame_time) if frame_time > 1e-9 else math.inf
+    if not MIN_FPS <= fps <= MAX_FPS:
+        raise BVHError(
+            path, f"'Frame Time: {ft_tok[:40]}' is {fps:.3g} fps; expected {MIN_FPS:g} to {MAX_FPS:g} fps", ft_line
+        )
     if n_frames == 0:
         raise BVHError(path, "the file has zero frames ('Frames: 0')", frames_line)
 
@@ -286,7 +316,7 @@ def parse_bvh_text(text: str, path="<memory>") -> Motion:
 
     skel = Skeleton(h.names, h.parents, h.offsets, h.end_sites, [tuple(c) for c in h.channels])
     positions, rotations = _channels_to_motion(skel, data)
-    return Motion(skel, _fps_from_frame_time(frame_time), positions, rotations)
+    return Motion(skel, fps, positions, rotations)
 
 
 def _fps_from_frame_time(frame_time: float) -> float:

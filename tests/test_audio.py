@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import shutil
 import subprocess
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -99,6 +100,32 @@ def _bad_directory(p):
     return p
 
 
+def _flac_declaring(p, frames, seconds=2.0):
+    """A valid noise FLAC whose STREAMINFO total-samples field (36 bits) is patched to `frames`."""
+    p = p.with_suffix(".flac")
+    sf.write(p, np.random.default_rng(0).uniform(-0.5, 0.5, int(seconds * SR)).astype(np.float32), SR, subtype="PCM_16")
+    data = bytearray(p.read_bytes())
+    assert data[:4] == b"fLaC" and data[4] & 0x7F == 0  # STREAMINFO first: bytes 18..25 end with the 36-bit count
+    field = int.from_bytes(data[18:26], "big")
+    data[18:26] = ((field >> 36 << 36) | frames).to_bytes(8, "big")
+    p.write_bytes(bytes(data))
+    return p
+
+
+def _bad_float_huge(p):
+    x = tone(440, 0.5)
+    x[5000] = 1e30
+    sf.write(p, x, SR, subtype="FLOAT")
+    return p
+
+
+def _bad_fifo(p):
+    import os
+
+    os.mkfifo(p)  # opening it would wait for a writer forever
+    return p
+
+
 BAD = {
     "missing": (_bad_missing, "does not exist"),
     "empty": (_bad_empty, "empty"),
@@ -111,9 +138,16 @@ BAD = {
     "nan": (_bad_nan, "NaN/inf"),
     "inf": (_bad_inf, "NaN/inf"),
     "directory": (_bad_directory, "directory"),
+    "flac_declares_2_32_frames": (lambda p: _flac_declaring(p, 2**32 - 1), "more than its"),
+    "flac_declares_5_hours": (lambda p: _flac_declaring(p, 5 * 3600 * SR), "at most 4 h"),
+    "flac_declares_3_hours": (lambda p: _flac_declaring(p, 3 * 3600 * SR), "truncated"),  # read in blocks
+    "float_1e30": (_bad_float_huge, "sample 5000 (0.312 s) is 1e+30"),
+    "dev_zero": (lambda p: Path("/dev/zero"), "not a regular file"),
+    "fifo": (_bad_fifo, "not a regular file"),
 }
 
 
+@pytest.mark.timeout(60)
 @pytest.mark.parametrize("case", sorted(BAD))
 def test_bad_input_raises_audio_error_naming_the_file(tmp_path, case):
     make, words = BAD[case]
@@ -137,6 +171,16 @@ def test_bad_in_memory_input():
         A.load_audio_array(np.array(["a", "b"]), SR)
     with pytest.raises(ValueError, match="n_frames"):
         A.compute_features(tone(440, 0.5), n_frames=0)
+
+
+def test_float_headroom_and_honest_flac_are_accepted(tmp_path):
+    """Float samples a little past full scale are kept as they are; a FLAC whose header is honest reads whole."""
+    sf.write(tmp_path / "hot.wav", 90 * tone(440, 0.5), SR, subtype="FLOAT")
+    assert np.abs(A.load_audio(tmp_path / "hot.wav")).max() == pytest.approx(45, rel=1e-3)
+    silence = tmp_path / "silence.flac"  # ~350 samples per byte: past the one-read ratio, read in blocks
+    sf.write(silence, np.zeros(60 * SR, np.int16), SR, subtype="PCM_16")
+    assert A.load_audio(silence).shape == (60 * SR,)
+    assert A.load_audio(_flac_declaring(tmp_path / "noise", 2 * SR)).shape == (2 * SR,)
 
 
 def test_stream_written_wav_with_placeholder_size_is_accepted(tmp_path):

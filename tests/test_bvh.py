@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import pytest
 
@@ -378,3 +380,131 @@ def test_large_file_round_trips(tmp_path):
     np.testing.assert_allclose(m2.positions[:, 0], m.positions[:, 0], atol=1e-3)
     same = np.abs(np.sum(m2.rotations * m.rotations, axis=-1))  # |<q, q'>| = 1 for the same rotation
     assert same.min() > 1 - 1e-6
+
+
+# --- unusable values and files (found by fuzzing) ------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "old, new, reason, line",
+    [
+        ("Frame Time: 0.0166667", "Frame Time: 1e-320", "expected 1 to 1000 fps", 23),
+        ("Frame Time: 0.0166667", "Frame Time: 10", "is 0.1 fps", 23),
+        ("Frame Time: 0.0166667", "Frame Time: 1e300", "expected 1 to 1000 fps", 23),
+        ("Frame Time: 0.0166667", "Frame Time: 0.0002", "is 5e+03 fps", 23),
+        ("Frame Time: 0.0166667", "Frame Time: 1_0", "not a number", 23),
+        ("Frames: 2", "Frames: \u00b2", "whole number", 22),
+        ("Frames: 2", "Frames: \u0662", "whole number", 22),
+        ("Frames: 2", "Frames: " + "9" * 5000, "whole number", 22),
+        ("Frames: 2", "Frames: -2", "whole number", 22),
+        ("CHANNELS 3 Zrotation", "CHANNELS \u2462 Zrotation", "CHANNELS count must be 0-6", 9),
+        ("CHANNELS 3 Zrotation", "CHANNELS " + "9" * 5000 + " Zrotation", "CHANNELS count must be 0-6", 9),
+        ("CHANNELS 3 Zrotation", "CHANNELS -3 Zrotation", "CHANNELS count must be 0-6", 9),
+        ("OFFSET 0 10 0", "OFFSET 0 1e300 0", "OFFSET y is out of range", 8),
+        ("OFFSET 0 10 0", "OFFSET 0 1_0 0", "expected a number for OFFSET y, got '1_0'", 8),
+        ("OFFSET 0 10 0", "OFFSET 0 \u0661 0", "expected a number", 8),
+        ("OFFSET 0 10 0", "OFFSET 0 inf 0", "OFFSET y is non-finite", 8),
+        ("1 90 3 0 0 0 90", "1 1e308 3 0 0 0 90", "value 1e308 in frame data is out of range", 24),
+        ("1 90 3 0 0 0 90", "1 90 3 0 -2e6 0 90", "out of range", 24),
+        ("1 90 3 0 0 0 90", "1 9_0 3 0 0 0 90", "non-numeric value '9_0'", 24),
+        ("1 90 3 0 0 0 90", "1 90 \u0663 0 0 0 90", "non-numeric value", 24),
+    ],
+)
+def test_error_unusable_values(tmp_path, old, new, reason, line):
+    assert old in SMALL
+    expect_error(SMALL.replace(old, new), tmp_path, reason, line)
+
+
+def test_values_at_the_bounds_are_read():
+    m = parse_bvh_text(SMALL.replace("1 90 3 0 0 0 90", "1e6 -1e6 1e-320 0 999999.5 0 90"))
+    assert m.positions[0, 0].tolist() == [1e6, -1e6, 1e-320]
+    assert parse_bvh_text(SMALL.replace("Frame Time: 0.0166667", "Frame Time: 1")).fps == 1.0
+    assert parse_bvh_text(SMALL.replace("Frame Time: 0.0166667", "Frame Time: 0.001")).fps == 1000.0
+
+
+@pytest.mark.timeout(30)
+def test_error_not_a_regular_file(tmp_path):
+    import os
+
+    fifo = tmp_path / "pipe.bvh"
+    os.mkfifo(fifo)  # opening it would wait for a writer forever
+    for path in (fifo, "/dev/zero"):  # /dev/zero would be read until memory runs out
+        with pytest.raises(BVHError, match="not a regular file") as info:
+            read_bvh(path)
+        assert info.value.path == str(path)
+    with pytest.raises(BVHError, match="is a directory"):
+        read_bvh(tmp_path)
+
+
+def test_error_file_too_large(tmp_path, monkeypatch):
+    import gesture_core.bvh as bvh
+
+    monkeypatch.setattr(bvh, "MAX_FILE_BYTES", len(SMALL) - 1)
+    expect_error(SMALL, tmp_path, "MB is read", None)
+
+
+_FUZZ_TOKENS = ["1e-320", "1e308", "-1e308", "1e300", "nan", "-inf", "\u00b2", "\u2462", "\u0663", "1_0", "9" * 5000,
+                "99999999999999", "-1", "-7", "0", "10", "0x1p3", "{", "}", "ROOT", "JOINT", "End", "Site", "MOTION",
+                "Frames:", "CHANNELS", "OFFSET", "\x00", "\r", "\x0c", "\u2028", "\xa0",
+                "1e-320", "1e6", "-999999.5", "+5", "5.", ".5", "-0", "1E3", "0.001", "1"]  # usable numbers too
+
+
+def _mutate(text: str, rng) -> str:
+    """One to three random edits: flip, insert or delete bytes; swap a token or a header value; truncate."""
+    for _ in range(int(rng.choice([1, 1, 2, 3]))):
+        i = int(rng.integers(0, len(text) + 1))
+        op = rng.choice(["flip", "insert", "delete", "token", "header", "truncate"], p=[0.15, 0.1, 0.1, 0.45, 0.15, 0.05])
+        if op == "flip":
+            text = text[:i] + chr(int(rng.integers(0, 256))) + text[i + 1 :]
+        elif op == "insert":
+            text = text[:i] + "".join(map(chr, rng.integers(0, 256, int(rng.integers(1, 8))))) + text[i:]
+        elif op == "delete":
+            text = text[:i] + text[i + int(rng.integers(1, 200)) :]
+        elif op == "truncate":
+            text = text[:i]
+        else:
+            pattern = r"\S+" if op == "token" else rng.choice([r"Frames:\s*(\S+)", r"Frame Time:\s*(\S+)"])
+            spans = [m.span(m.lastindex or 0) for m in re.finditer(pattern, text)]
+            if spans:
+                a, b = spans[int(rng.integers(len(spans)))]
+                text = text[:a] + str(rng.choice(_FUZZ_TOKENS)) + text[b:]
+    return text
+
+
+def test_fuzzed_files_give_bvh_error_or_a_motion(tmp_path):
+    """Seeded mutations of a real style take: every parse succeeds or raises BVHError, each within 10 s."""
+    import time
+    from pathlib import Path
+
+    full = (Path(__file__).resolve().parents[1] / "examples" / "style_happy.bvh").read_text()
+    head, body = full.split("MOTION\n")
+    rows = body.splitlines()[2:]
+    short = f"{head}MOTION\nFrames: 12\nFrame Time: 0.0166666667\n" + "\n".join(rows[:12]) + "\n"
+    rng = np.random.default_rng(1234)
+    path, outcomes = tmp_path / "fuzz.bvh", {"ok": 0, "error": 0}
+    for case in range(300):
+        text = _mutate(full if case % 10 == 0 else short, rng)
+        path.write_bytes(text.encode("utf-8", "surrogatepass") if rng.random() < 0.5 else text.encode("latin-1", "replace"))
+        t0 = time.perf_counter()
+        try:
+            m = read_bvh(path)
+            assert np.isfinite(m.positions).all() and np.isfinite(m.rotations).all() and 1 <= m.fps <= 1000
+            outcomes["ok"] += 1
+        except BVHError as e:
+            assert e.path == str(path)
+            outcomes["error"] += 1
+        except Exception as e:  # pragma: no cover - the failure report
+            pytest.fail(f"case {case}: {type(e).__name__}: {e}")
+        assert time.perf_counter() - t0 < 10, f"case {case} took {time.perf_counter() - t0:.1f} s"
+    assert min(outcomes.values()) >= 20, outcomes  # both outcomes were exercised
+
+
+def test_slow_style_example_is_cut_to_its_first_minute_before_resampling(tmp_path):
+    """A 1 fps take of 90 s would be 5,341 frames at 60 fps; only its first 60 s are resampled, with a warning."""
+    from gesture_core.generate import MAX_STYLE_SECONDS, StyleTrimmed, load_style_motion
+
+    m = random_motion(3, frames=90)
+    write_bvh(Motion(m.skeleton, 1.0, m.positions, m.rotations), tmp_path / "slow.bvh")
+    with pytest.warns(StyleTrimmed, match="90.0 s long; only its first 60 s are used"):
+        style = load_style_motion(tmp_path / "slow.bvh")
+    assert style.fps == 60 and style.n_frames == (MAX_STYLE_SECONDS - 1) * 60 + 1

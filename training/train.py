@@ -304,7 +304,28 @@ def save_train_state(prefix: Path, step: int, model, ema: EMA, opt, sched, cfg: 
     _atomic_write_text(prefix.with_name(prefix.name + ".train.json"), json.dumps(meta, indent=1))
 
 
+def read_latest(out: Path) -> Path:
+    """The checkpoint prefix that OUT/latest.json names; ConfigError / CheckpointError naming the file otherwise."""
+    from gesture_core.errors import CheckpointError
+
+    latest = out / "latest.json"
+    if not latest.is_file():
+        raise ConfigError(f"--resume: {latest} not found (no checkpoint in this run folder yet)")
+    try:
+        name = json.loads(latest.read_text())["prefix"]
+    except (OSError, ValueError, KeyError, TypeError) as e:  # ValueError: bad JSON or bytes
+        raise CheckpointError(latest, f"cannot read the newest checkpoint's name ({type(e).__name__}: {e})") from None
+    if not isinstance(name, str) or not name or Path(name).name != name:
+        raise CheckpointError(latest, f"'prefix' must name a checkpoint in the run folder, got {name!r}")
+    for suffix in (".train.json", ".train.safetensors"):
+        if not (out / (name + suffix)).is_file():
+            raise CheckpointError(latest, f"names checkpoint {name!r}, but {name + suffix} is not in the run folder")
+    return out / name
+
+
 def load_train_state(prefix: Path, model, ema: EMA, opt, sched) -> dict:
+    """Restore what save_train_state wrote; CheckpointError naming the file that is unreadable or does not fit."""
+    from safetensors import SafetensorError
     from safetensors.torch import load_file
 
     from gesture_core.errors import CheckpointError
@@ -313,22 +334,34 @@ def load_train_state(prefix: Path, model, ema: EMA, opt, sched) -> dict:
     jpath = prefix.with_name(prefix.name + ".train.json")
     try:
         meta = json.loads(jpath.read_text())
+        if not isinstance(meta, dict):
+            raise ValueError(f"expected a JSON object, got {type(meta).__name__}")
+    except (OSError, ValueError) as e:
+        raise CheckpointError(jpath, f"cannot read training state: {e}") from None
+    try:
         tensors = load_file(str(wpath))
-    except (OSError, json.JSONDecodeError, ValueError) as e:
+    except (SafetensorError, OSError, ValueError) as e:
         raise CheckpointError(wpath, f"cannot read training state: {e}") from None
-    model.load_state_dict({k[6:]: v for k, v in tensors.items() if k.startswith("model.")})
-    for k in ema.shadow:
-        ema.shadow[k].copy_(tensors[f"ema.{k}"])
-    state = {int(pid): {name: tensors[f"opt.{pid}.{name}"] for name in names} for pid, names in meta["opt_state_keys"].items()}
-    opt.load_state_dict({"state": state, "param_groups": meta["opt_param_groups"]})
-    sched.load_state_dict(meta["scheduler"])
-    torch.set_rng_state(tensors["rng.torch"])
-    if "rng.cuda" in tensors and torch.cuda.is_available():
-        torch.cuda.set_rng_state(tensors["rng.cuda"])
-    n = meta["rng_numpy"]
-    np.random.set_state((n[0], np.array(n[1], dtype=np.uint32), *n[2:]))
-    p = meta["rng_python"]
-    random.setstate((p[0], tuple(p[1]), p[2]))
+    try:
+        model.load_state_dict({k[6:]: v for k, v in tensors.items() if k.startswith("model.")})
+        for k in ema.shadow:
+            ema.shadow[k].copy_(tensors[f"ema.{k}"])
+        state = {int(pid): {name: tensors[f"opt.{pid}.{name}"] for name in names}
+                 for pid, names in meta["opt_state_keys"].items()}
+        opt.load_state_dict({"state": state, "param_groups": meta["opt_param_groups"]})
+        sched.load_state_dict(meta["scheduler"])
+        torch.set_rng_state(tensors["rng.torch"])
+        if "rng.cuda" in tensors and torch.cuda.is_available():
+            torch.cuda.set_rng_state(tensors["rng.cuda"])
+        n = meta["rng_numpy"]
+        np.random.set_state((n[0], np.array(n[1], dtype=np.uint32), *n[2:]))
+        p = meta["rng_python"]
+        random.setstate((p[0], tuple(p[1]), p[2]))
+        int(meta["step"])  # train() reads it next
+    except (KeyError, TypeError, ValueError, RuntimeError, IndexError, AttributeError) as e:
+        detail = " ".join(f"{type(e).__name__}: {e}".split())  # load_state_dict lists every key, over many lines
+        raise CheckpointError(prefix.with_name(prefix.name + ".train.*"), "training state does not fit this run's "
+                              f"model and config ({detail[:300]})") from None
     return meta
 
 
@@ -473,10 +506,7 @@ def train(cfg: dict, resume: bool = False, command: list[str] | None = None) -> 
 
     step = 0
     if resume:
-        latest = out / "latest.json"
-        if not latest.is_file():
-            raise ConfigError(f"--resume: {latest} not found (no checkpoint in this run folder yet)")
-        prefix = out / json.loads(latest.read_text())["prefix"]
+        prefix = read_latest(out)
         meta = load_train_state(prefix, model, ema, opt, sched)
         step = int(meta["step"])
         if master:
