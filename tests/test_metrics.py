@@ -121,3 +121,57 @@ def test_diversity_zero_for_identical_samples(rng):
     c = _clip(rng)
     assert metrics.diversity([c, c.copy()]) == 0.0
     assert metrics.diversity([c, c + 1.0]) > 0.9
+
+
+def _energy(levels, fps=60):
+    """Per-frame log RMS from (seconds, rms) pieces; rms 0 is digital silence (the feature's floor)."""
+    from gesture_core.audio import ENERGY_FLOOR
+
+    rms = np.concatenate([np.full(int(round(s * fps)), max(r, ENERGY_FLOOR)) for s, r in levels])
+    return np.log(rms)[:, None]
+
+
+def test_speech_mask_widens_speech_and_ignores_quiet_noise():
+    energy = _energy([(1.0, 0.0), (2.0, 0.1), (1.0, 0.005), (2.0, 0.1)])  # room tone at 5% of the speech: not speech
+    mask = metrics.speech_mask(energy)
+    widen = int(round(metrics.SPEECH_WIDEN_S * 60))
+    expect = np.zeros(360, bool)
+    expect[60 - widen : 180 + widen] = expect[240 - widen :] = True
+    assert np.array_equal(mask, expect)
+    assert not metrics.speech_mask(_energy([(3.0, 0.0)])).any()  # silence throughout: no speech anywhere
+
+
+def test_pause_segments_are_long_runs_between_speech():
+    energy = _energy([(1.0, 0.0), (2.0, 0.1), (2.0, 0.0), (1.0, 0.1), (1.0, 0.0), (2.0, 0.1), (3.0, 0.0)])
+    mask = metrics.speech_mask(energy)
+    w = int(round(metrics.SPEECH_WIDEN_S * 60))
+    # the 2 s gap (1.7 s after widening) is a long pause; the 1 s gap is short; lead-in and tail are not pauses
+    assert metrics.pause_segments(mask) == [(180 + w, 300 - w)]
+    assert metrics.pause_segments(mask, min_s=0.5) == [(180 + w, 300 - w), (360 + w, 420 - w)]
+
+
+def test_hand_speed_in_pauses_and_in_speech():
+    energy = _energy([(2.0, 0.1), (3.0, 0.0), (2.0, 0.1)])
+    mask = metrics.speech_mask(energy)
+    pos = np.zeros((420, 2, 3))
+    pos[:, :, 0] = np.cumsum(np.where(mask, 0.5, 0.0))[:, None]  # 30 cm/s while speaking, still in the pause
+    parts = metrics.pause_and_speech_speed(pos, energy, [0, 1])
+    assert parts["pause_n"] == 180 - 2 * int(round(metrics.SPEECH_WIDEN_S * 60))
+    assert parts["pause_sum"] / parts["pause_n"] < 0.2  # still, but for the central difference at its last frame
+    assert abs(parts["speech_sum"] / parts["speech_n"] - 30.0) < 1.0  # edges: the central difference halves
+    assert np.allclose(metrics.hand_speed(pos, [0, 1])[10:50], 30.0)
+
+
+def test_spearman_and_loglog_slope_on_known_data(rng):
+    from scipy.stats import spearmanr
+
+    x = rng.uniform(1, 100, 40)
+    assert metrics.spearman(x, np.exp(x / 30)) == 1.0 and metrics.spearman(x, -x) == -1.0
+    y = x + rng.normal(0, 30, 40)
+    assert abs(metrics.spearman(x, y) - spearmanr(x, y).statistic) < 1e-12
+    assert metrics.spearman([1, 2, 2, 3], [1, 2, 3, 4]) == spearmanr([1, 2, 2, 3], [1, 2, 3, 4]).statistic  # ties
+    assert np.isnan(metrics.spearman([1, 2], [1, 2])) and np.isnan(metrics.spearman([1, 1, 1], [1, 2, 3]))
+    assert metrics.spearman([1, 2, 3], [5, 5, 5]) == 0.0  # output that ignores its input follows none of it
+    slope, icpt = metrics.loglog_slope(x, 3 * x**0.7)
+    assert abs(slope - 0.7) < 1e-9 and abs(icpt - np.log(3)) < 1e-9
+    assert np.isnan(metrics.loglog_slope([1, 2], [0, 1])[0])  # a non-positive value has no logarithm

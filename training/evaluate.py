@@ -5,7 +5,7 @@ Usage: ``python -m training.evaluate --checkpoint C --data PREPARED_DIR --out RE
 
 ``--data`` is a folder made by ``training.prepare_zeggs`` (or a raw corpus in the published layout,
 which is prepared into ``REPORT_DIR/prepared`` first). Outputs ``report.md``, ``report.json``,
-``per_style_accuracy.png`` and ``onsets_hand_speed.png``.
+``per_style_accuracy.png``, ``onsets_hand_speed.png``, ``silence_probe.png`` and ``unseen_examples.png``.
 
 Protocol: every validation take (recorded, not mirrored) gives one test segment of ``--seconds``;
 the style example is another stretch of the same take (the paper's training setup), so the target
@@ -13,6 +13,12 @@ style is the example's style. Shuffled audio pairs each segment's style example 
 audio and is scored against the segment's own audio onsets; shuffled style pairs the segment's audio
 with an example from a take of a different style. The style classifier and the FGD autoencoder are
 trained on ground-truth clips of the training split only.
+
+What a user sees, measured on the network's output as sampled (before any retiming, which gets rows of its own):
+rest in pauses (hand speed in pauses of at least 1.5 s over hand speed in speech, beside ground truth's), a silence
+probe (held-out speech with 6 s of silence spliced in), following unseen style examples (stretched and scaled
+ground truth and an arm-led generator, ``training.unseen_styles``: generated hand speed against the example's), and
+the beat gain over shuffled audio without retiming; a targets section says which of these pass.
 """
 
 from __future__ import annotations
@@ -30,6 +36,10 @@ from training import metrics
 
 STYLE_WINDOW = 300  # frames per classified clip (5 s)
 EXAMPLE_FRAMES = 360  # style example length (6 s, inside the paper's 256-512 range... longer is allowed)
+PROBE_SILENCE_S = 6.0  # silence spliced between the probe's two sentences
+PROBE_SENTENCE_S = 4.0  # speech before and after it (cut at the quietest frame near this length)
+PROBE_TAKES = 4  # default takes probed
+UNSEEN_EXAMPLES = 24  # default unseen style examples
 
 
 def _load_prepared(data: Path, out: Path) -> tuple[Path, dict]:
@@ -132,7 +142,9 @@ def _joint_ids(skeleton, names) -> list[int]:
 def evaluate(checkpoint, data, out, seconds: float = 10.0, max_clips: int | None = None, seeds: int = 3,
              sampler: str = "dpmpp", steps: int | None = None, guidance: float | None = None, fgd_steps: int = 1500,
              log=print, audio_guidance: float | None = None, style_samples: int = 1, temperature: float = 1.0,
-             beat_guidance: float | None = None, end_t: int | None = None, retime: float | None = None) -> dict:
+             beat_guidance: float | None = None, end_t: int | None = None, retime: float | None = None,
+             probe_takes: int = PROBE_TAKES, unseen_examples: int = UNSEEN_EXAMPLES,
+             example_seconds: float = EXAMPLE_FRAMES / 60) -> dict:
     """Run the whole protocol; writes the report files into ``out`` and returns the report dict.
 
     style_samples > 1: the model row's style accuracy is the mean over that many samples per clip (seeds
@@ -141,9 +153,13 @@ def evaluate(checkpoint, data, out, seconds: float = 10.0, max_clips: int | None
     scales left as None are the checkpoint's recommended ones (what `gesture generate` uses); the report records
     the scales used. retime (s): the generator's retiming of stroke ends onto the speech (None = the checkpoint's);
     with it on, rows "model, not retimed" and "shuffled audio, not retimed" show the same samples as sampled, so the
-    network's own timing stays in view."""
+    network's own timing stays in view. probe_takes: validation takes given the silence probe; unseen_examples: style
+    examples no training take resembles, each example_seconds long (0 skips either)."""
     if style_samples < 1:
         raise ConfigError(f"style_samples must be >= 1, got {style_samples}")
+    if probe_takes < 0 or unseen_examples < 0 or example_seconds * metrics.FPS < 60:
+        raise ConfigError(f"probe_takes and unseen_examples must be >= 0 and example_seconds >= 1, got {probe_takes}, "
+                          f"{unseen_examples}, {example_seconds}")
     from gesture_core.checkpoint import load_checkpoint
     from gesture_core.generate import StyleSpec, generate_result
     from gesture_core.rhythm import check_retime
@@ -213,6 +229,8 @@ def evaluate(checkpoint, data, out, seconds: float = 10.0, max_clips: int | None
         names += ["model, not retimed", "shuffled audio, not retimed"]
     rows = {name: {"positions": [], "example_label": [], "take_label": [], "onsets": []} for name in names}
     onsets = [metrics.onset_times_from_mel(corpus.audio_of(t, a, b).mel) for t, (a, b), _ in segs]
+    energies = [np.asarray(corpus.audio["energy"][t["audio_start"] + a : t["audio_start"] + b]) for t, (a, b), _ in segs]
+    as_sampled = "model, not retimed" if retime > 0 else "model"  # the network's own output
     per_clip = []
     drawn = []  # the model row's drawn stroke ends per clip (s), with beat events
     diversity_scores = []
@@ -282,8 +300,8 @@ def evaluate(checkpoint, data, out, seconds: float = 10.0, max_clips: int | None
         }
     report["beat_gain_over_shuffled_audio"] = _paired_gain(report["rows"], "model", "shuffled audio")
     report["beat_gain_over_other_audio_gt"] = _paired_gain(report["rows"], "ground truth", "ground truth, other audio")
-    report["beat_gain_not_retimed"] = _paired_gain(report["rows"], "model, not retimed", "shuffled audio, not retimed") \
-        if retime > 0 else None
+    report["beat_gain_not_retimed"] = _paired_gain(report["rows"], as_sampled,
+                                                   "shuffled audio, not retimed" if retime > 0 else "shuffled audio")
     report["beat_events"] = _beat_events(drawn, onsets, audio_perm, rows["model"]["positions"], hand_ids) \
         if loaded.config.beat_events else None
     report["rows"]["model"]["diversity"] = float(np.mean(diversity_scores)) if diversity_scores else None
@@ -298,9 +316,178 @@ def evaluate(checkpoint, data, out, seconds: float = 10.0, max_clips: int | None
     report["style_samples"] = style_samples
     gt_acc = report["rows"]["ground truth"]["style_accuracy"]
     report["style_accuracy_ratio"] = report["rows"]["model"]["style_accuracy"] / gt_acc if gt_acc > 0 else None
+    report["as_sampled_row"] = as_sampled
+    post = {"model, retimed": rows["model"]["positions"]} if retime > 0 else {}
+    report["rest_in_silence"] = _rest_in_silence(
+        energies, {"ground truth": valid_gt, "model": rows[as_sampled]["positions"], **post}, hand_ids)
+    log(f"silence probe on {probe_takes} takes, {unseen_examples} unseen examples, {time.time() - t0:.0f} s elapsed")
+    report["silence_probe"], traces = _silence_probe(corpus, segs, generated, probe_takes, hand_ids)
+    report["unseen_examples"] = _unseen(corpus, segs, generated, unseen_examples, example_seconds, hand_ids)
+    report["targets"] = _targets(report)
     report["seconds"] = time.time() - t0
-    _write(report, per_clip, corpus.labels, out, hand_ids)
+    _write(report, per_clip, corpus.labels, out, hand_ids, traces)
     return report
+
+
+def _as_sampled(r):
+    """(motion as the network sampled it, the retimed motion or None): a GenerationResult's two outputs."""
+    return (r.sampled, r.motion) if r.sampled is not None else (r.motion, None)
+
+
+def _ratio(num, den):
+    return num / den if num is not None and den else None
+
+
+def _rest_in_silence(energies, positions: dict, hand_ids) -> dict:
+    """Hand speed in long pauses over hand speed in speech, pooled frame-weighted over the clips that have a long
+    pause, for each named set of clips (same clips, same audio)."""
+    with_pause = [i for i, e in enumerate(energies) if metrics.pause_segments(metrics.speech_mask(e))]
+    out = {"n_clips": len(with_pause), "pause_s": 0.0, "rows": {}}
+    for name, pos in positions.items():
+        parts = [metrics.pause_and_speech_speed(pos[i], energies[i], hand_ids) for i in with_pause]
+        speech = sum(p["speech_sum"] for p in parts) / max(1, sum(p["speech_n"] for p in parts)) if parts else None
+        pause = sum(p["pause_sum"] for p in parts) / max(1, sum(p["pause_n"] for p in parts)) if parts else None
+        out["pause_s"] = sum(p["pause_n"] for p in parts) / metrics.FPS
+        out["rows"][name] = {"speech": speech, "pause": pause, "ratio": _ratio(pause, speech)}
+    out["model_over_ground_truth"] = _ratio(out["rows"]["model"]["ratio"], out["rows"]["ground truth"]["ratio"])
+    return out
+
+
+def probe_audio(wave: np.ndarray, energy: np.ndarray, sentence_s: float = PROBE_SENTENCE_S,
+                silence_s: float = PROBE_SILENCE_S) -> tuple[np.ndarray, tuple[int, int]]:
+    """(16 kHz wave, [a, b) frames of the silence): the take's first ~sentence_s of speech, silence_s of zeros, the
+    next ~sentence_s. Each cut is the quietest frame within 0.5 s of its length, so no word is cut in half."""
+    from gesture_core.audio import SAMPLE_RATE
+
+    fps, e = metrics.FPS, np.asarray(energy, np.float64).reshape(len(energy), -1)[:, 0]
+    n = min(len(e), int(len(wave) * fps / SAMPLE_RATE))
+
+    def quiet(target: float, lo: int) -> int:
+        t = int(round(min(target * fps, n)))
+        if t >= n:
+            return n
+        a, b = max(lo, t - fps // 2), min(n, t + fps // 2 + 1)
+        return a + int(np.argmin(e[a:b])) if b > a else t
+
+    c1 = quiet(min(sentence_s, n / fps / 2), fps // 2)
+    c2 = quiet(c1 / fps + sentence_s, c1 + fps)
+    s1, s2 = (int(round(c * SAMPLE_RATE / fps)) for c in (c1, c2))
+    gap = int(round(silence_s * fps))
+    out = np.concatenate([wave[:s1], np.zeros(int(round(silence_s * SAMPLE_RATE)), np.float32), wave[s1:s2]])
+    return out.astype(np.float32), (c1, c1 + gap)
+
+
+def _silence_probe(corpus, segs, generated, n_takes: int, hand_ids) -> tuple[dict, list]:
+    """Generate for n_takes validation takes' speech with 6 s of silence spliced in (the take's own example); hand
+    speed in the silence (outside the speech mask) and in speech, as sampled and, when retimed, after it."""
+    import dataclasses
+
+    from gesture_core.audio import compute_features
+
+    if n_takes == 0:
+        return {"skipped": "not asked for (--probe-takes 0)"}, []
+    if corpus.wave is None:
+        return {"skipped": "the corpus has no wave.npy (prepared before waveforms were stored); re-prepare it"}, []
+    takes, seen = [], set()
+    for t, _, ex in segs:
+        if id(t) not in seen and len(takes) < n_takes:
+            seen.add(id(t))
+            takes.append((t, ex))
+    per, traces, pooled = [], [], {}
+    for k, (t, (c, d)) in enumerate(takes):
+        wave = np.asarray(corpus.wave[t["wave_start"] : t["wave_end"]])
+        energy = np.asarray(corpus.audio["energy"][t["audio_start"] : t["audio_end"]])
+        probe, (g0, g1) = probe_audio(wave, energy)
+        feats = compute_features(probe)
+        feats = dataclasses.replace(feats, wave=probe)
+        speech = metrics.speech_mask(feats.energy)
+        silence = np.zeros(len(speech), bool)
+        silence[g0:g1] = True
+        silence &= ~speech
+        sampled, retimed = _as_sampled(generated(feats, corpus.motion_of(t, c, d), 50000 + k))
+        row = {"take": t["name"], "style": t["style"], "silence_s": float(silence.sum() / metrics.FPS)}
+        speeds = {}
+        for name, m in (("model", sampled), ("model, retimed", retimed)):
+            if m is None:
+                continue
+            v = metrics.hand_speed(m.world()[1][: len(speech)], hand_ids)
+            speeds[name] = v
+            row[name] = {"speech": float(v[speech].mean()), "silence": float(v[silence].mean()),
+                         "ratio": float(v[silence].mean() / v[speech].mean())}
+            acc = pooled.setdefault(name, [0.0, 0, 0.0, 0])
+            acc[:] = [acc[0] + v[speech].sum(), acc[1] + speech.sum(), acc[2] + v[silence].sum(), acc[3] + silence.sum()]
+        per.append(row)
+        if k < 2:
+            traces.append({"take": t["name"], "style": t["style"], "energy": feats.energy[:, 0], "gap": (g0, g1),
+                           "speech": speech, **speeds})
+    out = {"n_probes": len(per), "silence_s": PROBE_SILENCE_S, "per_probe": per}
+    for name, (ss, sn, qs, qn) in pooled.items():
+        out[name] = {"speech": ss / sn, "silence": qs / qn, "ratio": (qs / qn) / (ss / sn)}
+    return out, traces
+
+
+def _unseen(corpus, segs, generated, n: int, seconds: float, hand_ids) -> dict:
+    """Generate one validation segment's speech with each unseen example (one seed for all, so only the style
+    changes); Spearman and log-log slope of generated against example hand speed."""
+    from training.unseen_styles import unseen_examples
+
+    if n == 0:
+        return {"skipped": "not asked for (--unseen-examples 0)"}
+    t0, (a, b), _ = segs[0]
+    audio = corpus.audio_of(t0, a, b)
+    takes = list({id(t): t for t, _, _ in segs}.values())
+    examples = unseen_examples([corpus.motion_of(t, 0, corpus.length(t)) for t in takes], n, seconds)
+    rows = []
+    for ex in examples:
+        sampled, retimed = _as_sampled(generated(audio, ex.motion, 70000))
+        row = {"name": ex.name, "family": ex.family,
+               "example": float(metrics.hand_speed(ex.motion.world()[1], hand_ids).mean()),
+               "model": float(metrics.hand_speed(sampled.world()[1], hand_ids).mean())}
+        if retimed is not None:
+            row["model, retimed"] = float(metrics.hand_speed(retimed.world()[1], hand_ids).mean())
+        rows.append(row)
+
+    def fit(sel, key="model") -> dict:
+        x, y = [r["example"] for r in sel], [r[key] for r in sel]
+        slope, icpt = metrics.loglog_slope(x, y)
+        return {"n": len(sel), "spearman": metrics.spearman(x, y), "slope": slope, "intercept": icpt,
+                "example_span": float(max(x) / min(x)) if x else None}
+
+    out = {"audio": f"{t0['name']} [{a}, {b})", "example_seconds": seconds, "examples": rows, "model": fit(rows),
+           "per_family": {f: fit([r for r in rows if r["family"] == f]) for f in sorted({r["family"] for r in rows})}}
+    if rows and "model, retimed" in rows[0]:
+        out["model, retimed"] = fit(rows, "model, retimed")
+    return out
+
+
+def _targets(report: dict) -> list[dict]:
+    """Each target with its measured value (the network as sampled), its threshold and whether it passes (None:
+    not measured)."""
+    rows, gt = report["rows"], report["rows"]["ground truth"]
+    sampled = rows[report["as_sampled_row"]]
+    probe, unseen, d = report["silence_probe"], report["unseen_examples"], report["beat_gain_not_retimed"]
+    fit = unseen.get("model", {})
+    z = d["mean"] / d["se"] if d["se"] and np.isfinite(d["se"]) and d["se"] > 0 else None
+
+    def target(name, value, threshold, ok):
+        value = None if value is None or not np.isfinite(value) else float(value)
+        return {"target": name, "value": value, "threshold": threshold, "pass": None if value is None else bool(ok(value))}
+
+    return [
+        target("(a) rest in pauses: model's pause/speech hand-speed ratio over ground truth's",
+               report["rest_in_silence"]["model_over_ground_truth"], "within 1.3x", lambda v: 1 / 1.3 <= v <= 1.3),
+        target("(b) silence probe: hand speed in the silence over in speech", probe.get("model", {}).get("ratio"),
+               "<= 0.5", lambda v: v <= 0.5),
+        target("(c) unseen examples: Spearman, generated vs example hand speed", fit.get("spearman"), ">= 0.8",
+               lambda v: v >= 0.8),
+        target("(c) unseen examples: log-log slope", fit.get("slope"), ">= 0.5", lambda v: v >= 0.5),
+        target("(d) beat gain over shuffled audio, not retimed (standard errors)", z, ">= 3", lambda v: v >= 3),
+        target("style accuracy over ground truth's", _ratio(sampled["style_accuracy"], gt["style_accuracy"]),
+               ">= 0.8", lambda v: v >= 0.8),
+        target("FGD over the floor", _ratio(sampled["fgd"], report["fgd_floor_valid_vs_train"]), "<= 1.2",
+               lambda v: v <= 1.2),
+        target("jitter over ground truth's", _ratio(sampled["jitter"], gt["jitter"]), "<= 1.5", lambda v: v <= 1.5),
+    ]
 
 
 def _beat_events(drawn, onsets, audio_perm, positions, hand_ids) -> dict:
@@ -336,7 +523,7 @@ def _per_style(preds, targets, labels) -> dict:
     return out
 
 
-def _write(report: dict, per_clip: list, labels: list, out: Path, hand_ids: list[int]) -> None:
+def _write(report: dict, per_clip: list, labels: list, out: Path, hand_ids: list[int], traces=()) -> None:
     cols = [("fgd", "FGD"), ("beat_alignment", "beat align."), ("style_accuracy", "style acc. (example)"),
             ("style_accuracy_vs_take", "style acc. (take)"), ("stroke_ends_per_s", "stroke ends /s"),
             ("jitter", "jitter cm/s^3"),
@@ -375,10 +562,126 @@ def _write(report: dict, per_clip: list, labels: list, out: Path, hand_ids: list
               "- Style accuracy (example): a classifier trained on training-split ground truth labels each clip; "
               "the target is the style of the example given. (take): target is the style of the take whose audio is used.",
               f"- Took {report['seconds']:.0f} s.", "", "![per-style accuracy](per_style_accuracy.png)",
-              "", "![onsets over hand speed](onsets_hand_speed.png)", ""]
+              "", "![onsets over hand speed](onsets_hand_speed.png)", "", *_user_lines(report), "",
+              *_target_lines(report["targets"])]
     (out / "report.md").write_text("\n".join(lines))
     (out / "report.json").write_text(json.dumps(report, indent=1))
     _plots(report, per_clip, out, hand_ids)
+    _user_plots(report, traces, out)
+
+
+def _f(v, fmt=".3f") -> str:
+    return "n/a" if v is None or not np.isfinite(v) else format(v, fmt)
+
+
+def _user_lines(report: dict) -> list[str]:
+    """The 'what a user sees' section: rest in pauses, the silence probe, unseen examples, beat gain as sampled."""
+    rest, probe, un, d = (report[k] for k in ("rest_in_silence", "silence_probe", "unseen_examples",
+                                              "beat_gain_not_retimed"))
+    lines = ["## What a user sees", "",
+             f"Measured on the network's output as sampled (row '{report['as_sampled_row']}'); 'model, retimed' rows "
+             "show the retiming post-process on top and count toward no target. Speech: frames whose RMS exceeds "
+             f"{metrics.SPEECH_REL:.0%} of the clip's 95th-percentile RMS, widened by {metrics.SPEECH_WIDEN_S} s each "
+             f"side; a long pause: at least {metrics.LONG_PAUSE_S} s of non-speech between speech. Hand speed: mean "
+             "speed of the hands and forearms (cm/s).", "",
+             f"### (a) Rest in pauses ({rest['n_clips']} test clip(s) with a long pause, {rest['pause_s']:.1f} s of "
+             "pause)", ""]
+    if rest["n_clips"] == 0:
+        lines += [f"n/a: no test clip's speech pauses for {metrics.LONG_PAUSE_S} s or more.", ""]
+    else:
+        lines += ["| condition | hand speed in speech | in long pauses | pause / speech |", "| --- | --- | --- | --- |"]
+        lines += [f"| {k} | {_f(r['speech'], '.2f')} | {_f(r['pause'], '.2f')} | {_f(r['ratio'])} |"
+                  for k, r in rest["rows"].items()]
+        lines += ["", f"Model's ratio over ground truth's: {_f(rest['model_over_ground_truth'], '.2f')}x", ""]
+    lines += [f"### (b) Silence probe ({PROBE_SILENCE_S:.0f} s of silence spliced between two sentences of a held-out take)", ""]
+    if "skipped" in probe:
+        lines += [f"skipped: {probe['skipped']}", ""]
+    else:
+        names = [k for k in ("model", "model, retimed") if k in probe]
+        lines += ["| take | " + " | ".join(f"{k}: speech / silence (cm/s), ratio" for k in names) + " |",
+                  "| --- | " + " | ".join("---" for _ in names) + " |"]
+        for r in probe["per_probe"] + [{"take": "**pooled**", **{k: probe[k] for k in names}}]:
+            lines.append(f"| {r['take']} | " + " | ".join(
+                f"{r[k]['speech']:.2f} / {r[k]['silence']:.2f}, {r[k]['ratio']:.3f}" for k in names) + " |")
+        gt = rest["rows"].get("ground truth", {}).get("ratio") if rest["n_clips"] else None
+        lines += ["", f"Ground truth's pause / speech ratio in (a), for reference: {_f(gt)}",
+                  "", "![silence probe](silence_probe.png)", ""]
+    lines += ["### (c) Following an unseen example", ""]
+    if "skipped" in un:
+        lines += [f"skipped: {un['skipped']}", ""]
+    else:
+        fits = [("model (all)", un["model"])] + [(f"model ({k})", v) for k, v in un["per_family"].items()]
+        if "model, retimed" in un:
+            fits.append(("model, retimed (all)", un["model, retimed"]))
+        lines += [f"{un['model']['n']} examples of {un['example_seconds']:.0f} s (stretched/scaled ground truth and "
+                  f"the arm-led generator, spanning {_f(un['model']['example_span'], '.0f')}x in hand speed), each "
+                  f"generated on {un['audio']} with one seed.", "",
+                  "| examples | n | Spearman | log-log slope |", "| --- | --- | --- | --- |"]
+        lines += [f"| {k} | {v['n']} | {_f(v['spearman'])} | {_f(v['slope'])} |" for k, v in fits]
+        lines += ["", "![generated vs example hand speed](unseen_examples.png)", ""]
+    z = d["mean"] / d["se"] if d["se"] and np.isfinite(d["se"]) and d["se"] > 0 else float("nan")
+    lines += ["### (d) Beat alignment as sampled", "",
+              f"{report['as_sampled_row']} minus shuffled audio{', not retimed' if report.get('retime') else ''} "
+              f"(paired over clips): {d['mean']:+.3f} +- {d['se']:.3f}, {_f(z, '+.1f')} se", ""]
+    return lines
+
+
+def _target_lines(targets: list[dict]) -> list[str]:
+    lines = ["## Targets (the network as sampled)", "", "| target | measured | threshold | result |",
+             "| --- | --- | --- | --- |"]
+    for t in targets:
+        verdict = "n/a" if t["pass"] is None else "PASS" if t["pass"] else "FAIL"
+        lines.append(f"| {t['target']} | {_f(t['value'])} | {t['threshold']} | {verdict} |")
+    return lines + [""]
+
+
+def _user_plots(report: dict, traces: list, out: Path) -> None:
+    """silence_probe.png (hand speed over time with the speech's energy) and unseen_examples.png (log axes)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    if traces:
+        fig, axes = plt.subplots(len(traces), 1, figsize=(10, 2.6 * len(traces)), squeeze=False)
+        for ax, tr in zip(axes[:, 0], traces):
+            t = np.arange(len(tr["energy"])) / metrics.FPS
+            ax.axvspan(tr["gap"][0] / metrics.FPS, tr["gap"][1] / metrics.FPS, color="0.9", label="spliced silence")
+            for name, color, label in (("model", "tab:blue", "as sampled"), ("model, retimed", "tab:orange", "retimed")):
+                if name in tr:
+                    ax.plot(t, tr[name], lw=1, color=color, label=f"hand speed, {label}")
+            ax.set_ylabel("cm/s")
+            ax2 = ax.twinx()
+            ax2.plot(t, tr["energy"], lw=0.6, color="tab:green", alpha=0.7)
+            ax2.set_ylabel("log RMS", color="tab:green")
+            ax.set_title(f"silence probe: {tr['take']} ({tr['style']}); green = speech energy", fontsize=9)
+            ax.legend(fontsize=7, loc="upper right")
+        axes[-1, 0].set_xlabel("seconds")
+        fig.tight_layout()
+        fig.savefig(out / "silence_probe.png", dpi=110)
+        plt.close(fig)
+    un = report["unseen_examples"]
+    if "skipped" not in un and un["examples"]:
+        fig, ax = plt.subplots(figsize=(5.5, 4.5))
+        for fam, marker in (("stretched", "o"), ("arm-led", "s")):
+            pts = [(r["example"], r["model"]) for r in un["examples"] if r["family"] == fam]
+            if pts:
+                ax.scatter(*zip(*pts), marker=marker, s=18, label=fam)
+        x = np.array([r["example"] for r in un["examples"]])
+        fit = un["model"]
+        if np.isfinite(fit["slope"]):
+            xs = np.geomspace(x.min(), x.max(), 20)
+            ax.plot(xs, np.exp(fit["intercept"]) * xs ** fit["slope"], "k-", lw=1, label=f"fit, slope {fit['slope']:.2f}")
+        ax.plot([x.min(), x.max()], [x.min(), x.max()], "k:", lw=0.8, label="generated = example")
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_xlabel("example hand speed (cm/s)")
+        ax.set_ylabel("generated hand speed, as sampled (cm/s)")
+        ax.set_title(f"unseen examples: Spearman {_f(fit['spearman'], '.2f')}", fontsize=9)
+        ax.legend(fontsize=7)
+        fig.tight_layout()
+        fig.savefig(out / "unseen_examples.png", dpi=110)
+        plt.close(fig)
 
 
 def _samples_line(row: dict) -> list[str]:
@@ -475,17 +778,27 @@ def main(argv=None) -> int:
     ap.add_argument("--fgd-steps", type=int, default=1500)
     ap.add_argument("--style-samples", type=int, default=1,
                     help="samples per clip for the model's style accuracy (its seed-to-seed spread is large)")
+    ap.add_argument("--probe-takes", type=int, default=PROBE_TAKES,
+                    help="validation takes given the silence probe (one generation each, ~14 s; 0 = skip)")
+    ap.add_argument("--unseen-examples", type=int, default=UNSEEN_EXAMPLES,
+                    help="unseen style examples (one generation each of a --seconds segment; 0 = skip)")
+    ap.add_argument("--example-seconds", type=float, default=EXAMPLE_FRAMES / 60,
+                    help="length of each unseen style example")
     args = ap.parse_args(argv)
     try:
         report = evaluate(args.checkpoint, args.data, args.out, args.seconds, args.max_clips, args.seeds,
                           args.sampler, args.steps, args.guidance, args.fgd_steps, audio_guidance=args.audio_guidance,
                           style_samples=args.style_samples, temperature=args.temperature,
-                          beat_guidance=args.beat_guidance, end_t=args.end_t, retime=args.retime)
+                          beat_guidance=args.beat_guidance, end_t=args.end_t, retime=args.retime,
+                          probe_takes=args.probe_takes, unseen_examples=args.unseen_examples,
+                          example_seconds=args.example_seconds)
     except GestureError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     print((Path(args.out) / "report.md").read_text())
     print(f"style accuracy ratio {report['style_accuracy_ratio']}")
+    failed = [t["target"] for t in report["targets"] if t["pass"] is False]
+    print(f"targets: {sum(t['pass'] is True for t in report['targets'])} pass, {len(failed)} fail")
     return 0
 
 

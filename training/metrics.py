@@ -1,4 +1,4 @@
-"""Numerical gesture metrics: FGD, beat alignment, diversity, style accuracy, jitter, foot sliding.
+"""Numerical gesture metrics: FGD, beat alignment, diversity, style accuracy, jitter, foot sliding, rest in pauses.
 
 Every metric takes world joint positions (F, J, 3) in cm at 60 fps (from ``Motion.world()``), so
 ground truth, generated motion and ablations are measured by exactly the same code.
@@ -26,6 +26,9 @@ BEAT_SIGMA_S = 0.1  # tolerance of the beat-alignment kernel, seconds (as in AIS
 FGD_WINDOW = 60  # frames per autoencoder window (GENEA numerical evaluation)
 FGD_LATENT = 32
 FOOT_JOINTS = ("RightToeBase", "LeftToeBase", "RightFoot", "LeftFoot")
+SPEECH_REL = 0.10  # speech: frame RMS above this fraction of the clip's 95th-percentile RMS...
+SPEECH_WIDEN_S = 0.15  # ...widened by this much on each side
+LONG_PAUSE_S = 1.5  # a pause at least this long is long: the hands should be back at rest
 
 
 def root_relative(positions: np.ndarray, root_index: int = 0) -> np.ndarray:
@@ -45,6 +48,77 @@ def beat_alignment(audio_onsets: np.ndarray, motion_beats: np.ndarray, sigma: fl
         return 0.0
     d = np.abs(np.asarray(motion_beats)[:, None] - np.asarray(audio_onsets)[None, :]).min(axis=1)
     return float(np.mean(np.exp(-(d**2) / (2 * sigma**2))))
+
+
+# ---------------------------------------------------------------- speech, pauses and rest
+
+
+def speech_mask(energy: np.ndarray, fps: float = FPS, rel: float = SPEECH_REL, widen_s: float = SPEECH_WIDEN_S) -> np.ndarray:
+    """(F,) bool from per-frame log RMS (AudioFeatures.energy): RMS above ``rel`` of the clip's 95th percentile,
+    widened by ``widen_s`` each side. The one definition of speech every pause and silence metric uses."""
+    from gesture_core.audio import ENERGY_FLOOR
+
+    rms = np.exp(np.asarray(energy, dtype=np.float64).reshape(len(energy), -1)[:, 0])
+    if len(rms) == 0:
+        return np.zeros(0, bool)
+    mask = rms > max(rel * np.percentile(rms, 95), 2 * ENERGY_FLOOR)  # digital silence is never speech
+    w = int(round(widen_s * fps))
+    if w and mask.any():
+        mask = np.convolve(mask.astype(np.float64), np.ones(2 * w + 1), mode="same") > 0.5
+    return mask
+
+
+def pause_segments(mask: np.ndarray, fps: float = FPS, min_s: float = LONG_PAUSE_S) -> list[tuple[int, int]]:
+    """[a, b) frame runs of non-speech at least ``min_s`` long with speech on both sides (a clip's lead-in and tail
+    are not pauses: nothing says the speaker was talking around them)."""
+    m = np.asarray(mask, bool)
+    edges = np.flatnonzero(np.diff(np.concatenate([[1], m.astype(np.int8), [1]])))
+    return [(int(a), int(b)) for a, b in zip(edges[::2], edges[1::2])
+            if a > 0 and b < len(m) and b - a >= min_s * fps]
+
+
+def hand_speed(positions: np.ndarray, hand_ids: list[int], fps: float = FPS) -> np.ndarray:
+    """(F,) mean speed (cm/s) of the hand/forearm joints: what a viewer reads as how lively the gesturing is."""
+    return joint_speed(positions, fps)[:, hand_ids].mean(axis=1)
+
+
+def pause_and_speech_speed(positions: np.ndarray, energy: np.ndarray, hand_ids: list[int],
+                           fps: float = FPS) -> dict:
+    """Hand speed summed and counted over the clip's speech frames and its long-pause frames, so clips can be pooled
+    frame-weighted: {"speech_sum", "speech_n", "pause_sum", "pause_n"}."""
+    n = min(len(positions), len(energy))
+    speed, mask = hand_speed(positions[:n], hand_ids, fps), speech_mask(energy[:n], fps)
+    pause = np.zeros(n, bool)
+    for a, b in pause_segments(mask, fps):
+        pause[a:b] = True
+    return {"speech_sum": float(speed[mask].sum()), "speech_n": int(mask.sum()),
+            "pause_sum": float(speed[pause].sum()), "pause_n": int(pause.sum())}
+
+
+# ---------------------------------------------------------------- rank and power-law fits
+
+
+def spearman(x, y) -> float:
+    """Spearman rank correlation (average ranks for ties). NaN for fewer than 3 points or a constant x (nothing to
+    follow); 0 for a constant y with varying x (it follows none of it)."""
+    from scipy.stats import rankdata
+
+    x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
+    if len(x) < 3 or np.ptp(x) == 0:
+        return float("nan")
+    if np.ptp(y) == 0:
+        return 0.0
+    rx, ry = rankdata(x), rankdata(y)
+    return float(np.corrcoef(rx, ry)[0, 1])
+
+
+def loglog_slope(x, y) -> tuple[float, float]:
+    """(slope b, intercept a) of the least-squares fit log y = a + b log x: b = 0.5 means 10x in x gives ~3.2x in y."""
+    x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
+    if len(x) < 2 or (x <= 0).any() or (y <= 0).any() or np.ptp(np.log(x)) == 0:
+        return float("nan"), float("nan")
+    b, a = np.polyfit(np.log(x), np.log(y), 1)
+    return float(b), float(a)
 
 
 # ---------------------------------------------------------------- smoothness and contact
