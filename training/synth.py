@@ -1,12 +1,16 @@
 """Synthetic stylised co-speech corpus in the published ZeroEGGS layout (info.csv + clean/NNN_Style_K.{wav,bvh}).
 
 The real dataset cannot be shipped, so the bundled model learns from this: espeak-ng speech of our own
-sentences, and procedural gesture on the ZeroEGGS skeleton whose beats are timed to the speech's onsets
-(stroke apex 50-100 ms before the acoustic peak), head nods on stressed syllables, breathing and sway in
-pauses, finger curl, and per-style parameter sets. Per-joint motion ranges come from
-training/data/zeggs_motion_ranges.json (derived once from the ZeroEGGS stats.npz, see derive_motion_ranges).
+sentences with short breathing pauses (and 2-10 s silences in some takes), and procedural gesture on the ZeroEGGS
+skeleton that moves when people do: phrases less than 1.5 s apart form a gesture unit, the hands rise 0.2-0.3 s
+before it and drop back to rest after it; strokes on the strongest onsets (apex 50-100 ms before the acoustic
+peak) are the biggest motion, and the hands hold through the pauses inside a unit; at rest only sway and
+breathing. Head nods on stressed syllables, finger curl, and per-style parameter sets (stroke size, tempo,
+height, symmetry). Per-joint motion ranges come from training/data/zeggs_motion_ranges.json (derived once from the
+ZeroEGGS stats.npz, see derive_motion_ranges).
 
     python -m training.synth --out DIR --minutes M --seed S [--styles Neutral,Happy,...]
+    python -m training.synth --report DIR   # hand speed in speech / short pauses / long pauses, per style
 """
 
 from __future__ import annotations
@@ -28,6 +32,7 @@ import numpy as np
 from gesture_core import rotations as R
 from gesture_core.errors import ConfigError, InputFileError
 from gesture_core.skeleton import zeggs, zeggs_mean_pose
+from training.metrics import LONG_PAUSE_S  # the evaluation's long pause: where the corpus's hands go back to rest
 
 HERE = Path(__file__).resolve().parent
 SENTENCES = HERE / "sentences.txt"
@@ -47,6 +52,9 @@ VOICES = (
     "en-us-nyc", "en+f4", "en-gb-x-gbclan", "en+m5", "en-us+f5", "en+m7",
 )  # fmt: skip
 VALIDATION_EVERY = 7  # every 7th sentence (from the 4th) is held out for validation takes
+SILENCE_TAKES = 0.4  # chance that a take (of at least MIN_SILENCE_TAKE_S) holds long silences
+SILENCE_S = (2.0, 10.0)  # their length
+MIN_SILENCE_TAKE_S = 14.0
 
 
 @dataclass(frozen=True)
@@ -68,17 +76,17 @@ class StyleParams:
 
 
 STYLES: dict[str, StyleParams] = {
-    "Neutral": StyleParams(1.00, 0.55, 0.40, 1.00, 0.35, 0.03, 1.0, 0.00, 0.24, 0.00, 1.0, 0.35),
-    "Happy": StyleParams(1.25, 0.70, 0.32, 1.15, 0.55, -0.03, 1.3, -0.06, 0.20, 0.03, 1.3, 0.20),
-    "Sad": StyleParams(0.45, 0.30, 0.60, 0.55, 0.15, 0.16, 0.5, 0.22, 0.38, -0.06, 0.6, 0.55),
-    "Angry": StyleParams(1.50, 0.80, 0.28, 1.10, 0.60, 0.09, 1.6, 0.05, 0.15, 0.09, 0.8, 0.80),
-    "Old": StyleParams(0.60, 0.40, 0.55, 0.70, 0.25, 0.20, 0.7, 0.08, 0.36, -0.03, 1.2, 0.50),
-    "Tired": StyleParams(0.40, 0.25, 0.70, 0.50, 0.20, 0.11, 0.4, 0.15, 0.42, -0.07, 0.7, 0.45),
+    "Neutral": StyleParams(1.20, 0.55, 0.40, 0.75, 0.35, 0.03, 1.0, 0.00, 0.24, 0.00, 1.0, 0.35),
+    "Happy": StyleParams(1.60, 0.85, 0.28, 1.10, 0.55, -0.03, 1.3, -0.06, 0.20, 0.03, 1.3, 0.20),
+    "Sad": StyleParams(1.05, 0.45, 0.60, 0.50, 0.15, 0.16, 0.5, 0.22, 0.38, -0.06, 0.6, 0.55),
+    "Angry": StyleParams(1.50, 0.90, 0.25, 1.10, 0.60, 0.09, 1.6, 0.05, 0.15, 0.09, 0.8, 0.80),
+    "Old": StyleParams(1.10, 0.50, 0.55, 0.50, 0.25, 0.20, 0.7, 0.08, 0.36, -0.03, 1.2, 0.50),
+    "Tired": StyleParams(1.10, 0.45, 0.70, 0.40, 0.20, 0.11, 0.4, 0.15, 0.42, -0.07, 0.7, 0.45),
     "Speech": StyleParams(1.60, 0.75, 0.30, 1.30, 0.80, 0.06, 1.3, -0.04, 0.20, 0.04, 0.9, 0.25),
-    "Still": StyleParams(0.12, 0.12, 1.00, 0.12, 0.10, 0.00, 0.25, 0.02, 0.40, 0.00, 0.25, 0.40),
-    "Relaxed": StyleParams(0.80, 0.45, 0.45, 0.80, 0.30, -0.05, 0.8, 0.00, 0.30, -0.02, 1.4, 0.30),
-    "Scared": StyleParams(0.70, 0.60, 0.30, 1.20, 0.70, 0.13, 1.2, 0.10, 0.17, 0.12, 0.6, 0.60),
-    "Pensive": StyleParams(0.50, 0.30, 0.60, 0.90, 0.20, 0.08, 0.6, 0.12, 0.34, 0.00, 0.8, 0.50),
+    "Still": StyleParams(0.55, 0.30, 1.00, 0.15, 0.10, 0.00, 0.25, 0.02, 0.40, 0.00, 0.25, 0.40),
+    "Relaxed": StyleParams(1.15, 0.50, 0.45, 0.70, 0.30, -0.05, 0.8, 0.00, 0.30, -0.02, 1.4, 0.30),
+    "Scared": StyleParams(1.10, 0.60, 0.30, 1.05, 0.70, 0.13, 1.2, 0.10, 0.17, 0.12, 0.6, 0.60),
+    "Pensive": StyleParams(1.00, 0.45, 0.60, 0.70, 0.20, 0.08, 0.6, 0.12, 0.34, 0.00, 0.8, 0.50),
 }
 """ZeroEGGS style names (their "Speech" is the oration style). Each is a stable set; takes jitter it by ~8%."""
 
@@ -181,8 +189,34 @@ def _breath(rng: np.random.Generator, seconds: float, level: float) -> np.ndarra
     return (level * env * noise / (np.std(noise) + 1e-9)).astype(np.float32)
 
 
+def _pause_audio(rng: np.random.Generator, seconds: float) -> np.ndarray:
+    """A pause: an inhale ending just before the next phrase; long silences also breathe slowly and quietly."""
+    n = int(seconds * ESPEAK_SR)
+    gap = np.zeros(n, np.float32)
+    end = n - int(0.05 * ESPEAK_SR)
+    b = _breath(rng, min(0.45, seconds * 0.7), rng.uniform(0.003, 0.008))
+    gap[end - len(b) : end] += b
+    at = rng.uniform(0.8, 1.5)
+    while at + 2.5 < seconds:
+        b = _breath(rng, rng.uniform(0.8, 1.2), rng.uniform(0.001, 0.0025))
+        i = int(at * ESPEAK_SR)
+        gap[i : i + len(b)] += b
+        at += rng.uniform(2.5, 4.0)
+    return gap
+
+
+def _draw_silences(rng: np.random.Generator, target: float) -> list[float]:
+    """Long silences (2-10 s) of one take: none in most takes, at most half of the take's length."""
+    if target < MIN_SILENCE_TAKE_S or rng.random() >= SILENCE_TAKES:
+        return []
+    n = 2 if target > 28 and rng.random() < 0.4 else 1
+    top = min(SILENCE_S[1], 0.5 * target / n)
+    return [float(SILENCE_S[0] + (top - SILENCE_S[0]) * rng.random() ** 0.6) for _ in range(n)]  # more long than short
+
+
 def synth_speech(rng: np.random.Generator, sentences: list[str], lo: float, hi: float, workdir: str):
-    """Concatenate sentences with breathing pauses into one take of lo..hi seconds at 16 kHz.
+    """Concatenate sentences with short breathing pauses (and, in some takes, 2-10 s silences) into one take
+    of lo..hi seconds at 16 kHz.
 
     The voice, rate and pitch are drawn here from the take's own speech stream, never from its style.
     Returns (wave (n,), info dict).
@@ -193,38 +227,50 @@ def synth_speech(rng: np.random.Generator, sentences: list[str], lo: float, hi: 
     rate = int(rng.integers(125, 191))
     pitch = int(rng.integers(25, 76))
     target = rng.uniform(lo, hi)
+    silences = _draw_silences(rng, target)
+    quiet = sum(silences)
     order = rng.permutation(len(sentences))
-    parts = [np.zeros(int(rng.uniform(0.4, 1.0) * ESPEAK_SR), np.float32)]
-    total = len(parts[0]) / ESPEAK_SR
-    used = []
+    lead = rng.uniform(0.4, 1.0)
+    total, waves, pauses, used = lead, [], [], []
     for k in order:
         s_rate = int(np.clip(rate * rng.uniform(0.92, 1.08), 80, 260))
         s_pitch = int(np.clip(pitch + rng.integers(-6, 7), 0, 99))
         w = espeak(sentences[k], voice, s_rate, s_pitch, workdir)
-        pause = rng.uniform(0.35, 1.2)
+        loud = np.flatnonzero(np.abs(w) > 0.01 * (np.abs(w).max() + 1e-9))
+        if len(loud):  # espeak pads ~0.4 s of silence: trim it, so the drawn pause is the pause heard
+            w = w[max(0, loud[0] - 220) : loud[-1] + 1100]
+        pause = rng.uniform(0.4, 1.3)
         dur = len(w) / ESPEAK_SR
-        if used and (total + pause + dur > hi or total + pause + dur / 2 > target):
-            if total >= lo:
+        if used and (total + pause + dur > hi - quiet or total + pause + dur / 2 > target - quiet):
+            if total >= lo - quiet:
                 break  # stop near the drawn length rather than overshooting it by a sentence
-            if total + pause + dur > hi:
+            if total + pause + dur > hi - quiet:
                 continue
         if used:
-            gap = np.zeros(int(pause * ESPEAK_SR), np.float32)
-            b = _breath(rng, min(0.45, pause * 0.7), rng.uniform(0.004, 0.012))
-            gap[len(gap) - len(b) - int(0.05 * ESPEAK_SR) : len(gap) - int(0.05 * ESPEAK_SR)] += b
-            parts.append(gap)
-            total += len(gap) / ESPEAK_SR
-        parts.append(w.astype(np.float32))
-        total += len(w) / ESPEAK_SR
+            pauses.append(pause)
+            total += pause
+        waves.append(w.astype(np.float32))
+        total += dur
         used.append(int(k))
-        if total >= target:
+        if total >= target - quiet:
             break
+    slots = sorted(rng.choice(len(pauses), size=min(len(silences), len(pauses)), replace=False)) if pauses else []
+    for i, s in zip(slots, silences):  # the long silences replace some of the short pauses between sentences
+        pauses[i] = s
+    parts = [np.zeros(int(lead * ESPEAK_SR), np.float32)]
+    for i, w in enumerate(waves):
+        if i:
+            parts.append(_pause_audio(rng, pauses[i - 1]))
+        parts.append(w)
     parts.append(np.zeros(int(rng.uniform(0.5, 1.0) * ESPEAK_SR), np.float32))
     wave = np.concatenate(parts)
     wave = resample_poly(wave, 320, 441).astype(np.float64)  # 22050 -> 16000
     wave *= rng.uniform(0.45, 0.85) / (np.max(np.abs(wave)) + 1e-9)
     wave += 10 ** (-62 / 20) * rng.standard_normal(len(wave))  # room tone: no digital silence
-    info = {"voice": voice, "rate": rate, "pitch": pitch, "sentences": [sentences[k] for k in used]}
+    info = {
+        "voice": voice, "rate": rate, "pitch": pitch, "sentences": [sentences[k] for k in used],
+        "silences": [round(pauses[i], 3) for i in slots],
+    }  # fmt: skip
     return np.clip(wave, -1.0, 1.0).astype(np.float32), info
 
 
@@ -255,7 +301,7 @@ def analyse_speech(wave: np.ndarray, sr: int = SR) -> Acoustics:
     db = 20 * np.log10(rms + 1e-6)
     db = uniform_filter1d(db, 3)
     top = np.percentile(db, 99)
-    voiced = db > top - 30
+    voiced = db > top - 26  # quieter than this is breath or room tone
     # phrases: voiced runs, bridging gaps shorter than 0.3 s (stops, word gaps)
     runs, start = [], None
     for i, v in enumerate(np.append(voiced, False)):
@@ -299,14 +345,19 @@ def _mj(x: np.ndarray) -> np.ndarray:
     return x * x * x * (10.0 - 15.0 * x + 6.0 * x * x)
 
 
-def _pulse(t: np.ndarray, start: float, rise: float, hold: float, fall: float, skew: float = 1.0) -> np.ndarray:
-    """0 -> 1 in `rise` s (the stroke), hold, back to 0 in `fall` s; C2-smooth.
+def _pulse(t: np.ndarray, start: float, rise: float, hold: float, fall: float) -> np.ndarray:
+    """0 -> 1 in `rise` s, hold, back to 0 in `fall` s; C2-smooth."""
+    return _mj((t - start) / rise) - _mj((t - start - rise - hold) / fall)
 
-    skew > 1 warps the rise (x -> x**skew) so it accelerates into a firm stop, as beat strokes do: the speed peak
-    moves late in the stroke, near the apex, while velocity and acceleration still vanish at both ends.
+
+def _stroke(t: np.ndarray, apex: float, rise: float, hold: float, fall: float) -> np.ndarray:
+    """A beat, 0 -> 1 in `rise` s ending at `apex`, hold, back to 0 in `fall` s; C2-smooth.
+
+    The stroke is warped (x -> x**2) so it accelerates into a firm stop, as beat strokes do: the speed peak moves
+    late in the stroke, near the apex, while velocity and acceleration still vanish at both ends.
     """
-    x = np.clip((t - start) / rise, 0.0, 1.0)
-    return _mj(x**skew) - _mj((t - start - rise - hold) / fall)
+    x = np.clip((t - apex + rise) / rise, 0.0, 1.0)
+    return _mj(x**2) - _mj((t - apex - hold) / fall)
 
 
 def _steps(t: np.ndarray, times, values, durs) -> np.ndarray:
@@ -410,6 +461,18 @@ def jitter_style(p: StyleParams, rng: np.random.Generator, amount: float = 0.08)
     return replace(p, **vals)
 
 
+def gesture_units(phrases, max_gap: float = LONG_PAUSE_S) -> list[list[int]]:
+    """Phrase indices grouped into gesture units: phrases less than max_gap apart share one preparation and
+    retraction, and the hands hold in the pauses between them."""
+    units: list[list[int]] = []
+    for i, (a, _) in enumerate(phrases):
+        if units and a - phrases[units[-1][-1]][1] < max_gap:
+            units[-1].append(i)
+        else:
+            units.append([i])
+    return units
+
+
 def synth_gesture(rig: Rig, style: StyleParams, ac: Acoustics, n_frames: int, rng: np.random.Generator):
     """Local rotations (F, 75, 4) and root positions (F, 3): mean pose * per-joint deltas driven by the speech."""
     t = np.arange(n_frames) / FPS
@@ -422,47 +485,57 @@ def synth_gesture(rig: Rig, style: StyleParams, ac: Acoustics, n_frames: int, rn
     axes = {s: rig.arm_axes(s) for s in sides}
     dominant = "Right" if rng.random() < 0.7 else "Left"
     std_arm, std_fore, std_hand = rig.std("RightArm"), rig.std("RightForeArm"), rig.std("RightHand")
+    tempo = (style.stroke_s / 0.24) ** 0.5  # slow styles prepare and retract slowly too
 
-    # -- phrase engagement: hands rise into gesture space before a phrase and settle after it
-    phrases = []
-    for a, b in ac.phrases:
-        if phrases and a - phrases[-1][1] < 0.7:
-            phrases[-1][1] = b
-        else:
-            phrases.append([a, b])
+    # -- gesture units: preparation from rest 0.2-0.3 s before the first phrase, a stance per phrase (changed as
+    # the phrase starts, held through the short pauses), retraction to rest once the unit's last phrase ends
+    phrases = ac.phrases
+    units = gesture_units(phrases)
+    unit_of = {i: u for u, members in enumerate(units) for i in members}
     engage = np.zeros(n_frames)
     pose = {
         s: {k: [0.0] for k in ("arm_flex", "arm_abduct", "elbow", "supinate", "wrist_flex", "wrist_dev", "arm_twist")}
         for s in sides
     }
-    key_t, key_d, two_handed, active = [0.0], [1.0], [], []
-    for a, b in phrases:
-        prep = rng.uniform(0.55, 0.9) / max(style.amplitude, 0.5) ** 0.2
-        rest = rng.uniform(0.5, 0.9)
-        engage = np.maximum(engage, _pulse(t, a - prep - 0.1, prep, b - a + 0.1, rest))
-        both = rng.random() < style.two_hands
-        two_handed.append(both)
-        lead = dominant if rng.random() < 0.75 else ("Left" if dominant == "Right" else "Right")
+    key_t, key_d, two_handed, active, retract = [0.0], [1.0], [], [], []
+    for members in units:
+        a0, b1 = phrases[members[0]][0], phrases[members[-1]][1]
+        start = a0 - rng.uniform(0.2, 0.32)
+        prep = rng.uniform(0.5, 0.75) * tempo
+        ret_t = max(b1 + rng.uniform(0.0, 0.12), start + prep)
+        ret_d = rng.uniform(0.8, 1.15) * tempo**0.5  # the hands drop back, unhurried
+        retract.append((ret_t, ret_d))
+        engage = np.maximum(engage, _pulse(t, start, prep, ret_t - start - prep, ret_d))
+        lead = dominant if rng.random() < 0.8 else ("Left" if dominant == "Right" else "Right")
         active.append(lead)
-        hh = style.hand_height * rng.uniform(0.8, 1.2)
-        shared = {  # a gesture-space stance: upper arm forward and in, forearm raised, palms opening
-            "arm_flex": hh * rng.uniform(0.7, 1.4) * std_arm,
+        hh = style.hand_height * rng.uniform(0.85, 1.15)
+        base = {  # a gesture-space stance: upper arm forward and in, forearm raised, palms opening
+            "arm_flex": hh * rng.uniform(0.55, 1.1) * std_arm,
             "arm_abduct": -rng.uniform(0.0, 0.5) * std_arm * (0.5 + 0.5 * min(hh, 1.2)),
-            "elbow": (0.2 + 0.8 * hh) * rng.uniform(1.1, 1.8) * std_fore,
+            "elbow": (0.1 + 1.25 * hh) * rng.uniform(0.95, 1.5) * std_fore,
             "supinate": rng.uniform(-0.4, 1.0) * std_fore,
             "wrist_flex": rng.uniform(-0.6, 0.4) * std_hand,
             "wrist_dev": rng.uniform(-0.4, 0.4) * std_hand,
-            "arm_twist": rng.uniform(-0.9, 0.0) * std_arm,
+            "arm_twist": rng.uniform(-0.6, 0.0) * std_arm,
         }
+        for n, i in enumerate(members):  # the lead hand gestures every phrase; the other joins in some
+            both = rng.random() < style.two_hands
+            two_handed.append(both)
+            shift = {k: v * rng.uniform(0.8, 1.2) for k, v in base.items()} if n else base
+            for s in sides:
+                gain = 1.0 if (both or s == lead) else rng.uniform(0.1, 0.3)
+                for k, v in shift.items():
+                    pose[s][k].append(gain * v * (rng.uniform(0.9, 1.1) if both else 1.0))
+            key_t.append(start if n == 0 else phrases[i][0] - 0.1)
+            key_d.append(prep if n == 0 else 0.45 * tempo)
         for s in sides:
-            gain = 1.0 if (both or s == lead) else rng.uniform(0.1, 0.35)
-            for k, v in shared.items():
-                pose[s][k].append(gain * v * (rng.uniform(0.85, 1.15) if both else 1.0))
-        key_t.append(a - prep - 0.1)
-        key_d.append(prep)
+            for k in pose[s]:
+                pose[s][k].append(0.0)
+        key_t.append(ret_t)
+        key_d.append(ret_d)
     for s in sides:
         for k, vals in pose[s].items():
-            add(*axes[s][k], engage * _steps(t, key_t, vals, key_d))
+            add(*axes[s][k], _steps(t, key_t, vals, key_d))
 
     # -- beats: strokes on onsets; apex leads the acoustic peak by 50-100 ms
     def phrase_of(time: float) -> int:
@@ -488,21 +561,28 @@ def synth_gesture(rig: Rig, style: StyleParams, ac: Acoustics, n_frames: int, rn
             chosen.append(int(k))
     n_beats = 0
     for k in sorted(chosen):
-        on, pk, st = ac.onsets[k], ac.peaks[k], ac.onset_strength[k]
-        p = phrase_of(on)
+        pk, st = ac.peaks[k], ac.onset_strength[k]
+        p = phrase_of(ac.onsets[k])
+        u = unit_of[p]
         n_beats += 1
-        rise = style.stroke_s * rng.uniform(0.85, 1.15)
+        amp = style.amplitude * (0.6 + 0.4 * min(st, 1.3)) * rng.uniform(0.85, 1.15)
+        rise = max(style.stroke_s * rng.uniform(0.85, 1.15), 0.16 * amp)  # big strokes take longer: peaks < 3 m/s
         apex = pk - rng.uniform(0.05, 0.10)
         hold = rng.uniform(0.03, 0.1)
-        fall = rise * rng.uniform(2.5, 3.5)
-        amp = style.amplitude * (0.6 + 0.4 * min(st, 1.3)) * rng.uniform(0.8, 1.2)
-        shape = _pulse(t, apex - rise, rise, hold, fall, skew=2.0)
+        fall = max(1.5 * rise, style.stroke_s * rng.uniform(2.5, 3.5))  # the recovery keeps the style's tempo
+        if apex + hold + fall > phrases[p][1] + 0.15:  # the recovery would fill the pause: hold the stroke instead
+            if p + 1 < len(phrases) and unit_of[p + 1] == u:  # ...and recover as the next phrase starts
+                hold = max(hold, phrases[p + 1][0] - 0.15 - apex)
+            else:  # ...or with the retraction
+                hold = max(hold, retract[u][0] - apex)
+                fall = max(fall, retract[u][1])
+        shape = _stroke(t, apex, rise, hold, fall)
         lateral = rng.uniform(-0.25, 0.25)
-        who = sides if two_handed[p] else (active[p],)
+        who = sides if two_handed[p] else (active[u],)
         for s in who:
             g = amp * (rng.uniform(0.85, 1.0) if two_handed[p] else 1.0)
-            beat[s]["elbow"] -= g * rng.uniform(0.35, 0.6) * std_fore * shape
-            beat[s]["arm_flex"] -= g * rng.uniform(0.08, 0.25) * std_arm * shape
+            beat[s]["elbow"] -= g * rng.uniform(0.65, 0.9) * std_fore * shape
+            beat[s]["arm_flex"] -= g * rng.uniform(0.15, 0.35) * std_arm * shape
             beat[s]["arm_abduct"] += g * lateral * std_arm * shape
             beat[s]["wrist_flex"] += g * rng.uniform(0.15, 0.45) * std_hand * shape
             beat[s]["open"] += min(g, 1.5) * 0.35 * shape
@@ -523,13 +603,13 @@ def synth_gesture(rig: Rig, style: StyleParams, ac: Acoustics, n_frames: int, rn
     for sp, w in (("Spine2", 0.010), ("Spine3", 0.014)):
         add(sp, rig.local_axis(sp, [-1, 0, 0]), -w * breath)  # chest lifts back on inhale
     for s in sides:
-        add(*axes[s]["clav_raise"], (0.025 * breath + style.shoulder) * np.ones(n_frames))
+        add(*axes[s]["clav_raise"], (0.012 * breath + style.shoulder) * np.ones(n_frames))
 
     # -- posture and idle sway
     for sp, w in (("Spine1", 0.3), ("Spine2", 0.35), ("Spine3", 0.35)):
         add(sp, rig.local_axis(sp, [1, 0, 0]), np.full(n_frames, w * style.lean))
-        add(sp, rig.local_axis(sp, [0, 1, 0]), 0.035 * style.sway * _noise(rng, n_frames, 1.2))
-        add(sp, rig.local_axis(sp, [0, 0, 1]), 0.02 * style.sway * _noise(rng, n_frames, 1.5))
+        add(sp, rig.local_axis(sp, [0, 1, 0]), 0.025 * style.sway * _noise(rng, n_frames, 1.2))
+        add(sp, rig.local_axis(sp, [0, 0, 1]), 0.015 * style.sway * _noise(rng, n_frames, 1.5))
         add(sp, rig.local_axis(sp, [1, 0, 0]), 0.015 * style.sway * _noise(rng, n_frames, 1.8))
     emphasis = sum((beat[s]["open"] for s in sides), np.zeros(n_frames))
     add("Spine3", rig.local_axis("Spine3", [1, 0, 0]), 0.02 * style.amplitude * np.tanh(emphasis))
@@ -542,7 +622,7 @@ def synth_gesture(rig: Rig, style: StyleParams, ac: Acoustics, n_frames: int, rn
         add(*axes[s]["elbow"], 0.05 * style.sway * std_fore * _noise(rng, n_frames, 1.0))
         add(*axes[s]["wrist_flex"], 0.15 * std_hand * _noise(rng, n_frames, 0.8))
         add(*axes[s]["wrist_dev"], 0.1 * std_hand * _noise(rng, n_frames, 0.9))
-        add(*axes[s]["clav_raise"], 0.25 * rig.std(f"{s}Shoulder") * _noise(rng, n_frames, 1.5))
+        add(*axes[s]["clav_raise"], 0.15 * style.sway * rig.std(f"{s}Shoulder") * _noise(rng, n_frames, 1.5))
 
     # -- head: nods on stressed syllables, slow looking around, posture bias
     nod = np.zeros(n_frames)
@@ -581,6 +661,110 @@ def synth_gesture(rig: Rig, style: StyleParams, ac: Acoustics, n_frames: int, rn
     rot = R.quat_unroll(R.quat_normalize(rot), axis=0)
     root = np.broadcast_to(rig.skel.offsets[0], (n_frames, 3)).copy()
     return rot, root, {"beats": n_beats, "phrases": len(phrases)}
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Measurement
+
+PROFILE_KEYS = ("speech", "short", "long")
+
+
+def speech_mask(wave: np.ndarray, n_frames: int, sr: int = SR, fps: float = FPS) -> np.ndarray:
+    """(n_frames,) bool: the evaluation's speech (training.metrics.speech_mask) of the wave's per-frame RMS."""
+    from gesture_core.audio import compute_features
+    from training.metrics import speech_mask as speech_of
+
+    return speech_of(compute_features(wave, sr, fps, n_frames).energy, fps)
+
+
+def hand_speed(motion) -> np.ndarray:
+    """(F,) mean hand and forearm speed, cm/s, as the evaluation measures it (training.metrics.hand_speed)."""
+    from gesture_core.rhythm import HAND_JOINTS
+    from training.metrics import hand_speed as speed_of
+
+    ids = [motion.skeleton.names.index(j) for j in HAND_JOINTS]
+    return speed_of(motion.world()[1], ids, motion.fps)
+
+
+def pause_profile(speed: np.ndarray, wave: np.ndarray, sr: int = SR, fps: float = FPS) -> dict:
+    """Mean of a per-frame `speed` in speech, short pauses (< LONG_PAUSE_S) and long pauses, and their seconds.
+
+    Pauses are the non-speech runs between two stretches of speech (a take's lead-in and tail are not pauses).
+    Also returns the per-frame `mask` (0 speech, 1 short, 2 long pause, -1 lead-in or tail); an empty class is NaN.
+    """
+    speech = speech_mask(wave, len(speed), sr, fps)
+    label = np.where(speech, 0, -1)
+    edges = np.flatnonzero(np.diff(np.concatenate([[1], speech.astype(np.int8), [1]])))
+    for a, b in zip(edges[::2], edges[1::2]):  # non-speech runs [a, b)
+        if a > 0 and b < len(speed):
+            label[a:b] = 1 if (b - a) / fps < LONG_PAUSE_S else 2
+    out = {"mask": label}
+    for k, name in enumerate(PROFILE_KEYS):
+        sel = label == k
+        out[name] = float(speed[sel].mean()) if sel.any() else float("nan")
+        out[f"{name}_s"] = float(sel.sum() / fps)
+    return out
+
+
+def hand_speed_profile(bvh_path: str | os.PathLike, wav_path: str | os.PathLike) -> dict:
+    """Mean hand speed (cm/s) of one take in speech, short pauses and long pauses (pause_profile), plus `speed`."""
+    import soundfile as sf
+
+    from gesture_core.bvh import read_bvh
+
+    m = read_bvh(bvh_path)
+    wave, sr = sf.read(str(wav_path), dtype="float32")
+    speed = hand_speed(m)
+    return {"speed": speed, **pause_profile(speed, wave if wave.ndim == 1 else wave.mean(axis=1), sr, m.fps)}
+
+
+def style_table(profiles) -> dict[str, dict[str, float]]:
+    """Per style, frame-weighted means over (style, pause_profile) pairs, with take counts."""
+    acc: dict[str, dict[str, float]] = {}
+    for style, p in profiles:
+        a = acc.setdefault(style, {"takes": 0, "long_takes": 0, **{f"{k}_sum": 0.0 for k in PROFILE_KEYS}})
+        a["takes"] += 1
+        a["long_takes"] += p["long_s"] > 0
+        for k in PROFILE_KEYS:
+            if p[f"{k}_s"] > 0:
+                a[f"{k}_sum"] += p[k] * p[f"{k}_s"]
+                a[f"{k}_s"] = a.get(f"{k}_s", 0.0) + p[f"{k}_s"]
+    for a in acc.values():
+        for k in PROFILE_KEYS:
+            a[k] = a.pop(f"{k}_sum") / a[f"{k}_s"] if f"{k}_s" in a else float("nan")
+    return acc
+
+
+def corpus_report(folder: str | os.PathLike) -> dict[str, dict[str, float]]:
+    """style_table of every take in a corpus folder (info.csv + clean/)."""
+    folder = Path(folder)
+    try:
+        with open(folder / "info.csv", newline="") as fh:
+            rows = list(csv.DictReader(fh))
+    except OSError as exc:
+        raise InputFileError(folder / "info.csv", f"not a corpus folder: {exc.strerror or exc}") from None
+    clean = folder / "clean"
+    return style_table(
+        (r["style"], hand_speed_profile(clean / r["anim_bvh"], clean / r["audio_filename"])) for r in rows
+    )
+
+
+def format_report(table: dict[str, dict[str, float]]) -> str:
+    """style_table as a markdown table."""
+    lines = [
+        "| style | takes (with long pause) | speech cm/s | short pause cm/s | long pause cm/s | short/speech | long/speech |",
+        "|---|---|---|---|---|---|---|",
+    ]
+
+    def num(x: float, f: str) -> str:
+        return "-" if np.isnan(x) else f"{x:{f}}"  # "-": a style without long pauses
+
+    for s, a in table.items():
+        lines.append(
+            f"| {s} | {a['takes']} ({a['long_takes']}) | {num(a['speech'], '.1f')} | {num(a['short'], '.1f')} | "
+            f"{num(a['long'], '.1f')} | {num(a['short'] / a['speech'], '.2f')} | {num(a['long'] / a['speech'], '.2f')} |"
+        )
+    return "\n".join(lines)
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -630,7 +814,10 @@ def make_take(job: TakeJob) -> dict:
     rot, root, facts = synth_gesture(rig, style, ac, n_frames, np.random.default_rng(motion_ss))
     clean = Path(job.out_dir) / "clean"
     sf.write(clean / f"{job.stem}.wav", wave, SR, subtype="PCM_16")
-    write_bvh(Motion.from_root(rig.skel, FPS, root, rot), clean / f"{job.stem}.bvh")
+    motion = Motion.from_root(rig.skel, FPS, root, rot)
+    write_bvh(motion, clean / f"{job.stem}.bvh")
+    profile = pause_profile(hand_speed(motion), wave)
+    facts["hand_speed"] = {k: v for k, v in profile.items() if k != "mask"}
     secs = len(wave) / SR
     row = {c: "" for c in INFO_COLUMNS}
     row.update(
@@ -677,13 +864,17 @@ training/synth.py of the Speech Gestures project:
 
 - Speech: espeak-ng (voices {voices}; rates 125-190 wpm, pitch 25-75, drawn per take
   independently of the style) reading sentences written for the project (training/sentences.txt),
-  several per take with breathing pauses, resampled to 16 kHz mono 16-bit.
+  several per take with breathing pauses of 0.4-1.3 s; 40% of the takes of 14 s or more also hold
+  silences of 2-10 s (room tone and quiet breaths only). Resampled to 16 kHz mono 16-bit.
 - Motion: procedural gesture on the 75-joint ZeroEGGS skeleton at 60 fps, rotations relative to
-  the dataset's mean pose. Beat strokes of arms, forearms and hands are timed to the strongest onsets found in
-  the audio (stroke apex 50-100 ms before the acoustic peak); head nods on stressed syllables;
-  breathing and sway in pauses; finger curl; minimum-jerk trajectories. Per-joint ranges are scaled
-  from the ZeroEGGS per-joint rotation statistics (training/data/zeggs_motion_ranges.json).
-- Styles: {styles}; each a fixed parameter set with ~8% per-take jitter.
+  the dataset's mean pose. Speech phrases less than {long_pause:g} s apart form a gesture unit: the hands rise
+  from rest 0.2-0.3 s before it, take a stance per phrase, hold still through the pauses inside it and drop back
+  to rest once it ends. Beat strokes of arms, forearms and hands are timed to the strongest onsets found in
+  the audio (stroke apex 50-100 ms before the acoustic peak); head nods on stressed syllables; sway and
+  breathing at rest; finger curl; minimum-jerk trajectories. Per-joint ranges are scaled from the ZeroEGGS
+  per-joint rotation statistics (training/data/zeggs_motion_ranges.json).
+- Styles: {styles}; each a fixed parameter set (stroke size, tempo, hand height, one or both hands, posture)
+  with ~8% per-take jitter.
 - Validation (validation=TRUE) takes use held-out sentences and their own random streams.
 - info.csv: audio times are HH:MM:SS:FF at 30 frames/s, animation times at 60 frames/s (as in the
   published file); every take starts at 00:00:00:00 with audio and motion aligned frame for frame.
@@ -691,6 +882,12 @@ training/synth.py of the Speech Gestures project:
 
 Command: {command}
 Takes: {n_takes} ({n_val} validation), {seconds:.1f} s of speech in total.
+
+Mean hand (wrist) speed per style, cm/s, in speech (frame RMS above 10% of the take's 95th percentile,
+widened by 0.15 s), in short pauses (< {long_pause:g} s) and in long pauses; `python -m training.synth --report DIR`
+measures any corpus folder the same way:
+
+{table}
 """
 
 
@@ -734,6 +931,8 @@ def build_corpus(out: str | os.PathLike, minutes: float, seed: int, styles: list
             n_takes=len(results),
             n_val=sum(r["row"]["validation"] == "TRUE" for r in results),
             seconds=sum(r["seconds"] for r in results),
+            long_pause=LONG_PAUSE_S,
+            table=format_report(style_table((r["row"]["style"], r["hand_speed"]) for r in results)),
         )  # fmt: skip
     )
     return results
@@ -747,6 +946,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--styles", default=",".join(STYLES), help="comma-separated ZeroEGGS style names")
     ap.add_argument("--take-seconds", default="10,40", help="min,max length of one take in seconds")
     ap.add_argument("--workers", type=int, default=2, help="processes (at most 2)")
+    ap.add_argument("--report", metavar="DIR", help="print per-style hand speed in speech / pauses of a corpus")
     ap.add_argument(
         "--derive-ranges",
         metavar="STATS_NPZ",
@@ -757,6 +957,9 @@ def main(argv: list[str] | None = None) -> int:
         if a.derive_ranges:
             derive_motion_ranges(a.derive_ranges)
             print(f"wrote {RANGES}")
+            return 0
+        if a.report:
+            print(format_report(corpus_report(a.report)))
             return 0
         if not a.out:
             ap.error("--out is required")
