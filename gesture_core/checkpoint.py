@@ -307,9 +307,9 @@ def load_checkpoint(path=None, device="cpu") -> LoadedModel:
     if not isinstance(labels, list) or not all(isinstance(n, str) for n in labels):
         raise CheckpointError(jp, "labels must be a list of names")
     label_emb = tensors.get(_LABEL_EMB)
-    if labels and (label_emb is None or tuple(label_emb.shape) != (len(labels), config.d_style)):
+    if labels and (label_emb is None or tuple(label_emb.shape) != (len(labels), config.style_width)):
         raise CheckpointError(path, f"label embeddings ({tuple(label_emb.shape) if label_emb is not None else 'none'}) "
-                              f"do not match the {len(labels)} labels x {config.d_style} style dimensions")
+                              f"do not match the {len(labels)} labels x {config.style_width} style dimensions")
     audio_stats = {}
     kinds = meta.get("audio_stats", [])
     if not isinstance(kinds, list) or not all(isinstance(k, str) for k in kinds):

@@ -864,3 +864,44 @@ def test_root_joint_is_checked_and_old_checkpoints_read_the_zeggs_root():
     stored = {k: v for k, v in ModelConfig.preset("fast").to_dict().items() if k != "root_joint"}
     assert ModelConfig.from_checkpoint_dict(stored).root_joint == "Spine2"
     assert ModelConfig().root_joint == "Hips"
+
+
+def test_style_measure_lets_the_prior_follow_an_example_livelier_than_any_training_style():
+    """style_measure: the style embedding ends with the example's measured motion power per time scale, so a prior
+    fitted on a quiet and a lively style reads a third example, three times livelier than either, as livelier
+    still, where an encoder that only knew two styles has nothing beyond them to say."""
+    import math
+
+    torch.manual_seed(0)
+    cfg = ModelConfig.preset("tiny", prediction="x0_wiener", latent_dim=8, beta_end=0.02, style_prior=True,
+                             style_measure=True)
+    m = GestureModel(cfg)
+    x, _, _ = _smooth_and_rough_windows(cfg, n=200)
+    m.fit_basis(x)
+    base = m.measure_style(x[:4])
+    assert base.shape == (4, 4) and cfg.style_width == cfg.d_style + 4
+    assert torch.allclose(m.measure_style(2 * x[:4]) - base, torch.full_like(base, math.log(4)), atol=1e-3)
+    slow = torch.nn.functional.interpolate(x[:4].transpose(1, 2), scale_factor=2, mode="linear").transpose(1, 2)
+    assert (m.measure_style(slow)[:, 0] < base[:, 0] - 0.9).all()  # half the speed: under 0.4x the lag-1 power
+    e1, _, _ = m.encode_style(x[:4], sample=True)
+    e2, _, _ = m.encode_style(x[:4], sample=True)
+    assert e1.shape == (4, cfg.style_width) and torch.equal(e1[:, -4:], e2[:, -4:])  # the measure is not drawn
+    assert not torch.equal(e1[:, :-4], e2[:, :-4])
+    with torch.no_grad():  # the encoder says the same for every clip: only the measure tells the styles apart
+        m.style_encoder.to_stats.weight.zero_()
+    quiet, lively = 0.3 * x[:100], x[100:]
+    data = torch.cat([quiet[:32], lively[:32]])
+    e = m.encode_style(data, sample=False)[0].detach()
+    opt = torch.optim.Adam(m.dit.prior.parameters(), lr=0.005)
+    for _ in range(200):
+        loss = m.dit.prior_nll(data, e)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    with torch.no_grad():
+        def gain(clips):
+            return float(m.dit.prior_terms(m.encode_style(clips, sample=False)[0], None, cfg.window)[1].mean())
+
+        g_quiet, g_lively, g_unseen = gain(quiet[32:48]), gain(lively[32:48]), gain(3 * lively[32:48])
+    assert g_quiet < g_lively - 1.5  # 0.09x the power: log gain about -2.4 below
+    assert g_unseen > g_lively + 1.0  # 9x the power: beyond every training style

@@ -370,7 +370,8 @@ def load_train_state(prefix: Path, model, ema: EMA, opt, sched) -> dict:
 
 @torch.no_grad()
 def label_embeddings(model, ds, n_per_label: int, device, seed: int = 0) -> tuple[list[str], torch.Tensor]:
-    """Mean style posterior mean per label over n style windows of its training takes (labels with data only)."""
+    """Mean style embedding at the posterior mean per label over n style windows of its training takes (labels with
+    data only)."""
     rng = np.random.default_rng([seed, 99])
     labels_all = ds.index["labels"]
     names, embs = [], []
@@ -388,9 +389,9 @@ def label_embeddings(model, ds, n_per_label: int, device, seed: int = 0) -> tupl
             windows.append(ds._norm(ds.motion[s : s + L]))
         L = min(w.shape[0] for w in windows)
         x = torch.stack([w[:L] for w in windows]).to(device)
-        _, mu, _ = model.encode_style(x, sample=False)
+        e, _, _ = model.encode_style(x, sample=False)
         names.append(name)
-        embs.append(mu.mean(0).float().cpu())
+        embs.append(e.mean(0).float().cpu())
     return names, torch.stack(embs)
 
 

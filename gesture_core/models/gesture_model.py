@@ -26,6 +26,7 @@ from gesture_core.models.fusion import CrossAttentionFusion
 from gesture_core.models.style_encoder import StyleEncoder
 
 AUDIO_INPUTS = ("raw", "mel_energy")
+STYLE_LAGS = (1, 4, 16, 64)  # frames over which ModelConfig.style_measure measures an example's motion
 PREDICTIONS = ("eps", "x0", "x0_skip", "x0_wiener")
 
 
@@ -93,6 +94,11 @@ class ModelConfig:
     # with it (runs/s11_C, 2,600 steps) and beat guidance 2.5 put the beats above shuffled audio (+0.045 +- 0.014)
     # but style fell 0.75x -> 0.60x and FGD rose 59.5 -> 72.1; unguided +0.009 +- 0.011, style 0.63x (issue 4's notes)
     beat_events: bool = False
+    # True: the style embedding also carries the example's measured motion power (GestureModel.measure_style: log
+    # mean squared change of its pose coordinates over STYLE_LAGS frames), deterministic and unbounded, so an
+    # example livelier or calmer than any training take moves the prior and the DiT past the learned styles
+    # instead of being encoded near the nearest one
+    style_measure: bool = False
     # True (needs latent_dim): the x0_wiener prior is Gaussian with the covariance across basis directions kept per
     # frequency band (GestureDiT.fit_basis's band_prior), not independent directions: what keeps the spine, head
     # and planted feet still in the data is a correlation between directions that the independent prior drops
@@ -216,7 +222,12 @@ class ModelConfig:
     @property
     def c_dim(self) -> int:
         """Width of the per-frame condition the DiT reads (see style_to_dit)."""
-        return self.d_cond + (self.d_style if self.style_to_dit else 0) + (BEAT_CHANNELS if self.beat_events else 0)
+        return self.d_cond + (self.style_width if self.style_to_dit else 0) + (BEAT_CHANNELS if self.beat_events else 0)
+
+    @property
+    def style_width(self) -> int:
+        """Width of the style embedding the rest of the model reads: the VAE's d_style, plus the measured powers."""
+        return self.d_style + (len(STYLE_LAGS) if self.style_measure else 0)
 
     @property
     def base_c_dim(self) -> int:
@@ -239,7 +250,8 @@ class ModelConfig:
     ADDED_KEYS = {"latent_dim": 0, "basis_fit": "joint", "output_floor": 0.0, "style_to_dit": False,
                   "style_prior": False, "speech_prior": False, "band_prior": False,
                   "band_axes": "pooled", "root_joint": "Spine2", "prior_rank": 0,
-                  "audio_dropout": 0.0, "speech_envelope": False, "beat_events": False}
+                  "audio_dropout": 0.0, "speech_envelope": False, "beat_events": False,
+                  "style_measure": False}
 
     @classmethod
     def from_checkpoint_dict(cls, d: dict) -> ModelConfig:
@@ -292,17 +304,17 @@ class GestureModel(nn.Module):
             cfg.pose_dim, cfg.d_style, cfg.style_hidden, cfg.style_depth, cfg.style_heads, cfg.dropout
         )
         self.fusion = CrossAttentionFusion(
-            cfg.d_audio, cfg.d_style, cfg.d_cond, cfg.fusion_hidden, cfg.fusion_self_layers,
+            cfg.d_audio, cfg.style_width, cfg.d_cond, cfg.fusion_hidden, cfg.fusion_self_layers,
             cfg.fusion_cross_layers, cfg.fusion_heads, cfg.style_tokens, cfg.window, cfg.dropout,
         )  # fmt: skip
         self.dit = GestureDiT(
             cfg.pose_dim, cfg.c_dim, cfg.hidden, cfg.depth, cfg.heads, cfg.patch, cfg.frame_dim, cfg.mlp_ratio,
             cfg.dropout, cfg.pos_embed, cfg.max_frames, cfg.latent_dim, cfg.window, cfg.output_floor,
-            cfg.d_style if cfg.style_prior else 0, cfg.speech_prior, cfg.band_prior, cfg.prior_rank, cfg.speech_envelope,
+            cfg.style_width if cfg.style_prior else 0, cfg.speech_prior, cfg.band_prior, cfg.prior_rank, cfg.speech_envelope,
         )  # fmt: skip
-        self.null_style = nn.Parameter(torch.zeros(cfg.d_style))
+        self.null_style = nn.Parameter(torch.zeros(cfg.style_width))
         if cfg.beat_events:
-            self.beat_head = BeatHead(d_style=cfg.d_style)
+            self.beat_head = BeatHead(d_style=cfg.style_width)
         if cfg.audio_dropout > 0:  # only then: checkpoints without it load strictly
             self.null_audio = nn.Parameter(torch.zeros(cfg.d_audio))
         self.diffusion = GaussianDiffusion(cfg.diffusion_steps, cfg.beta_start, cfg.beta_end, cfg.schedule)
@@ -340,8 +352,24 @@ class GestureModel(nn.Module):
         return self.audio_encoder(audio)
 
     def encode_style(self, style_feats: torch.Tensor, sample: bool = True, temperature: float = 1.0, generator=None):
-        """Normalised style clip (B, Ts, P) -> (e (B, d_style), mu, logvar); temperature scales the posterior std."""
-        return self.style_encoder(style_feats, sample=sample, temperature=temperature, generator=generator)
+        """Normalised style clip (B, Ts, P) -> (e (B, cfg.style_width), mu, logvar (B, d_style)); temperature scales
+        the posterior std; with cfg.style_measure e ends with the clip's measured powers (measure_style)."""
+        e, mu, logvar = self.style_encoder(style_feats, sample=sample, temperature=temperature, generator=generator)
+        if self.cfg.style_measure:
+            e = torch.cat([e, self.measure_style(style_feats).to(e.dtype)], dim=-1)
+        return e, mu, logvar
+
+    def measure_style(self, style_feats: torch.Tensor) -> torch.Tensor:
+        """(B, Ts, P) normalised clip -> (B, len(STYLE_LAGS)): log of the mean squared change of its pose coordinates
+        over each lag (lags beyond the clip shrink to its length), i.e. how much it moves at each time scale."""
+        z = self.dit.to_latent(style_feats)
+        n = z.shape[1]
+        out = []
+        for lag in STYLE_LAGS:
+            d = max(1, min(lag, n - 1))
+            change = (z[:, d:] - z[:, :-d]) if n > 1 else torch.zeros_like(z)
+            out.append(torch.log(change.pow(2).sum(-1).mean(1) + 1e-6))
+        return torch.stack(out, dim=-1)
 
     def drop_style(self, e: torch.Tensor, drop: torch.Tensor | None) -> torch.Tensor:
         """Replace rows of e where drop (B,) is True by the learned null style."""
@@ -369,12 +397,12 @@ class GestureModel(nn.Module):
 
     def style_of(self, c: torch.Tensor) -> torch.Tensor:
         """The style embedding inside a style_to_dit condition c (B, T, c_dim), averaged over the window's frames
-        (a style schedule can move it within a window) -> (B, d_style)."""
-        return c[..., self.cfg.d_cond : self.cfg.d_cond + self.cfg.d_style].mean(1)
+        (a style schedule can move it within a window) -> (B, style_width)."""
+        return c[..., self.cfg.d_cond : self.cfg.d_cond + self.cfg.style_width].mean(1)
 
     def beat_logits(self, audio: dict[str, torch.Tensor], style: torch.Tensor) -> torch.Tensor:
         """Stroke-end logits (B, T) for every frame of an audio dict (its normalised 'mel', B x T x bands) in a style
-        (e (B, d_style), or per frame (B, T, d_style))."""
+        (e (B, style_width), or per frame (B, T, style_width))."""
         return self.beat_head(onset_features(audio["mel"]), style)
 
     def with_beats(self, c: torch.Tensor, channels: torch.Tensor) -> torch.Tensor:
