@@ -513,6 +513,10 @@ def generate_result(
     J = join_frames(W)
     starts = window_starts(F, W, J)
     D = int(np.asarray(loaded.stats.mean).shape[-1])
+    # a model with a pose basis is sampled in its coordinates: 7x fewer values per frame than the features, and
+    # nothing is lost, since the network discards what lies outside the basis and its estimates lie inside it
+    basis = model.dit.basis if loaded.config.latent_dim else None
+    D_x = int(basis.shape[1]) if basis is not None else D
     L = starts[-1] + W  # frames covered by the windows, cut to F at the end
     if cancel is not None and cancel():
         raise Cancelled("generation cancelled")
@@ -536,21 +540,23 @@ def generate_result(
     if seed_first is not None:  # the first pose is frame 0 of the clean estimate at every step
         pin = torch.zeros(1, L, 1, device=dev)
         pin[0, 0] = 1.0
-        seed_full = torch.zeros(1, L, D, device=dev)
-        seed_full[0, :S] = seed_first
+        seed_full = torch.zeros(1, L, D_x, device=dev)
+        seed_full[0, :S] = seed_first if basis is None else seed_first @ basis
 
     def denoise(xs, t, c, cns):
         """eps (B, W, D) for windows xs, guided against each null branch's condition in cns."""
+        lat = basis is not None
         if not cns:
-            return model.denoise(xs, t, c)
+            return model.denoise(xs, t, c, latent=lat)
         k = 1 + len(cns)
-        eps_c, *eps_n = model.denoise(torch.cat([xs] * k), torch.cat([t] * k), torch.cat([c, *cns])).chunk(k)
+        eps_c, *eps_n = model.denoise(torch.cat([xs] * k), torch.cat([t] * k), torch.cat([c, *cns]),
+                                      latent=lat).chunk(k)
         if k == 2:
             return cfg_mix(eps_n[0], eps_c, scales[branches[0]])
         return eps_c + sum(cfg_mix(e_n, eps_c, scales[j]) - eps_c for j, e_n in zip(branches, eps_n))
 
     def model_fn(x_t, t):
-        """eps for the whole clip (1, L, D): every window denoised (JOINT_BATCH at a time), the clean estimates
+        """eps for the whole clip (1, L, D or basis k): every window denoised (JOINT_BATCH at a time), the clean estimates
         averaged over the overlaps with the tapers, eps derived from that one estimate."""
         xs = torch.stack([x_t[0, a : a + W] for a in starts])
         x0 = torch.zeros_like(x_t[0])
@@ -573,9 +579,9 @@ def generate_result(
         if progress is not None:
             progress(i * n_win, n * n_win)
 
-    x = diffusion.sample(model_fn, (1, L, D), sampler=sampler, steps=n_steps, eta=eta, generator=gen_noise,
+    x = diffusion.sample(model_fn, (1, L, D_x), sampler=sampler, steps=n_steps, eta=eta, generator=gen_noise,
                          progress=step_done, cancel=cancel, device=dev, end_t=end_t)
-    out = x[0].float().cpu().numpy()
+    out = (x[0] if basis is None else x[0] @ basis.T).float().cpu().numpy()
     if seed_first is not None:  # start from the given pose, blending into the generated motion
         out[:S] = crossfade(seed_first.cpu().numpy(), out[:S])
     feats = np.asarray(loaded.stats.denormalize(out[:F]), dtype=np.float32)

@@ -185,9 +185,9 @@ def test_windows_are_denoised_together(tiny, monkeypatch, sampler):
     calls = []
     orig = tiny.model.denoise
 
-    def spy(x_t, t, c, seed=None, seed_mask=None):
+    def spy(x_t, t, c, seed=None, seed_mask=None, latent=False):
         calls.append((x_t.shape[0], t.unique().numel(), seed is None and seed_mask is None))
-        return orig(x_t, t, c, seed, seed_mask)
+        return orig(x_t, t, c, seed, seed_mask, latent)
 
     monkeypatch.setattr(tiny.model, "denoise", spy)
     r = _gen(tiny, speech_like(2.0, seed=2), StyleSpec(label=tiny.labels[0]), seed=3, sampler=sampler, steps=4)

@@ -905,3 +905,30 @@ def test_style_measure_lets_the_prior_follow_an_example_livelier_than_any_traini
         g_quiet, g_lively, g_unseen = gain(quiet[32:48]), gain(lively[32:48]), gain(3 * lively[32:48])
     assert g_quiet < g_lively - 1.5  # 0.09x the power: log gain about -2.4 below
     assert g_unseen > g_lively + 1.0  # 9x the power: beyond every training style
+
+
+@pytest.mark.parametrize("envelope", [False, True])
+def test_sampling_in_basis_coordinates_gives_the_same_estimates(envelope):
+    """latent=True: a model with a pose basis reads and writes basis coordinates. Its estimates are the projections of
+    the feature-space ones (nothing outside the span reaches the network), so sampling can run 7x narrower."""
+    torch.manual_seed(0)
+    cfg = ModelConfig.preset("tiny", prediction="x0_wiener", latent_dim=8, beta_end=0.02, style_prior=True,
+                             speech_envelope=envelope)
+    m = GestureModel(cfg).eval()
+    x, _, _ = _smooth_and_rough_windows(cfg)
+    m.fit_basis(x)
+    with torch.no_grad():
+        for p in m.parameters():
+            p.add_(0.05 * torch.randn_like(p))
+    c = m.condition(torch.randn(2, cfg.window, cfg.d_audio), torch.randn(2, cfg.d_style))
+    x_t, t = torch.randn(2, cfg.window, cfg.pose_dim), torch.tensor([700, 100])
+    basis = m.dit.basis
+    with torch.no_grad():
+        eps, x0 = m.predict(x_t, t, c)
+        eps_z, x0_z = m.predict(x_t @ basis, t, c, latent=True)
+    assert torch.allclose(x0_z @ basis.T, x0, atol=1e-5)
+    assert torch.allclose(eps_z, eps @ basis, atol=1e-4)
+    assert not torch.allclose(x0_z, torch.zeros_like(x0_z))
+    with pytest.raises(ValueError, match="latent"):
+        GestureModel(ModelConfig.preset("tiny")).dit(torch.randn(1, 32, 8), torch.tensor([5]), torch.randn(1, 32, 48),
+                                                     latent=True)

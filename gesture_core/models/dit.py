@@ -337,7 +337,7 @@ class GestureDiT(nn.Module):
         return float(kept.sum() / evals.clamp_min(0).sum().clamp_min(1e-12))
 
     def wiener(self, x_t: torch.Tensor, ab: torch.Tensor, style: torch.Tensor | None = None,
-               cond: torch.Tensor | None = None) -> torch.Tensor:
+               cond: torch.Tensor | None = None, latent: bool = False) -> torch.Tensor:
         """Linear least-squares estimate of x0 (B, T, P) in the basis' span from x_t = sqrt(ab) x0 + sqrt(1-ab) eps
         (ab (B,)): each direction's DCT coefficients over the window are shrunk by sqrt(ab) S / (ab S + 1 - ab),
         S its fitted spectrum (orthonormal DCT: white noise stays white with variance 1 - ab); with band_prior the
@@ -345,17 +345,19 @@ class GestureDiT(nn.Module):
         large motion passes, and jitter the data never show is removed. Given a style (B, style_dim) and/or
         the per-frame condition (B, T, cond_dim), the prior is theirs (see `prior_terms`): the filter works on
         x0 - m around the prior's mean, with S scaled per band, and with prior_rank the axes of a band are
-        correlated through the style's factor (the same estimate with the full covariance, solved in r x r)."""
+        correlated through the style's factor (the same estimate with the full covariance, solved in r x r).
+        latent=True: x_t and the estimate are basis coordinates x @ basis (B, T, k) (see forward)."""
         n = x_t.shape[1]
         s = self.spectra(n, x_t.dtype)[None]  # (1, n, k)
         ab = ab.to(x_t.dtype).view(-1, 1, 1)
         mean, log_gain, factor = self.prior_terms(style, cond, n)
         s = s * log_gain.exp()
-        z = x_t @ self.basis - ab.sqrt() * mean
+        z = (x_t if latent else x_t @ self.basis) - ab.sqrt() * mean
+        back = (lambda y: y) if latent else (lambda y: y @ self.basis.T)  # noqa: E731
         env = self.prior_envelope(cond, n)
         if env is None:
-            return (self.dct_coefs(self.stationary_filter(self.dct_coefs(z), ab, 1 - ab, s, factor), inverse=True)
-                    + mean) @ self.basis.T
+            return back(self.dct_coefs(self.stationary_filter(self.dct_coefs(z), ab, 1 - ab, s, factor), inverse=True)
+                        + mean)
         # with an envelope g (speech_envelope) the prior is x0 = mean + g * y, y stationary, so z / g = sqrt(ab) y plus
         # noise of variance (1 - ab) / g^2 that varies in time. Where g is steady over the filter's reach, the
         # stationary filter at that local noise level is the least-squares estimate: filter at ENVELOPE_LEVELS noise
@@ -368,7 +370,7 @@ class GestureDiT(nn.Module):
         lo = pos.floor().clamp(max=ENVELOPE_LEVELS - 2).long()
         frac = pos - lo
         y = (1 - frac) * ys.gather(0, lo[None])[0] + frac * ys.gather(0, lo[None] + 1)[0]
-        return (y * torch.exp(env) + mean) @ self.basis.T
+        return back(y * torch.exp(env) + mean)
 
     def stationary_filter(self, v, ab, noise, s, factor):
         """E[coefficients of y | v] for v = sqrt(ab) y + sqrt(noise) n in dct_coefs coordinates ((B, n, k)), y ~ the
@@ -565,14 +567,25 @@ class GestureDiT(nn.Module):
         c: torch.Tensor,
         seed: torch.Tensor | None = None,
         seed_mask: torch.Tensor | None = None,
+        latent: bool = False,
     ) -> torch.Tensor:
-        """x_t (B,T,P), t (B,), c (B,T,Dc), seed (B,T,P), seed_mask (B,T,1) -> eps_hat or x0_hat (B,T,P)."""
+        """x_t (B,T,P), t (B,), c (B,T,Dc), seed (B,T,P), seed_mask (B,T,1) -> eps_hat or x0_hat (B,T,P).
+
+        latent=True (models with a basis): x_t, seed and the output are basis coordinates x @ basis (B, T, k)
+        instead. The network reads and writes only those, so sampling can run in them: the features outside the
+        basis' span are noise the network discards, and every x0 estimate lies in the span."""
         b, n_frames, _ = x_t.shape
         p = self.patch
+        if latent and not self.latent_dim:
+            raise ValueError("latent=True needs a model with a pose basis (latent_dim > 0)")
+        lat = (lambda v: v / self.basis_scale) if latent else self.to_latent  # noqa: E731
         if seed is None or seed_mask is None:
-            seed, seed_mask = torch.zeros_like(x_t), x_t.new_zeros(b, n_frames, 1)
-        seed_mask = seed_mask.to(x_t.dtype)
-        h = torch.cat([self.to_latent(x_t), self.to_latent(seed * seed_mask), seed_mask], dim=-1)  # (B, T, 2k+1)
+            seed_mask = x_t.new_zeros(b, n_frames, 1)
+            z_seed = x_t.new_zeros(b, n_frames, self.latent_dim or self.pose_dim)
+        else:
+            seed_mask = seed_mask.to(x_t.dtype)
+            z_seed = lat(seed * seed_mask)
+        h = torch.cat([lat(x_t), z_seed, seed_mask], dim=-1)  # (B, T, 2k+1)
         pad = (-n_frames) % p
         # c_t is added to the frame's input as well as modulating every block (adaLN-Zero): through modulation
         # alone its gradient is a product of zero-initialised layers and, measured, the conditioning had no
@@ -588,4 +601,5 @@ class GestureDiT(nn.Module):
         for blk in self.blocks:
             x = blk(x, cond)
         x = self.final_layer(x, cond).reshape(b, n * p, -1)  # (B, T', F)
-        return self.from_latent(self.output_filter(self.frame_out(x)[:, :n_frames]))
+        out = self.output_filter(self.frame_out(x)[:, :n_frames])
+        return out * self.basis_scale if latent else self.from_latent(out)

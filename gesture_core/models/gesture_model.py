@@ -415,13 +415,14 @@ class GestureModel(nn.Module):
         speech = self.cfg.speech_prior or self.cfg.speech_envelope
         return (self.style_of(c) if self.cfg.style_prior else None), (c if speech else None)
 
-    def denoise(self, x_t, t, c, seed=None, seed_mask=None) -> torch.Tensor:
+    def denoise(self, x_t, t, c, seed=None, seed_mask=None, latent: bool = False) -> torch.Tensor:
         """eps_theta(x_t (B,T,P), t (B,), c (B,T,Dc), seed (B,T,P), seed_mask (B,T,1)) -> eps_hat (B,T,P)."""
-        return self.predict(x_t, t, c, seed, seed_mask)[0]
+        return self.predict(x_t, t, c, seed, seed_mask, latent)[0]
 
-    def predict(self, x_t, t, c, seed=None, seed_mask=None) -> tuple[torch.Tensor, torch.Tensor]:
-        """(eps_hat, x0_hat), whichever of the two the DiT outputs (cfg.prediction), the other derived exactly."""
-        out = self.dit(x_t, t, c, seed, seed_mask)
+    def predict(self, x_t, t, c, seed=None, seed_mask=None, latent: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
+        """(eps_hat, x0_hat), whichever of the two the DiT outputs (cfg.prediction), the other derived exactly.
+        latent=True: x_t, seed and both outputs are basis coordinates (B, T, latent_dim) (GestureDiT.forward)."""
+        out = self.dit(x_t, t, c, seed, seed_mask, latent=latent)
         if self.cfg.prediction == "eps":
             return out, self.diffusion.predict_x0(x_t, t, out)
         if self.cfg.prediction == "x0_skip":
@@ -429,7 +430,7 @@ class GestureModel(nn.Module):
             out = c_skip * x_t * scale + c_out * out
         elif self.cfg.prediction == "x0_wiener":
             ab = self.diffusion.alphas_cumprod.to(x_t.device)[t.long()]
-            out = out + self.dit.wiener(x_t, ab, *self.prior_inputs(c))
+            out = out + self.dit.wiener(x_t, ab, *self.prior_inputs(c), latent=latent)
         return self.diffusion.predict_eps(x_t, t, out), out
 
     def preconditioning(self, t, like) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
