@@ -762,8 +762,8 @@ def _prior_draws(dit, style, n, count, seed):
         mean, log_gain, factor = dit.prior_terms(style.expand(count, -1), None, n)
         d = dit.spectra(n, torch.float32)[None] * log_gain.exp()
         c = torch.randn(count, n, dit.latent_dim, generator=g)
-        if factor is not None:
-            c = c + (factor @ torch.randn(count, n, factor.shape[-1], 1, generator=g))[..., 0]
+        if factor is not None:  # each coefficient's band's factor
+            c = c + (factor[:, dit.coef_bands(n)] @ torch.randn(count, n, factor.shape[-1], 1, generator=g))[..., 0]
         return (dit.dct_coefs(d.sqrt() * c, inverse=True) + mean) @ dit.basis.T
 
 
@@ -781,6 +781,7 @@ def test_prior_factor_gives_the_full_covariance_estimate_and_likelihood():
     x_t = torch.randn(1, w, k)
     with torch.no_grad():
         mean, log_gain, factor = dit.prior_terms(e, None, w)
+        factor = factor[:, dit.coef_bands(w)]  # (1, n, k, r): each coefficient's band's
         d = (dit.spectra(w, torch.float32)[None] * log_gain.exp())[0]  # (n, k)
         y = dit.dct_coefs(x_t @ dit.basis - ab.sqrt() * mean)[0]
         est = []

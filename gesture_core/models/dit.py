@@ -374,18 +374,26 @@ class GestureDiT(nn.Module):
 
     def stationary_filter(self, v, ab, noise, s, factor):
         """E[coefficients of y | v] for v = sqrt(ab) y + sqrt(noise) n in dct_coefs coordinates ((B, n, k)), y ~ the
-        stationary prior of spectrum s (scaled, (B or 1, n, k)) and low-rank factor (or None); ab, noise (B, 1, 1)."""
+        stationary prior of spectrum s (scaled, (B or 1, n, k)) and low-rank factor per band ((B, bands, k, r), or
+        None); ab, noise (B, 1, 1)."""
         if factor is None:
             return ab.sqrt() * s / (ab * s + noise) * v
         # coefficients v = sqrt(ab) x + sqrt(noise) n with x ~ N(0, D^1/2 (I + U U^T) D^1/2), D = diag(s):
-        # E[x | v] = sqrt(ab) D^1/2 (I + U U^T) A^-1 D^-1/2 v, A = L + ab U U^T, L = ab + noise / s (Woodbury)
+        # E[x | v] = sqrt(ab) D^1/2 (I + U U^T) A^-1 D^-1/2 v, A = L + ab U U^T, L = ab + noise / s (Woodbury).
+        # U is shared by every coefficient of a band, so each band's products are plain batched matmuls
         s = s.clamp_min(1e-12)
-        v = v / s.sqrt()
-        lam = ab + noise / s
-        p = factor / lam[..., None]  # (B, n, k, r)
-        g = torch.eye(self.prior_rank, dtype=v.dtype, device=v.device) + ab[..., None] * (factor.transpose(-1, -2) @ p)
-        w = v / lam - ab * (p @ torch.linalg.solve(g, (p.transpose(-1, -2) @ v[..., None])))[..., 0]
-        return ab.sqrt() * s.sqrt() * (w + (factor @ (factor.transpose(-1, -2) @ w[..., None]))[..., 0])
+        inv = 1.0 / (ab + noise / s)  # L^-1 (B, n, k)
+        w0 = v / s.sqrt() * inv
+        eye = torch.eye(self.prior_rank, dtype=v.dtype, device=v.device)
+        out = []
+        for b, lo, hi in self.band_ranges(v.shape[1]):
+            u = factor[:, b]  # (B, k, r)
+            uu = (u[..., :, None] * u[..., None, :]).flatten(-2)  # (B, k, r * r)
+            g = eye + ab[..., None] * (inv[:, lo:hi] @ uu).unflatten(-1, (self.prior_rank,) * 2)  # (B, nb, r, r)
+            sol = torch.linalg.solve(g, (w0[:, lo:hi] @ u)[..., None])[..., 0]  # (B, nb, r)
+            w = w0[:, lo:hi] - ab * inv[:, lo:hi] * (sol @ u.transpose(-1, -2))
+            out.append(w + (w @ u) @ u.transpose(-1, -2))
+        return ab.sqrt() * s.sqrt() * torch.cat(out, 1)
 
     def prior_envelope(self, cond: torch.Tensor | None, n: int) -> torch.Tensor | None:
         """log g (B, n, k): how far each latent direction's prior amplitude is raised or lowered at each frame, linear in
@@ -410,7 +418,8 @@ class GestureDiT(nn.Module):
 
     def prior_terms(self, style: torch.Tensor | None, cond: torch.Tensor | None, n: int):
         """The Gaussian prior of x0's latent coordinates: (mean (B, 1 or n, k) in feature units, log spectrum gains
-        (B or 1, n, k) for the DCT coefficients of n frames, factor (B, n, k, r) or None). Zero-initialised parts
+        (B or 1, n, k) for the DCT coefficients of n frames, factor (B, len(PRIOR_BANDS), k, r) or None: each band's,
+        shared by its coefficients, coef_bands). Zero-initialised parts
         give the marginal prior.
 
         style (style_dim > 0): a mean posture and one gain per band of PRIOR_BANDS and direction (with band_prior:
@@ -435,7 +444,7 @@ class GestureDiT(nn.Module):
             log_gain = (PRIOR_GAIN_BOUND * torch.tanh(out[:, 1:] / PRIOR_GAIN_BOUND))[:, band]
             if self.prior_rank:
                 u = PRIOR_RATE * self.prior_factor(style).view(b, len(PRIOR_BANDS), k, self.prior_rank)
-                factor = (PRIOR_FACTOR_BOUND * torch.tanh(u / PRIOR_FACTOR_BOUND))[:, band]
+                factor = PRIOR_FACTOR_BOUND * torch.tanh(u / PRIOR_FACTOR_BOUND)
         if cond is not None and self.speech_prior:
             h = self.prior_speech(cond.to(self.prior_speech.weight.dtype)).transpose(1, 2)  # (B, k, T)
             mean = mean + PRIOR_RATE * self.speech_kernel(h).transpose(1, 2) * self.basis_scale
@@ -460,10 +469,15 @@ class GestureDiT(nn.Module):
         # covariance D^1/2 (I + U U^T) D^1/2: the quadratic form loses q^T U (I + U^T U)^-1 U^T q (q = D^-1/2 c),
         # the log-determinant gains log det(I + U^T U), per coefficient vector of k values
         q = coef / (s * log_gain.exp()).sqrt()
-        g = torch.eye(self.prior_rank, dtype=q.dtype, device=q.device) + factor.transpose(-1, -2) @ factor
-        uq = factor.transpose(-1, -2) @ q[..., None]  # (B, n, r, 1)
-        corr = (uq.transpose(-1, -2) @ torch.linalg.solve(g, uq))[..., 0, 0]
-        return nll + 0.5 * (torch.logdet(g) - corr).mean() / self.latent_dim
+        eye = torch.eye(self.prior_rank, dtype=q.dtype, device=q.device)
+        extra = q.new_zeros(())
+        for b, lo, hi in self.band_ranges(n):
+            u = factor[:, b]  # (B, k, r), one per band
+            g = eye + u.transpose(-1, -2) @ u  # (B, r, r)
+            uq = q[:, lo:hi] @ u  # (B, nb, r)
+            corr = (uq * torch.linalg.solve(g[:, None], uq[..., None])[..., 0]).sum(-1)  # (B, nb)
+            extra = extra + (torch.logdet(g)[:, None] - corr).sum()
+        return nll + 0.5 * extra / (q.shape[0] * n * self.latent_dim)
 
     def output_filter(self, z: torch.Tensor) -> torch.Tensor:
         """Keep the network's latent output (B, T, k) out of the frequencies the data never show: each
