@@ -17,12 +17,15 @@ straight from the file, from --frame-start on, and no strip is added.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import csv
 import importlib
+import io
 import os
 import struct
 import sys
 import zlib
+from collections import Counter
 from pathlib import Path
 
 EXIT_USAGE = 2
@@ -199,12 +202,30 @@ def _import_character(path: str):
     if not Path(path).is_file():
         raise UsageError(f"{path}: character file does not exist")
     before = set(bpy.data.objects)
-    bpy.ops.import_scene.fbx(filepath=str(Path(path).resolve()))
-    rigs = [o for o in bpy.data.objects if o not in before and o.type == "ARMATURE"]
+    chatter = io.StringIO()  # the importer prints a line per custom property it cannot read (75 for LaForge)
+    try:
+        with contextlib.redirect_stdout(chatter):
+            bpy.ops.import_scene.fbx(filepath=str(Path(path).resolve()))
+    except Exception:
+        sys.stderr.write(chatter.getvalue())  # what the importer said before it failed
+        raise
+    new = [o for o in bpy.data.objects if o not in before]
+    rigs = [o for o in new if o.type == "ARMATURE"]
     if len(rigs) != 1:
         raise UsageError(f"{path}: expected one armature in the character file, found {len(rigs)}")
     arm.check_armature(rigs[0])
+    print(import_summary(path, rigs[0], new, chatter.getvalue()))
     return rigs[0]
+
+
+def import_summary(path, rig, objects, chatter: str) -> str:
+    """One line for an imported character: its armature, meshes, and the importer's warnings counted, not repeated."""
+    meshes = sum(o.type == "MESH" for o in objects)
+    warnings = Counter(line.removeprefix("WARNING: ").strip() for line in chatter.splitlines()
+                       if line.startswith("WARNING"))
+    said = "; ".join(f"{n} x {text!r}" for text, n in warnings.most_common())
+    return (f"imported {Path(path).name}: armature {rig.name!r} ({len(rig.data.bones)} bones), {meshes} "
+            f"mesh{'es' if meshes != 1 else ''}" + (f" (the FBX importer warned: {said})" if said else ""))
 
 
 def run(args) -> list:

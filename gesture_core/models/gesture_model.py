@@ -82,10 +82,8 @@ class ModelConfig:
     # the bundled config with it was no better (beat gain over shuffled audio -0.018 +- 0.011; issue 4's notes)
     speech_prior: bool = False
     # True (needs x0_wiener): the prior's amplitude also follows c_t in time, per latent direction (x0 = mean + g_t * y,
-    # GestureDiT.prior_envelope), fitted by the prior's likelihood: motion in bursts where the speech has accents and
-    # holds between, instead of the stationary prior's even wandering. Off: the bundled config with it (runs/s10_E,
-    # 2,675 steps in the 62-minute cap, 1.31 s per step against 0.99) held the hands still around onsets instead of
-    # striking into them: beat gain over shuffled audio -0.032 +- 0.015, style 0.69x, FGD 73.7 (issue 4's notes)
+    # GestureDiT.prior_envelope), fitted by the prior's likelihood, so the built-in estimate can rest where the speech
+    # stops and move where it speaks, instead of the stationary prior's even wandering (docs/design.md)
     speech_envelope: bool = False
     # True: stroke ends are a stage of their own (gesture_core.models.beats): a head predicts per-frame stroke-end
     # probabilities from onset features of the speech and from the style, events are drawn from them, and the DiT reads

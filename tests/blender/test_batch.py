@@ -167,6 +167,10 @@ def test_batch_animates_an_imported_fbx_character(assets, tmp_path, zeggs_dir): 
     out = tmp_path / "laforge.blend"
     proc = _batch([*common, "--character", str(zeggs_dir / "LaForgeFemale.fbx"), "--out", str(out)], tmp_path)
     assert proc.returncode == 0, proc.stderr[-2000:]
+    # what was imported, said once; the importer's 75 identical warnings counted, not printed
+    assert "imported LaForgeFemale.fbx: armature" in proc.stdout and "(75 bones)" in proc.stdout
+    assert "75 x \"User property type 'Short' is not supported\"" in proc.stdout
+    assert (proc.stdout + proc.stderr).count("is not supported") == 1
     body = READ_BACK.replace('PARAMS.get("armature", "ZeroEGGS")',
                              '[o.name for o in bpy.data.objects if o.type == "ARMATURE"][0]')
     info = run_blender(body, tmp_path, blend=str(out), npz=str(tmp_path / "keys.npz"))
