@@ -1,4 +1,5 @@
-"""The Gesture tab of the 3D Viewport sidebar: target, audio, style, sampling, backend status, progress."""
+"""The Gesture tab of the 3D Viewport sidebar: target, audio, style, backend status, progress; sampling and guidance
+in collapsed sub-panels, as Blender's own panels keep their advanced settings."""
 
 from __future__ import annotations
 
@@ -35,15 +36,20 @@ def _guidance_text(scales: dict, end_t: int = 0, retime: float = 0.0) -> str:
     return ", ".join(on) if on else "off"
 
 
-class GESTURE_PT_main(bpy.types.Panel):
-    bl_label = "Speech Gestures"
-    bl_idname = "GESTURE_PT_main"
+class _SidebarPanel:
     bl_space_type = "VIEW_3D"
     bl_region_type = "UI"
     bl_category = "Gesture"
 
+
+class GESTURE_PT_main(_SidebarPanel, bpy.types.Panel):
+    """What to animate, with which speech and style, and the Generate button; settings in the sub-panels."""
+
+    bl_label = "Speech Gestures"
+    bl_idname = "GESTURE_PT_main"
+
     def draw(self, context):
-        from . import backend, operators, preferences
+        from . import operators, preferences
 
         layout = self.layout
         s = getattr(context.scene, "gesture_settings", None)
@@ -89,22 +95,6 @@ class GESTURE_PT_main(bpy.types.Panel):
             box.prop(s, "blend_action" if s.blend_source == "ACTION" else "blend_label", text="")
             box.prop(s, "blend_weight")
 
-        box = layout.box()
-        box.label(text="Sampling", icon="SETTINGS")
-        col = box.column(align=True)
-        for name in ("seed", "takes", "sampler", "steps", "temperature"):
-            col.prop(s, name)
-        col = box.column(align=True)
-        ckpt = preferences.checkpoint_path(context)
-        model = _guidance_text(backend.checkpoint_guidance(ckpt), backend.checkpoint_end_t(ckpt),
-                               backend.checkpoint_retime(ckpt))
-        col.prop(s, "use_model_guidance", text=f"Model's Guidance ({model})")
-        sub = col.column(align=True)
-        sub.enabled = not s.use_model_guidance
-        for name in ("guidance", "audio_guidance", "beat_guidance", "end_t", "retime"):
-            sub.prop(s, name)
-        box.prop(s, "push_to_nla")
-
         choice = preferences.backend_choice(context)
         if choice.ok:
             layout.label(text=f"Backend: {choice.kind}", icon="CHECKMARK")
@@ -128,4 +118,43 @@ class GESTURE_PT_main(bpy.types.Panel):
             row.operator("gesture.generate", icon="PLAY")
 
 
-classes = (GESTURE_PT_main,)
+class GESTURE_PT_sampling(_SidebarPanel, bpy.types.Panel):
+    """Seed, takes, sampler and steps: collapsed, since the defaults are what most takes need."""
+
+    bl_label = "Sampling"
+    bl_idname = "GESTURE_PT_sampling"
+    bl_parent_id = "GESTURE_PT_main"
+    bl_options = {"DEFAULT_CLOSED"}
+
+    def draw(self, context):
+        s = context.scene.gesture_settings
+        col = self.layout.column(align=True)
+        for name in ("seed", "takes", "sampler", "steps", "temperature"):
+            col.prop(s, name)
+        self.layout.prop(s, "push_to_nla")
+
+
+class GESTURE_PT_guidance(_SidebarPanel, bpy.types.Panel):
+    """The model's recommended guidance, chain end and retiming, or the user's own."""
+
+    bl_label = "Guidance"
+    bl_idname = "GESTURE_PT_guidance"
+    bl_parent_id = "GESTURE_PT_main"
+    bl_options = {"DEFAULT_CLOSED"}
+
+    def draw(self, context):
+        from . import backend, preferences
+
+        s = context.scene.gesture_settings
+        col = self.layout.column(align=True)
+        ckpt = preferences.checkpoint_path(context)
+        model = _guidance_text(backend.checkpoint_guidance(ckpt), backend.checkpoint_end_t(ckpt),
+                               backend.checkpoint_retime(ckpt))
+        col.prop(s, "use_model_guidance", text=f"Model's Guidance ({model})")
+        sub = col.column(align=True)
+        sub.enabled = not s.use_model_guidance
+        for name in ("guidance", "audio_guidance", "beat_guidance", "end_t", "retime"):
+            sub.prop(s, name)
+
+
+classes = (GESTURE_PT_main, GESTURE_PT_sampling, GESTURE_PT_guidance)

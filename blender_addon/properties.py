@@ -62,6 +62,7 @@ class GESTURE_PG_settings(bpy.types.PropertyGroup):
             ("FILE", "File", "An audio file"),
         ],
         default="STRIP",
+        description="Where the speech comes from",
     )
     audio_strip: EnumProperty(name="Strip", items=_sound_strip_items, description="Sound strip with the speech")
     audio_file: StringProperty(
@@ -69,22 +70,29 @@ class GESTURE_PG_settings(bpy.types.PropertyGroup):
     )
     audio_start: IntProperty(name="Start Frame", default=1, description="Scene frame where an audio file starts")
 
-    style_source: EnumProperty(name="Style", items=STYLE_SOURCES, default="ACTION")
+    style_source: EnumProperty(name="Style", items=STYLE_SOURCES, default="ACTION",
+                               description="Where the example of the gesture style comes from")
     style_action: PointerProperty(name="Style Action", type=bpy.types.Action, description="Example motion of the style")
     style_use_range: BoolProperty(name="Frame Range", default=False, description="Use only part of the style action")
-    style_frame_start: IntProperty(name="Start", default=1)
-    style_frame_end: IntProperty(name="End", default=250)
-    style_label: EnumProperty(name="Label", items=_label_enum_items)
+    style_frame_start: IntProperty(name="Start", default=1, description="First frame of the style action to use")
+    style_frame_end: IntProperty(name="End", default=250, description="Last frame of the style action to use")
+    style_label: EnumProperty(name="Label", items=_label_enum_items,
+                              description="A style the model learned, by its name (stored in the checkpoint)")
 
     use_blend: BoolProperty(name="Blend", default=False, description="Blend a second style into the first")
-    blend_source: EnumProperty(name="Blend Style", items=STYLE_SOURCES, default="LABEL")
-    blend_action: PointerProperty(name="Blend Action", type=bpy.types.Action)
-    blend_label: EnumProperty(name="Blend Label", items=_label_enum_items)
-    blend_weight: FloatProperty(name="Weight", default=0.5, min=0.0, max=1.0, subtype="FACTOR")
+    blend_source: EnumProperty(name="Blend Style", items=STYLE_SOURCES, default="LABEL",
+                               description="Where the second style comes from")
+    blend_action: PointerProperty(name="Blend Action", type=bpy.types.Action,
+                                  description="Example motion of the second style")
+    blend_label: EnumProperty(name="Blend Label", items=_label_enum_items, description="The second style, by its name")
+    blend_weight: FloatProperty(name="Weight", default=0.5, min=0.0, max=1.0, subtype="FACTOR",
+                                description="How much of the second style (0: the first only, 1: the second only)")
 
-    seed: IntProperty(name="Seed", default=0, min=0)
+    seed: IntProperty(name="Seed", default=0, min=0,
+                      description="Random seed: the same seed and settings give the same take")
     takes: IntProperty(name="Takes", default=1, min=1, max=16, description="Takes with seeds seed, seed+1, ...")
-    sampler: EnumProperty(name="Sampler", items=SAMPLER_ITEMS, default="dpmpp")
+    sampler: EnumProperty(name="Sampler", items=SAMPLER_ITEMS, default="dpmpp",
+                          description="Diffusion sampler: how the motion is drawn from noise")
     steps: IntProperty(name="Steps", default=0, min=0, description="Sampling steps (0: the sampler's default)")
     use_model_guidance: BoolProperty(
         name="Model's Guidance", default=True,
@@ -111,7 +119,8 @@ class GESTURE_PG_settings(bpy.types.PropertyGroup):
                     "that keeps the poses (0: off, the sampled timing)",
     )
     temperature: FloatProperty(
-        name="Temperature", default=1.0, min=0.0, soft_max=2.0, description="Style spread (0: mean)"
+        name="Temperature", default=1.0, min=0.0, soft_max=2.0,
+        description="How far the take may vary around the example's style (0: the example's mean style)"
     )
     push_to_nla: BoolProperty(name="Push to NLA", default=False, description="Put each take on its own NLA track")
 

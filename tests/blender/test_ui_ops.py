@@ -397,8 +397,13 @@ class Recorder:
         pass
 def draw():
     log = []
-    panels.GESTURE_PT_main.draw(types.SimpleNamespace(layout=Recorder(log)), ctx)
+    for panel in panels.classes:  # the main panel and its sub-panels
+        panel.draw(types.SimpleNamespace(layout=Recorder(log)), ctx)
     return {name: [text, live] for name, text, live in log}
+cases["subpanels"] = {p.bl_idname: [getattr(p, "bl_parent_id", None), sorted(getattr(p, "bl_options", ()))]
+                      for p in panels.classes}
+cases["no_tooltip"] = [p.identifier for p in properties.GESTURE_PG_settings.bl_rna.properties
+                       if p.identifier not in ("rna_type", "name") and not p.description.strip()]
 s.beat_guidance, s.end_t, s.retime = 2.0, 30, 0.2
 own = {}
 for use in (True, False):
@@ -428,6 +433,11 @@ emit(cases)
         "beat_guidance_without_beat_events": "needs a model with beat events",
     }
     panel = out.pop("panel")
+    # Blender's conventions: the sampling and guidance settings in sub-panels, collapsed; a tooltip on every field
+    assert out.pop("subpanels") == {"GESTURE_PT_main": [None, []],
+                                    "GESTURE_PT_sampling": ["GESTURE_PT_main", ["DEFAULT_CLOSED"]],
+                                    "GESTURE_PT_guidance": ["GESTURE_PT_main", ["DEFAULT_CLOSED"]]}
+    assert out.pop("no_tooltip") == []
     on, off = panel["True"], panel["False"]
     assert on["drawn"]["use_model_guidance"][0] == "Model's Guidance (off)"  # the tiny model recommends none
     assert on["keywords"] is None and off["keywords"] == 2.0  # None: generation takes the model's scale
