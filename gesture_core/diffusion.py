@@ -41,12 +41,9 @@ def make_betas(steps: int, schedule: str = "linear", beta_start: float = 1e-4, b
 
 
 # Why a chain may stop short of t = 0 (sample's end_t): our models' clean estimates at light noise refine the
-# sample they are handed, not the data's, and on the sampling path the last steps (t < ~40 of 1000, noise sd
-# < 0.13 of the data's) added stops of their own. 32 validation windows sampled with their true stroke ends,
-# runs/s14_H, dpmpp-12 (issue 4): the estimate at t = 38 had 1.21 stroke ends per second, 0.37 of them on the
-# events, the end at t = 0 1.64 and 0.33 (ground truth 0.83); with beat guidance 2.5, 12 steps stopped at
-# t = 40 ended at 1.63 and 0.65, run to t = 0 at 2.00 and 0.51. It makes smoother motion, not better beats
-# (README, "Where we depart"), so it is off (0) unless asked for or recommended by the checkpoint.
+# sample they are handed, not the data's, and on the sampling path the last steps (t < ~40 of 1000) added stops of
+# their own. It makes smoother motion, not better beats (docs/experiments.md, "Stopping the chain early"), so it
+# is off (0) unless asked for or recommended by the checkpoint.
 
 
 def check_end_t(end_t, steps: int) -> int:

@@ -8,7 +8,7 @@ speech's onsets, the way an animator retimes a gesture onto the beat. The pose s
 changes, and only within bounds: no frame is shown more than ``max_shift`` frames from its own time and the playback
 rate stays within ``max_rate`` (and its inverse) everywhere. The frames around each matched stop are shifted whole,
 so the stop keeps its shape and the stroke-end detector still finds it: a warp that bent straight through the stops
-slowed their falls below its threshold and halved the gain (issue 4's notes).
+slowed their falls below its threshold and halved the gain.
 """
 
 from __future__ import annotations

@@ -26,7 +26,7 @@ Hold: with ``hold`` > 0, the MAE of the mean hand/forearm speed (training.metric
 as ``fd_pos``) over the frames from ``hold_before`` before to ``hold_after`` after each of the target's stroke
 ends: the fall into the stop and the stop itself, which the evaluation's beats are made of. The plain terms
 average over every frame and joint, and a model trained on them alone showed no stop locked to the speech's onsets
-(issue 4, session 13: ground truth's hand speed dips 0.36 sd right after onsets, the bundled model's does not).
+(ground truth's hand speed dips 0.36 sd right after onsets, the model's did not; docs/experiments.md).
 
 Beat: with ModelConfig.beat_events, the beat head's binary cross-entropy per frame against the target motion's
 stroke ends (every frame, seed frames too: the head reads only the speech and style).

@@ -2,7 +2,7 @@
 
 Why a separate stage (ModelConfig.beat_events): a beat stroke is brief (~6 frames) and where it falls varies, so
 the denoiser's estimate at heavy noise (the conditional mean) blurs it into a hold, and sampling from noise never
-committed to a stroke at the speech's onsets (issue 4: generated beats at chance against shuffled audio, while
+committed to a stroke at the speech's onsets (generated beats at chance against shuffled audio, while
 from noised ground truth at t = 600 the same denoiser put the stroke back at the right frame). Here the timing
 is decided first and explicitly: a small head reads per-frame stroke-end probabilities off the speech (trained
 by cross-entropy on the stroke ends of the training motion), events are drawn from them, and the denoiser reads
@@ -10,9 +10,10 @@ the events as extra condition channels (trained on the true events), so it only 
 given frame.
 
 The head reads three onset features of the log-mel (`onset_features`), not the learned condition c_t: a head on
-c_t (runs/s11_B) fitted the training takes' stroke ends almost exactly (cross-entropy 0.005) and generalised
+c_t fitted the training takes' stroke ends almost exactly (cross-entropy 0.005) and generalised
 worse than a constant rate (0.22 against 0.09 on held-out takes: c_t identifies the take), while ~800 weights
-on loudness and flux cannot memorise and beat the constant on held-out takes (runs/s11_C: 0.080 against 0.086).
+on loudness and flux cannot memorise and beat the constant on held-out takes (0.080 against 0.086;
+docs/experiments.md).
 """
 
 from __future__ import annotations
@@ -50,9 +51,9 @@ class BeatHead(nn.Module):
 
     Why the style: styles stroke at their own rates (Still rarely, Angry often) and the denoiser learns on each
     style's true stroke ends, so a head blind to style draws every style's events at one rate, and the denoiser
-    reads the wrong style from them (runs/s11_C: style accuracy 0.63x with a style-blind head). With the style,
-    the drawn rate follows each style's (runs/s12_A: correlation 0.93 over validation takes, 0.02 without), and
-    a full run reads style at 0.72x unguided (runs/s13_A). The style maps start at zero and read only the style
+    reads the wrong style from them (style accuracy 0.63x with a style-blind head). With the style, the drawn rate
+    follows each style's (correlation 0.93 over validation takes, 0.02 without; docs/experiments.md). The style
+    maps start at zero and read only the style
     (they cannot learn where a take's strokes fall)."""
 
     def __init__(self, in_dim: int = ONSET_FEATURES, hidden: int = 8, d_style: int = 0):

@@ -398,12 +398,9 @@ class GestureDiT(nn.Module):
     def prior_envelope(self, cond: torch.Tensor | None, n: int) -> torch.Tensor | None:
         """log g (B, n, k): how far each latent direction's prior amplitude is raised or lowered at each frame, linear in
         the per-frame condition c_t (B, n, cond_dim), bounded and smoothed over time; None without speech_envelope.
-        Why: the stationary prior spreads the motion evenly over the window, so generated hands wandered all the time
-        (2.7 speed minima per second against ground truth's 1.1, issue 4) where real beat gesture is bursts of
-        strokes around the speech's accents with holds between; the envelope puts the prior's motion where the
-        speech says strokes are, and its likelihood term teaches the audio path when they are. Measured (bundled
-        config): it learned the broad hold around onsets, the speech's conditional mean, and flattened the brief
-        strokes before them, so it is off (ModelConfig.speech_envelope)."""
+        Why: the stationary prior spreads the motion evenly over the window, in a silence as much as in speech; the
+        envelope puts the prior's motion where the speech is and lets it rest where the speech stops, and its
+        likelihood term teaches the audio path when that is (docs/design.md)."""
         if cond is None or not self.speech_envelope:
             return None
         h = PRIOR_RATE * self.prior_envelope_head(cond.to(self.prior_envelope_head.weight.dtype))  # (B, n, k)

@@ -79,7 +79,7 @@ class ModelConfig:
     # fusion), GestureDiT.prior_terms, so the beats the speech implies are in the built-in estimate and the
     # audio encoder learns from a direct regression of motion on c_t; measured without it (bundled model at
     # 1,375 steps), beat alignment with the true audio was no higher than with another take's. Off: a full run of
-    # the bundled config with it was no better (beat gain over shuffled audio -0.018 +- 0.011; issue 4's notes)
+    # the bundled config with it was no better (docs/experiments.md)
     speech_prior: bool = False
     # True (needs x0_wiener): the prior's amplitude also follows c_t in time, per latent direction (x0 = mean + g_t * y,
     # GestureDiT.prior_envelope), fitted by the prior's likelihood, so the built-in estimate can rest where the speech
@@ -88,9 +88,8 @@ class ModelConfig:
     # True: stroke ends are a stage of their own (gesture_core.models.beats): a head predicts per-frame stroke-end
     # probabilities from onset features of the speech and from the style, events are drawn from them, and the DiT reads
     # the events as BEAT_CHANNELS more condition channels (trained on the motion's own stroke ends, batch["beats"]). Why: without it the denoiser
-    # never committed to a stroke at the speech's onsets (beat alignment at chance, issue 4). Off: the bundled config
-    # with it (runs/s11_C, 2,600 steps) and beat guidance 2.5 put the beats above shuffled audio (+0.045 +- 0.014)
-    # but style fell 0.75x -> 0.60x and FGD rose 59.5 -> 72.1; unguided +0.009 +- 0.011, style 0.63x (issue 4's notes)
+    # never committed to a stroke at the speech's onsets (beat alignment at chance). Off: with it and beat guidance the
+    # beats rose above shuffled audio, but style and FGD fell (docs/experiments.md)
     beat_events: bool = False
     # True: the style embedding also carries the example's measured motion power (GestureModel.measure_style: log
     # mean squared change of its pose coordinates over STYLE_LAGS frames), deterministic and unbounded, so an
@@ -106,7 +105,7 @@ class ModelConfig:
     band_axes: str = "take"
     # > 0 (needs style_prior and band_prior): the style prior also reads a rank-r correlation between each band's
     # axes from e (GestureDiT.prior_terms): what one-handed gesturing needs, which per-axis gains cannot give.
-    # Bundled config: 4 (jitter -15%, style +2 of 52 clips; the hand asymmetry itself did not appear, issue 4)
+    # Bundled config: 4 (jitter -15%, style +2 of 52 clips; the hand asymmetry itself did not appear)
     prior_rank: int = 0
     # DiT
     hidden: int = 240
@@ -130,7 +129,7 @@ class ModelConfig:
     style_dropout: float = 0.1  # classifier-free guidance drop rate
     # > 0: the audio embedding is replaced by a learned null frame at this rate (drawn apart from style_dropout),
     # so generation can guide on the speech as on the style (generate's audio_guidance). Off in the bundled
-    # config: trained with 0.15 (issue 4's notes, runs/s9_A) the model was as good unguided, but audio guidance 3
+    # config: trained with 0.15 the model was as good unguided, but audio guidance 3
     # left beat alignment at chance (+0.006 +- 0.016 over shuffled audio), sped the hands up 1.5x and cut style
     # accuracy 0.74x -> 0.48x of ground truth
     audio_dropout: float = 0.0
