@@ -118,13 +118,18 @@ class GESTURE_PT_main(_SidebarPanel, bpy.types.Panel):
             row.operator("gesture.generate", icon="PLAY")
 
 
-class GESTURE_PT_sampling(_SidebarPanel, bpy.types.Panel):
-    """Seed, takes, sampler and steps: collapsed, since the defaults are what most takes need."""
+class _SettingsPanel(_SidebarPanel):
+    """A sub-panel of the main one, collapsed: what most takes leave at the defaults."""
+
+    bl_parent_id = "GESTURE_PT_main"
+    bl_options = {"DEFAULT_CLOSED"}
+
+
+class GESTURE_PT_sampling(_SettingsPanel, bpy.types.Panel):
+    """Seed, takes, sampler and steps."""
 
     bl_label = "Sampling"
     bl_idname = "GESTURE_PT_sampling"
-    bl_parent_id = "GESTURE_PT_main"
-    bl_options = {"DEFAULT_CLOSED"}
 
     def draw(self, context):
         s = context.scene.gesture_settings
@@ -134,13 +139,11 @@ class GESTURE_PT_sampling(_SidebarPanel, bpy.types.Panel):
         self.layout.prop(s, "push_to_nla")
 
 
-class GESTURE_PT_guidance(_SidebarPanel, bpy.types.Panel):
+class GESTURE_PT_guidance(_SettingsPanel, bpy.types.Panel):
     """The model's recommended guidance, chain end and retiming, or the user's own."""
 
     bl_label = "Guidance"
     bl_idname = "GESTURE_PT_guidance"
-    bl_parent_id = "GESTURE_PT_main"
-    bl_options = {"DEFAULT_CLOSED"}
 
     def draw(self, context):
         from . import backend, preferences
