@@ -98,7 +98,7 @@ def child(preset: str, sampler: str, steps: int, guidance: float, audio_guidance
     model.eval()
     loaded = LoadedModel(
         model, cfg, FeatureStats(np.zeros(cfg.pose_dim), np.ones(cfg.pose_dim)), zeggs(), ["Neutral"],
-        torch.randn(1, cfg.d_style), training_info={"preset": preset},
+        torch.randn(1, cfg.style_width), training_info={"preset": preset},
     ).to(torch.device(device))  # fmt: skip
     rng = np.random.default_rng(0)
     style = StyleSpec(label="Neutral")
