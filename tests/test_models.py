@@ -552,6 +552,16 @@ def test_style_prior_gives_the_wiener_estimate_each_styles_posture_and_energy():
     assert ModelConfig.preset("fast").style_prior and not ModelConfig.preset("paper").style_prior
 
 
+def _fit_style_prior(dit, data, e, steps):
+    """Maximum-likelihood fit of the style prior's head on windows data with their style embeddings e (Adam)."""
+    opt = torch.optim.Adam(dit.prior.parameters(), lr=0.005)
+    for _ in range(steps):
+        loss = dit.prior_nll(data, e)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+
+
 def test_style_prior_is_fitted_by_maximum_likelihood():
     """prior_nll: minimising it on windows of a quiet and a lively style (same motion, 0.1x and 1x amplitude)
     teaches the prior each style's power, so the Wiener estimate from heavy noise stays quiet for the quiet one."""
@@ -565,12 +575,7 @@ def test_style_prior_is_fitted_by_maximum_likelihood():
     data = torch.cat([quiet[:16], lively[:16]])
     e = styles.repeat_interleave(16, 0)
     assert abs(float(m.dit.prior_nll(data, e).detach())) < 1e-6  # zero init: the marginal prior exactly
-    opt = torch.optim.Adam(m.dit.prior.parameters(), lr=0.005)
-    for _ in range(150):
-        loss = m.dit.prior_nll(data, e)
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
+    _fit_style_prior(m.dit, data, e, steps=150)
     held_out = torch.cat([quiet[16:32], lively[16:32]])
     assert float(m.dit.prior_nll(held_out, e).detach()) < -0.5  # fits new windows of the same styles better than the marginal
     with torch.no_grad():
@@ -893,12 +898,7 @@ def test_style_measure_lets_the_prior_follow_an_example_livelier_than_any_traini
     quiet, lively = 0.3 * x[:100], x[100:]
     data = torch.cat([quiet[:32], lively[:32]])
     e = m.encode_style(data, sample=False)[0].detach()
-    opt = torch.optim.Adam(m.dit.prior.parameters(), lr=0.005)
-    for _ in range(200):
-        loss = m.dit.prior_nll(data, e)
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
+    _fit_style_prior(m.dit, data, e, steps=200)
     with torch.no_grad():
         def gain(clips):
             return float(m.dit.prior_terms(m.encode_style(clips, sample=False)[0], None, cfg.window)[1].mean())
