@@ -9,7 +9,8 @@ Style: --style S.bvh | --style-action NAME | --label L. Generation flags and def
 CLI runs it, so the same job and seed give the same motion. --csv JOBS.csv adds one take per row (the CLI's
 columns; paths relative to the CSV; `out` is ignored, `action` names the take). Without a scene file a scene is built: our ZeroEGGS
 armature, a sound strip, the keyed action(s), the frame range set to the strip. --preview writes a
-contact sheet of stick figures (front view, from FK of the keyed action). Errors: one line, exit code 2.
+contact sheet of stick figures (front view, from FK of the keyed action); --preview-video an MP4 of the take
+rendered with Workbench, the speech muxed in. Errors: one line, exit code 2.
 A Blender without Audaspace (the PyPI bpy 4.2 module) cannot add sound strips: --audio is then keyed
 straight from the file, from --frame-start on, and no strip is added.
 """
@@ -84,6 +85,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--checkpoint", help="model checkpoint (default: the bundled model)")
     p.add_argument("--push-to-nla", action="store_true", help="put each take on its own NLA track")
     p.add_argument("--preview", help="write a PNG contact sheet of the (last) take")
+    p.add_argument("--preview-video", help="write an MP4 of the (last) take on the character (Workbench, 15 fps, "
+                   "320x400) with the speech muxed in")
     return p  # fmt: skip
 
 
@@ -255,6 +258,12 @@ def run(args) -> list:
     if args.takes < 1:
         raise UsageError(f"--takes must be at least 1, got {args.takes}")
     rows = _rows(args)
+    video = None
+    if args.preview_video:
+        from . import preview_video
+
+        video = preview_video.check_video_path(args.preview_video, [args.scene, args.out, args.audio, args.style,
+                                                                    args.csv, args.preview, args.character])
     ctx = bpy.context
     scene = ctx.scene
     if built:
@@ -329,6 +338,13 @@ def run(args) -> list:
         ob = bpy.data.objects[armature_name]
         write_preview(ob, results[-1].action, args.preview, scene)
     print(f"speech-gestures batch: wrote {out} ({len(results)} take(s): {', '.join(r.action.name for r in results)})")
+    if video is not None and results:
+        from . import preview_video
+
+        info = preview_video.render_preview_video(scene, bpy.data.objects[armature_name], video, results[-1].frame_start,
+                                                  results[-1].frame_end)
+        print(f"speech-gestures batch: wrote {video} ({info['frames']} frames at {preview_video.PREVIEW_FPS} fps, "
+              f"{info['seconds_per_frame']:.2f} s a frame{', drawn as a mannequin' if info['mannequin'] else ''})")
     if not can_strip and any(job.get("audio") for job in rows):
         print("speech-gestures batch: note: this Blender build has no Audaspace, so no sound strip was added "
               "(the keys start at the audio's start frame)")

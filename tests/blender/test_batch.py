@@ -130,6 +130,8 @@ emit({"code": code})
         (["--audio", "{wav}", "--style", "{bvh}", "--beat-guidance", "2"], "needs a model with beat events"),
         (["--audio", "{wav}", "--style", "{bvh}", "--end-t", "1000"], "end_t must be a timestep from 0 to 999"),
         (["--audio", "{wav}", "--style", "{bvh}", "--retime", "0.7"], "retime must be a number of seconds from 0"),
+        (["--audio", "{wav}", "--style", "{bvh}", "--preview-video", "v.avi"], "v.avi: the preview video must end in .mp4"),
+        (["--audio", "{wav}", "--style", "{bvh}", "--preview-video", "no/v.mp4"], "does not exist"),
     ],
 )
 def test_batch_errors_are_one_line(assets, tmp_path, extra, needle):  # noqa: F811
