@@ -36,6 +36,9 @@ GUIDANCE_KEYS = ("guidance", "audio_guidance", "beat_guidance")
 END_T_KEY = "end_t"
 # ... and how far (s) the generated stroke ends may be retimed onto the speech's onsets (gesture_core.rhythm; 0 = off)
 RETIME_KEY = "retime"
+# ... and the sd (frames at 60 fps) of the Gaussian the sampled motion is smoothed with over time (0 = off)
+SMOOTH_KEY = "smooth"
+MAX_SMOOTH = 10.0  # frames: more would blur the strokes themselves
 
 
 def json_path_for(path) -> Path:
@@ -96,6 +99,11 @@ class LoadedModel:
         checkpoint's (0 = off)."""
         return given if given is not None else float(self.sampling.get(RETIME_KEY, 0.0))
 
+    def smooth(self, given: float | None = None) -> float:
+        """The output smoothing sd (frames): the given one where given (not None, for check_smooth to judge), else the
+        checkpoint's (0 = off)."""
+        return given if given is not None else float(self.sampling.get(SMOOTH_KEY, 0.0))
+
     def label_embedding(self, name: str) -> torch.Tensor:
         """(D_s,) mean embedding of a style label; ConfigError listing the known labels otherwise."""
         if self.label_embeddings is None or name not in self.labels:
@@ -111,12 +119,20 @@ def _config_to_dict(config) -> dict:
     return config.to_dict() if hasattr(config, "to_dict") else dict(config)
 
 
+def check_smooth(value, what: str = "smooth") -> float:
+    """The output smoothing sd as a float in [0, MAX_SMOOTH] frames, or ConfigError naming `what`."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 <= value <= MAX_SMOOTH:
+        raise ConfigError(f"{what} must be a number of frames in [0, {MAX_SMOOTH:g}], got {value!r}")
+    return float(value)
+
+
 def check_sampling(sampling, config) -> dict:
-    """Recommended guidance scales as {key: float} (end_t as an int, retime in s), or ConfigError naming the key:
+    """Recommended guidance scales as {key: float} (end_t as an int, retime in s, smooth in frames), or ConfigError
+    naming the key:
     unknown keys, values that are not numbers >= 0 (end_t: not a timestep of the model's diffusion; retime: not
     within rhythm.check_retime's range), and scales the model cannot use (beat guidance without beat events, audio
     guidance without audio dropout)."""
-    known = (*GUIDANCE_KEYS, END_T_KEY, RETIME_KEY)
+    known = (*GUIDANCE_KEYS, END_T_KEY, RETIME_KEY, SMOOTH_KEY)
     if not isinstance(sampling, dict):
         raise ConfigError(f"sampling must be an object of {', '.join(known)}, got {sampling!r}")
     out = {}
@@ -139,6 +155,9 @@ def check_sampling(sampling, config) -> dict:
             from gesture_core.rhythm import check_retime
 
             out[key] = check_retime(value, f"sampling.{RETIME_KEY}")
+            continue
+        if key == SMOOTH_KEY:
+            out[key] = check_smooth(value, f"sampling.{SMOOTH_KEY}")
             continue
         if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 <= value < math.inf:
             raise ConfigError(f"sampling.{key} must be a finite number >= 0, got {value!r}")

@@ -152,15 +152,25 @@ def _ground_headings(fwd: np.ndarray) -> np.ndarray:
     return out
 
 
+def smooth_over_time(x: np.ndarray, sigma: float) -> np.ndarray:
+    """x (F, ...) convolved over its first axis with a Gaussian of sd sigma frames (edge padding); sigma <= 0: x."""
+    x = np.asarray(x)
+    if sigma <= 0 or len(x) < 2:
+        return x
+    r = int(np.ceil(3 * sigma))
+    k = np.exp(-0.5 * (np.arange(-r, r + 1) / sigma) ** 2)
+    k /= k.sum()
+    flat = x.reshape(len(x), -1)
+    padded = np.pad(flat, ((r, r), (0, 0)), mode="edge")
+    out = np.stack([np.convolve(padded[:, c], k, mode="valid") for c in range(flat.shape[1])], axis=-1)
+    return out.reshape(x.shape).astype(x.dtype, copy=False)
+
+
 def _smooth_headings(u: np.ndarray, sigma: float) -> np.ndarray:
     """Gaussian-smooth (F, 3) ground unit vectors over time (edge padding), renormalised."""
     if sigma <= 0 or len(u) < 2:
         return u
-    r = int(np.ceil(3 * sigma))
-    k = np.exp(-0.5 * (np.arange(-r, r + 1) / sigma) ** 2)
-    k /= k.sum()
-    padded = np.pad(u, ((r, r), (0, 0)), mode="edge")
-    s = np.stack([np.convolve(padded[:, c], k, mode="valid") for c in range(3)], axis=-1)
+    s = smooth_over_time(u.astype(np.float64), sigma)
     n = np.linalg.norm(s, axis=-1)
     bad = n <= _EPS_DIR  # a full reversal inside the window: keep the raw heading there
     s[~bad] /= n[~bad, None]

@@ -49,6 +49,7 @@ import torch
 
 from . import audio as audio_mod
 from . import rhythm
+from .checkpoint import check_smooth
 from .diffusion import check_end_t
 from .diffusion import guidance as cfg_mix
 from .errors import Cancelled, ConfigError, SkeletonError
@@ -469,9 +470,10 @@ def generate_result(
     beat_guidance: float | None = None,
     end_t: int | None = None,
     retime: float | None = None,
+    smooth: float | None = None,
 ) -> GenerationResult:
     """generate() plus the per-frame features and window layout (see the module docstring)."""
-    from .features import features_to_motion, motion_to_features
+    from .features import features_to_motion, motion_to_features, smooth_over_time
 
     seed, temperature = check_seed(seed), check_temperature(temperature)
     loaded = resolve_checkpoint(checkpoint, device)
@@ -484,6 +486,7 @@ def generate_result(
     n_steps = check_steps(sampler, steps, int(diffusion.steps))
     end_t = check_end_t(loaded.end_t(end_t), int(diffusion.steps))
     retime = rhythm.check_retime(loaded.retime(retime))
+    smooth = check_smooth(loaded.smooth(smooth))
     if beat_guidance != 1.0 and not loaded.config.beat_events:
         raise ConfigError(f"beat guidance {beat_guidance} needs a model with beat events; {loaded.path or 'the given model'} "
                           "has none (ModelConfig.beat_events = false)")
@@ -581,7 +584,10 @@ def generate_result(
 
     x = diffusion.sample(model_fn, (1, L, D_x), sampler=sampler, steps=n_steps, eta=eta, generator=gen_noise,
                          progress=step_done, cancel=cancel, device=dev, end_t=end_t)
-    out = (x[0] if basis is None else x[0] @ basis.T).float().cpu().numpy()
+    # the sampled chain keeps a frame-to-frame buzz that a light Gaussian removes (it is linear, so it commutes
+    # with the basis and the normalisation)
+    x = torch.as_tensor(smooth_over_time(x[0].float().cpu().numpy(), smooth), device=x.device)
+    out = (x if basis is None else x @ basis.T.float()).float().cpu().numpy()
     if seed_first is not None:  # start from the given pose, blending into the generated motion
         out[:S] = crossfade(seed_first.cpu().numpy(), out[:S])
     feats = np.asarray(loaded.stats.denormalize(out[:F]), dtype=np.float32)
@@ -601,7 +607,7 @@ def generate_result(
 
 def generate(audio, style=None, checkpoint=None, seed=0, sampler="dpmpp", steps=None, guidance=None, temperature=1.0,
              first_pose=None, progress=None, cancel=None, device=None, eta=0.0, audio_guidance=None,
-             beat_guidance=None, end_t=None, retime=None) -> Motion:
+             beat_guidance=None, end_t=None, retime=None, smooth=None) -> Motion:
     """Motion (75 joints, 60 fps, round(duration * 60) frames) for speech audio in a given style.
 
     audio: a file path, a 16 kHz waveform array or AudioFeatures. style: StyleSpec, StyleSchedule or a raw
@@ -612,13 +618,14 @@ def generate(audio, style=None, checkpoint=None, seed=0, sampler="dpmpp", steps=
     scale (its JSON's "sampling", LoadedModel.guidance_scales), 1 where it names none. end_t: the timestep the
     chain stops at, returning its clean estimate (0 = all the way; None = the checkpoint's "sampling".end_t, else 0).
     retime: how far (s) stroke ends may be moved onto the speech's onsets (0 = off; None = the checkpoint's
-    "sampling".retime, else 0).
+    "sampling".retime, else 0). smooth: sd (frames at 60 fps) of the Gaussian the sampled motion is smoothed with
+    over time (0 = off; None = the checkpoint's "sampling".smooth, else 0).
     temperature: scales the style posterior's spread (0 = its mean). first_pose: BVH path or Motion whose
     first frame seeds window 0. progress(done, total) is called with increasing done; cancel() -> True
     raises Cancelled.
     """
     return generate_result(audio, style, checkpoint, seed, sampler, steps, guidance, temperature, first_pose,
-                           progress, cancel, device, eta, audio_guidance, beat_guidance, end_t, retime).motion
+                           progress, cancel, device, eta, audio_guidance, beat_guidance, end_t, retime, smooth).motion
 
 
 # ------------------------------------------------------------------------------------------- helpers

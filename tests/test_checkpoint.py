@@ -209,6 +209,10 @@ def test_recommended_guidance_is_stored_and_checked(tmp_path):
     late, *_ = make_tiny(tmp_path / "r.safetensors", sampling={"retime": 0.25})
     assert load_checkpoint(late).retime() == 0.25 and load_checkpoint(late).retime(0) == 0
     assert load_checkpoint(plain).retime() == 0.0
+    # ... and the output smoothing's sd (frames), as a float
+    soft, *_ = make_tiny(tmp_path / "s.safetensors", sampling={"smooth": 2})
+    assert load_checkpoint(soft).smooth() == 2.0 and load_checkpoint(soft).smooth(0) == 0
+    assert load_checkpoint(plain).smooth() == 0.0
     for bad, needle in (({"beat_guidance": 2.0}, "beat events"), ({"audio_guidance": 3}, "audio dropout"),
                         ({"end_t": -1}, "sampling.end_t must be a whole timestep in [0, 999]"),
                         ({"end_t": 1000}, "[0, 999], got 1000"), ({"end_t": 2.5}, "got 2.5"), ({"end_t": "40"}, "got '40'"),
@@ -216,6 +220,8 @@ def test_recommended_guidance_is_stored_and_checked(tmp_path):
                         ({"guidance": float("inf")}, "finite"),
                         ({"retime": 0.6}, "sampling.retime must be a number of seconds from 0 (off) to 0.5, got 0.6"),
                         ({"retime": -0.1}, "got -0.1"), ({"retime": "0.2"}, "got '0.2'"),
+                        ({"smooth": 11}, "sampling.smooth must be a number of frames in [0, 10], got 11"),
+                        ({"smooth": -1}, "got -1"), ({"smooth": True}, "got True"),
                         ({"style_guidance": 2}, "unknown sampling key 'style_guidance'"), ([2.0], "must be an object")):
         json_path_for(plain).write_text(json.dumps({**meta, "sampling": bad}))
         with pytest.raises(CheckpointError, match="p.json") as ei:

@@ -418,6 +418,45 @@ def test_retime_moves_the_sampled_stroke_ends_onto_the_speech_by_flag_or_by_reco
             _gen(plain, wave, spec, retime=bad)
 
 
+def test_smooth_filters_the_sampled_motion_by_flag_or_by_recommendation(tmp_path, style_clip):
+    """smooth: the same sample convolved over time with a Gaussian of that sd (frames), so its jerk falls; None takes
+    the checkpoint's recommendation, a given 0 switches it off; out-of-range values are refused before any work."""
+    from gesture_core.features import smooth_over_time
+    from training.metrics import jitter
+
+    plain_path, *_ = make_tiny(tmp_path / "plain.safetensors")
+    rec_path, *_ = make_tiny(tmp_path / "rec.safetensors", sampling={"smooth": 3})
+    plain, rec = load_checkpoint(plain_path), load_checkpoint(rec_path)
+    wave, spec = speech_like(3.0), StyleSpec(clip=style_clip)
+    raw = _gen(plain, wave, spec, temperature=0.0)
+    soft = _gen(plain, wave, spec, temperature=0.0, smooth=3)
+    # the same sample, filtered (the last frames differ: the chain runs past the clip to fill its last window)
+    np.testing.assert_allclose(soft.features[:-9], smooth_over_time(raw.features, 3)[:-9], atol=1e-3)
+    assert jitter(soft.motion.world()[1]) < 0.3 * jitter(raw.motion.world()[1])
+    np.testing.assert_array_equal(_gen(rec, wave, spec, temperature=0.0).features, soft.features)
+    np.testing.assert_array_equal(_gen(rec, wave, spec, temperature=0.0, smooth=0).features, raw.features)
+    for bad in (-1, 10.5, float("nan")):
+        with pytest.raises(ConfigError, match="smooth must be a number of frames in \\[0, 10\\]"):
+            _gen(plain, wave, spec, smooth=bad)
+
+
+def test_smooth_over_time_keeps_gesture_rates_and_removes_buzz():
+    """sd 2 frames at 60 fps: a 1 Hz swing keeps 97% of its amplitude, 20 Hz buzz loses over 99%; constants and
+    ends stay put (edge padding), any trailing shape is kept."""
+    from gesture_core.features import smooth_over_time
+
+    t = np.arange(600) / 60.0
+    slow, buzz = np.sin(2 * np.pi * 1.0 * t), np.sin(2 * np.pi * 20.0 * t)
+    x = np.stack([slow, buzz, np.full_like(t, 5.0)], -1)[:, None, :]  # (F, 1, 3)
+    y = smooth_over_time(x, 2.0)
+    assert y.shape == x.shape
+    mid = slice(60, 540)
+    assert 0.97 < np.abs(y[mid, 0, 0]).max() <= 1.0
+    assert np.abs(y[mid, 0, 1]).max() < 0.01
+    np.testing.assert_allclose(y[:, 0, 2], 5.0)
+    np.testing.assert_array_equal(smooth_over_time(x, 0), x)
+
+
 def test_beat_head_reads_the_style_of_each_frame(tmp_path):
     """Under a style schedule the beat head reads the style at each frame: a style whose head draws no stroke end
     followed by one that draws many gives events only after the change."""

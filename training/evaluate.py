@@ -144,7 +144,7 @@ def evaluate(checkpoint, data, out, seconds: float = 10.0, max_clips: int | None
              log=print, audio_guidance: float | None = None, style_samples: int = 1, temperature: float = 1.0,
              beat_guidance: float | None = None, end_t: int | None = None, retime: float | None = None,
              probe_takes: int = PROBE_TAKES, unseen_examples: int = UNSEEN_EXAMPLES,
-             example_seconds: float = EXAMPLE_FRAMES / 60) -> dict:
+             example_seconds: float = EXAMPLE_FRAMES / 60, smooth: float | None = None) -> dict:
     """Run the whole protocol; writes the report files into ``out`` and returns the report dict.
 
     style_samples > 1: the model row's style accuracy is the mean over that many samples per clip (seeds
@@ -160,7 +160,7 @@ def evaluate(checkpoint, data, out, seconds: float = 10.0, max_clips: int | None
     if probe_takes < 0 or unseen_examples < 0 or example_seconds * metrics.FPS < 60:
         raise ConfigError(f"probe_takes and unseen_examples must be >= 0 and example_seconds >= 1, got {probe_takes}, "
                           f"{unseen_examples}, {example_seconds}")
-    from gesture_core.checkpoint import load_checkpoint
+    from gesture_core.checkpoint import check_smooth, load_checkpoint
     from gesture_core.generate import StyleSpec, generate_result
     from gesture_core.rhythm import check_retime
 
@@ -173,6 +173,7 @@ def evaluate(checkpoint, data, out, seconds: float = 10.0, max_clips: int | None
     guidance, audio_guidance, beat_guidance = scale["guidance"], scale["audio_guidance"], scale["beat_guidance"]
     end_t = loaded.end_t(end_t)
     retime = check_retime(loaded.retime(retime), "retime")
+    smooth = check_smooth(loaded.smooth(smooth))
     hand_ids = _joint_ids(corpus.skeleton, metrics.HAND_JOINTS)
     foot_ids = _joint_ids(corpus.skeleton, metrics.FOOT_JOINTS)
     t0 = time.time()
@@ -196,7 +197,7 @@ def evaluate(checkpoint, data, out, seconds: float = 10.0, max_clips: int | None
         """generate_result with the evaluation's sampling settings."""
         return generate_result(audio, StyleSpec(clip=example), loaded, seed=seed, sampler=sampler, steps=steps,
                                guidance=guidance, audio_guidance=audio_guidance, temperature=temperature,
-                               beat_guidance=beat_guidance, end_t=end_t, retime=retime)
+                               beat_guidance=beat_guidance, end_t=end_t, retime=retime, smooth=smooth)
 
     def sample_with_events(audio, example, seed: int, n_frames: int):
         """World joint positions (n_frames, J, 3), the times (s) of the stroke ends drawn first (models with beat
@@ -278,6 +279,7 @@ def evaluate(checkpoint, data, out, seconds: float = 10.0, max_clips: int | None
               "beat_guidance": beat_guidance,
               "end_t": end_t,
               "retime": retime,
+              "smooth": smooth,
               "temperature": temperature,
               "beat_sigma_s": metrics.BEAT_SIGMA_S,
               "fgd_floor_valid_vs_train": metrics.frechet_distance(train_lat, fgd.latents(valid_gt)), "rows": {}}
@@ -532,7 +534,8 @@ def _write(report: dict, per_clip: list, labels: list, out: Path, hand_ids: list
              f"Checkpoint `{report['checkpoint']}` on `{report['data']}`: {report['n_clips']} validation clips of "
              f"{report['seconds_per_clip']:.0f} s, sampler {report['sampler']} ({report['steps'] or 'default'} steps"
              f"{', stopping at t = ' + str(report['end_t']) if report.get('end_t') else ''}"
-             f"{', stroke ends retimed onto the speech by up to ' + str(report['retime']) + ' s' if report.get('retime') else ''}), "
+             f"{', stroke ends retimed onto the speech by up to ' + str(report['retime']) + ' s' if report.get('retime') else ''}"
+             f"{', smoothed by a Gaussian of sd ' + str(report['smooth']) + ' frames' if report.get('smooth') else ''}), "
              f"guidance {report['guidance']} (style), {report['audio_guidance']} (speech), "
              f"{report['beat_guidance']} (beats), style temperature "
              f"{report['temperature']}.", "",
@@ -773,6 +776,8 @@ def main(argv=None) -> int:
     ap.add_argument("--retime", type=float, default=None,
                     help="seconds the generator may move stroke ends onto the speech's onsets (0 = off; default: "
                          "the checkpoint's)")
+    ap.add_argument("--smooth", type=float, default=None,
+                    help="sd (frames) of the Gaussian the samples are smoothed with (default: the checkpoint's)")
     ap.add_argument("--temperature", type=float, default=1.0,
                     help="style posterior temperature, as gesture generate's (0 = the example's mean embedding)")
     ap.add_argument("--fgd-steps", type=int, default=1500)
@@ -789,7 +794,7 @@ def main(argv=None) -> int:
         report = evaluate(args.checkpoint, args.data, args.out, args.seconds, args.max_clips, args.seeds,
                           args.sampler, args.steps, args.guidance, args.fgd_steps, audio_guidance=args.audio_guidance,
                           style_samples=args.style_samples, temperature=args.temperature,
-                          beat_guidance=args.beat_guidance, end_t=args.end_t, retime=args.retime,
+                          beat_guidance=args.beat_guidance, end_t=args.end_t, retime=args.retime, smooth=args.smooth,
                           probe_takes=args.probe_takes, unseen_examples=args.unseen_examples,
                           example_seconds=args.example_seconds)
     except GestureError as e:
