@@ -378,14 +378,8 @@ def _fmt(v) -> str:
     return f"{float(v):.6f}"
 
 
-def write_bvh(motion: Motion, path, channels=None) -> None:
-    """Write `motion` as BVH text.
-
-    channels: per-joint channel tuples; default the skeleton's own (as read), which for a skeleton
-    without channel info are root 6 (X/Y/Zposition Z/Y/Xrotation) and others 3 (Z/Y/Xrotation).
-    Values get 6 decimals (degrees and the skeleton's unit), far below the 1e-4 round-trip tolerance.
-    """
-    skel = motion.skeleton
+def _checked_channels(skel, channels) -> list[tuple[str, ...]]:
+    """Per-joint channel tuples (default: the skeleton's own), or ValueError naming the joint that cannot be written."""
     chans = channels if channels is not None else (skel.channels or _default_channels(skel.n_joints))
     chans = [tuple(_CHANNEL_NAMES.get(str(c).lower(), c) for c in cs) for cs in chans]
     if len(chans) != skel.n_joints:
@@ -397,20 +391,11 @@ def write_bvh(motion: Motion, path, channels=None) -> None:
             raise ValueError(
                 f"write_bvh: joint {skel.names[ji]!r} needs 0 or 3 distinct rotation channels and known names, got {cs}"
             )
+    return chans
 
-    n = motion.n_frames
-    columns = []
-    for ji, cs in enumerate(chans):
-        rot_order = "".join(c[0] for c in cs if c.endswith("rotation"))
-        euler = quat_to_euler(motion.rotations[:, ji], rot_order, degrees=True) if rot_order else None
-        for c in cs:
-            axis = "XYZ".index(c[0])
-            if c.endswith("position"):
-                columns.append(motion.positions[:, ji, axis])
-            else:
-                columns.append(euler[:, rot_order.index(c[0])])
-    data = np.stack(columns, axis=1) if columns else np.zeros((n, 0))
 
+def _header(skel, chans, n_frames: int, fps: float) -> str:
+    """HIERARCHY and the MOTION lines up to the first frame."""
     out = ["HIERARCHY"]
     children = [[] for _ in range(skel.n_joints)]
     for ji, p in enumerate(skel.parents):
@@ -434,12 +419,53 @@ def write_bvh(motion: Motion, path, channels=None) -> None:
 
     # iterative order would be nicer for deep rigs, but BVH rigs are shallow (tens of levels)
     emit(0, 0)
-    out.append("MOTION")
-    out.append(f"Frames: {n}")
-    out.append(f"Frame Time: {1.0 / motion.fps:.10f}")
+    out += ["MOTION", f"Frames: {n_frames}", f"Frame Time: {1.0 / fps:.10f}"]
+    return "\n".join(out) + "\n"
+
+
+def _rows(motion: Motion, chans) -> str:
+    """The motion's frames as BVH data lines (each ending in a newline)."""
+    columns = []
+    for ji, cs in enumerate(chans):
+        rot_order = "".join(c[0] for c in cs if c.endswith("rotation"))
+        euler = quat_to_euler(motion.rotations[:, ji], rot_order, degrees=True) if rot_order else None
+        for c in cs:
+            axis = "XYZ".index(c[0])
+            if c.endswith("position"):
+                columns.append(motion.positions[:, ji, axis])
+            else:
+                columns.append(euler[:, rot_order.index(c[0])])
+    data = np.stack(columns, axis=1) if columns else np.zeros((motion.n_frames, 0))
     row_fmt = " ".join(["%.6f"] * data.shape[1])
     data = np.where(np.abs(data) < 5e-7, 0.0, data)  # no "-0.000000"
-    body = "\n".join(row_fmt % tuple(r) for r in data.tolist())
-    text = "\n".join(out) + "\n" + body + "\n"
+    return "".join(row_fmt % tuple(r) + "\n" for r in data.tolist())
+
+
+def write_bvh(motion: Motion, path, channels=None) -> None:
+    """Write `motion` as BVH text.
+
+    channels: per-joint channel tuples; default the skeleton's own (as read), which for a skeleton
+    without channel info are root 6 (X/Y/Zposition Z/Y/Xrotation) and others 3 (Z/Y/Xrotation).
+    Values get 6 decimals (degrees and the skeleton's unit), far below the 1e-4 round-trip tolerance.
+    """
+    chans = _checked_channels(motion.skeleton, channels)
     with open(os.fspath(path), "w", encoding="utf-8", newline="\n") as f:
-        f.write(text)
+        f.write(_header(motion.skeleton, chans, motion.n_frames, motion.fps))
+        f.write(_rows(motion, chans))
+
+
+def write_bvh_pieces(pieces, path, skeleton, n_frames: int, fps: float, channels=None) -> int:
+    """Write consecutive Motion pieces (an iterable, e.g. generate_segments) as one BVH of n_frames frames, a piece
+    at a time, so a take never has to be held whole; ValueError if the pieces do not add up to n_frames."""
+    chans = _checked_channels(skeleton, channels)
+    written = 0
+    with open(os.fspath(path), "w", encoding="utf-8", newline="\n") as f:
+        f.write(_header(skeleton, chans, n_frames, fps))
+        for m in pieces:
+            written += m.n_frames
+            if written > n_frames:
+                raise ValueError(f"write_bvh_pieces: the pieces run past the {n_frames} frames announced")
+            f.write(_rows(m, chans))
+    if written != n_frames:
+        raise ValueError(f"write_bvh_pieces: {written} frames written, {n_frames} announced")
+    return written

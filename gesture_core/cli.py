@@ -288,38 +288,47 @@ def prepare(job: Job, loaded) -> Prepared:
 # ------------------------------------------------------------------------------------------- running
 
 
-def write_output(result, out: Path) -> None:
-    """Write the result to a temporary file beside OUT and rename it into place."""
-    import numpy as np
-
-    from .bvh import write_bvh
-
+def write_atomically(out: Path, write) -> None:
+    """write(tmp) to a temporary file beside OUT, then rename it into place; nothing is left behind on failure."""
     remove_stale_temps(out.parent)
     tmp = out.with_name(f"{TMP_PREFIX}{os.getpid()}-{secrets.token_hex(4)}.tmp{out.suffix}")  # short: any name fits
     try:
-        if out.suffix.lower() == ".bvh":
-            write_bvh(result.motion, tmp)
-        else:
-            m = result.motion
-            wr, wp = m.world()
-            with open(tmp, "wb") as fh:
-                np.savez(
-                    fh,
-                    positions=m.positions.astype(np.float32),
-                    rotations=m.rotations.astype(np.float32),
-                    world_positions=wp.astype(np.float32),
-                    fps=np.float32(m.fps),
-                    joint_names=np.array(m.skeleton.names),
-                    parents=m.skeleton.parents,
-                    offsets=m.skeleton.offsets.astype(np.float32),
-                    features=result.features.astype(np.float32),
-                    beats=np.asarray(result.beats, dtype=np.int64),
-                    timing=(result.timing if result.timing is not None else np.arange(m.n_frames)).astype(np.float32),
-                )
+        write(tmp)
         os.replace(tmp, out)
     finally:
         if tmp.exists():
             tmp.unlink()
+
+
+def write_output(result, out: Path) -> None:
+    """Write the result (BVH, or NPZ with the features and timing) to OUT atomically."""
+    write_atomically(out, lambda tmp: _write_result(result, tmp))
+
+
+def _write_result(result, tmp: Path) -> None:
+    import numpy as np
+
+    from .bvh import write_bvh
+
+    if tmp.suffix.lower() == ".bvh":
+        write_bvh(result.motion, tmp)
+    else:
+        m = result.motion
+        wr, wp = m.world()
+        with open(tmp, "wb") as fh:
+            np.savez(
+                fh,
+                positions=m.positions.astype(np.float32),
+                rotations=m.rotations.astype(np.float32),
+                world_positions=wp.astype(np.float32),
+                fps=np.float32(m.fps),
+                joint_names=np.array(m.skeleton.names),
+                parents=m.skeleton.parents,
+                offsets=m.skeleton.offsets.astype(np.float32),
+                features=result.features.astype(np.float32),
+                beats=np.asarray(result.beats, dtype=np.int64),
+                timing=(result.timing if result.timing is not None else np.arange(m.n_frames)).astype(np.float32),
+            )
 
 
 def remove_stale_temps(folder: Path) -> None:
@@ -339,7 +348,10 @@ def remove_stale_temps(folder: Path) -> None:
 def run_job(p: Prepared, loaded, device, quiet: bool) -> None:
     from tqdm import tqdm
 
-    from .generate import generate_result
+    from .audio import SAMPLE_RATE, n_frames_for
+    from .bvh import write_bvh_pieces
+    from .generate import FPS, generate_result
+    from . import long_take
 
     bar = tqdm(total=1, file=sys.stderr, disable=quiet, delay=1.0, leave=False, desc=p.out.name, unit="step")
 
@@ -348,25 +360,18 @@ def run_job(p: Prepared, loaded, device, quiet: bool) -> None:
         bar.n = done
         bar.refresh()
 
+    j = p.job
+    sampling = dict(sampler=j.sampler, steps=p.steps, guidance=j.guidance, audio_guidance=j.audio_guidance,
+                    beat_guidance=j.beat_guidance, end_t=j.end_t, retime=j.retime, temperature=j.temperature,
+                    first_pose=p.first_pose, progress=progress, device=device)
+    n_frames = n_frames_for(len(p.wave), SAMPLE_RATE)
     try:
-        j = p.job
-        result = generate_result(
-            p.wave,
-            p.style,
-            checkpoint=loaded,
-            seed=j.seed,
-            sampler=j.sampler,
-            steps=p.steps,
-            guidance=j.guidance,
-            audio_guidance=j.audio_guidance,
-            beat_guidance=j.beat_guidance,
-            end_t=j.end_t,
-            retime=j.retime,
-            temperature=j.temperature,
-            first_pose=p.first_pose,
-            progress=progress,
-            device=device,
-        )
+        seg = long_take.SEGMENT_S
+        if p.out.suffix.lower() == ".bvh" and long_take.n_segments(n_frames, seg) > 1:  # written as it is made
+            pieces = long_take.generate_segments(p.wave, p.style, loaded, j.seed, segment_s=seg, **sampling)
+            write_atomically(p.out, lambda tmp: write_bvh_pieces(pieces, tmp, loaded.skeleton, n_frames, FPS))
+            return
+        result = generate_result(p.wave, p.style, checkpoint=loaded, seed=j.seed, **sampling)
     finally:
         bar.close()
     write_output(result, p.out)

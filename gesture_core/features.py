@@ -280,6 +280,22 @@ def _as_numpy(x) -> np.ndarray:
     return np.asarray(x, dtype=np.float64)
 
 
+def integrate_root(f: np.ndarray, n_joints: int, fps: float = 60, start_position=None, start_yaw: float = 0.0,
+                   root_joint: str = ROOT_JOINT) -> tuple[np.ndarray, np.ndarray]:
+    """(root position (F, 3), yaw (F,)) of features f integrated from a known start (see features_to_motion); a
+    take made in pieces continues each piece from the last frame of the one before."""
+    sl = feature_slices(n_joints)
+    n = len(f)
+    yaw = np.full(n, float(start_yaw))
+    yaw[1:] += np.cumsum(f[1:, sl["root_angvel"]][:, 1] / float(fps))
+    q_root = _yaw_quat(yaw)
+    q_step = q_root[_previous(n)] if root_joint == ZEGGS_ROOT_JOINT else q_root
+    step = quat_rotate(q_step, f[:, sl["root_vel"]] * _GROUND) / float(fps)
+    step[0] = 0.0
+    start = np.zeros(3) if start_position is None else np.asarray(start_position, dtype=np.float64).reshape(3)
+    return start + np.cumsum(step, axis=0), yaw
+
+
 def features_to_motion(
     feats,
     skeleton: Skeleton,
@@ -306,14 +322,8 @@ def features_to_motion(
     sl = feature_slices(nj)
     fps = float(fps)
 
-    yaw = np.full(n, float(start_yaw))
-    yaw[1:] += np.cumsum(f[1:, sl["root_angvel"]][:, 1] / fps)
+    root_pos, yaw = integrate_root(f, nj, fps, start_position, start_yaw, root_joint)
     q_root = _yaw_quat(yaw)
-    q_step = q_root[_previous(n)] if root_joint == ZEGGS_ROOT_JOINT else q_root
-    step = quat_rotate(q_step, f[:, sl["root_vel"]] * _GROUND) / fps
-    step[0] = 0.0
-    start = np.zeros(3) if start_position is None else np.asarray(start_position, dtype=np.float64).reshape(3)
-    root_pos = start + np.cumsum(step, axis=0)
 
     loc_pos = f[:, sl["pos"]].reshape(n, nj, 3)
     rotations = sixd_to_quat(f[:, sl["rot6d"]].reshape(n, nj, 6))

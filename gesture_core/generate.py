@@ -231,7 +231,10 @@ def _model_device(model) -> torch.device:
 @torch.no_grad()
 def style_embedding(loaded, style: StyleSpec, temperature: float = 1.0, generator: torch.Generator | None = None):
     """(D_s,) embedding of a StyleSpec: drawn from the example's VAE posterior (mu + temperature * sigma * n,
-    temperature 0 = mu exactly) or the stored label mean; a blend interpolates the two embeddings linearly."""
+    temperature 0 = mu exactly) or the stored label mean; a blend interpolates the two embeddings linearly. An
+    embedding already drawn (a tensor) is passed through, so a long take draws its style once."""
+    if isinstance(style, torch.Tensor):
+        return style.to(_model_device(loaded.model)).reshape(-1)
     if style.label is not None:
         e = loaded.label_embedding(style.label).to(_model_device(loaded.model))
     else:
@@ -471,6 +474,7 @@ def generate_result(
     end_t: int | None = None,
     retime: float | None = None,
     smooth: float | None = None,
+    lead: np.ndarray | None = None,
 ) -> GenerationResult:
     """generate() plus the per-frame features and window layout (see the module docstring)."""
     from .features import features_to_motion, motion_to_features, smooth_over_time
@@ -510,12 +514,20 @@ def generate_result(
     seed_first = None
     if first_pose is not None:
         seed_first = _first_pose_seed(first_pose, loaded, S)
-
     src = _AudioSource(audio, kinds)
     F = src.n_frames
+    D = int(np.asarray(loaded.stats.mean).shape[-1])
+    lead_x = None
+    if lead is not None:  # frames the take continues from: pinned in every clean estimate, copied into the output
+        if first_pose is not None:
+            raise ConfigError("give a first pose or frames to continue from (lead), not both")
+        lead = np.asarray(lead, dtype=np.float32)
+        if lead.ndim != 2 or lead.shape[1] != D or not 0 < len(lead) < F:
+            raise ConfigError(f"lead must be (frames, {D}) features with 0 < frames < the clip's {F}, got {lead.shape}")
+        lead_x = torch.as_tensor(np.asarray(loaded.stats.normalize(lead), dtype=np.float32), device=dev)
+
     J = join_frames(W)
     starts = window_starts(F, W, J)
-    D = int(np.asarray(loaded.stats.mean).shape[-1])
     # a model with a pose basis is sampled in its coordinates: 7x fewer values per frame than the features, and
     # nothing is lost, since the network discards what lies outside the basis and its estimates lie inside it
     basis = model.dit.basis if loaded.config.latent_dim else None
@@ -540,11 +552,12 @@ def generate_result(
             c_nulls.append(model.with_beats(c_all, torch.zeros_like(channels)))
         c_all = model.with_beats(c_all, channels)
     pin = None
-    if seed_first is not None:  # the first pose is frame 0 of the clean estimate at every step
+    if seed_first is not None or lead_x is not None:  # pinned frames of the clean estimate at every step
+        given = seed_first if lead_x is None else lead_x
         pin = torch.zeros(1, L, 1, device=dev)
-        pin[0, 0] = 1.0
+        pin[0, : 1 if lead_x is None else len(lead_x)] = 1.0
         seed_full = torch.zeros(1, L, D_x, device=dev)
-        seed_full[0, :S] = seed_first if basis is None else seed_first @ basis
+        seed_full[0, : len(given)] = given if basis is None else given @ basis
 
     def denoise(xs, t, c, cns):
         """eps (B, W, D) for windows xs, guided against each null branch's condition in cns."""
@@ -591,6 +604,8 @@ def generate_result(
     if seed_first is not None:  # start from the given pose, blending into the generated motion
         out[:S] = crossfade(seed_first.cpu().numpy(), out[:S])
     feats = np.asarray(loaded.stats.denormalize(out[:F]), dtype=np.float32)
+    if lead is not None:
+        feats[: len(lead)] = lead
     motion = features_to_motion(feats, loaded.skeleton, fps=FPS, root_joint=loaded.config.root_joint)
     windows = [(a, min(a + W, F)) for a in starts]
     beat_frames = np.flatnonzero(beats.cpu().numpy()[:F]) if beats is not None else np.zeros(0, np.int64)

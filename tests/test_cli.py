@@ -461,3 +461,26 @@ def test_a_long_style_example_is_cut_to_its_first_minute_with_a_note(files, caps
                      "--checkpoint", files["ckpt"], "--steps", "2", "--quiet")  # fmt: skip
     assert rc == 0
     assert err.strip().splitlines() == [f"gesture: note: {long}: style example is 61.0 s long; only its first 60 s are used"]
+
+
+def test_a_long_take_is_written_in_segments_equal_to_the_api(files, capsys, tmp_path, monkeypatch):
+    """Over a minute of speech the CLI writes the BVH a segment at a time (gesture_core.long_take): the file has every
+    frame and equals the API's pieces; a take of one segment stays the plain generation."""
+    from gesture_core import long_take
+    from gesture_core.checkpoint import load_checkpoint
+    from gesture_core.generate import StyleSpec
+
+    monkeypatch.setattr(long_take, "SEGMENT_S", 2.0)  # the CLI's segment, made short to keep the test quick
+    wav = tmp_path / "long.wav"
+    sf.write(wav, speech_like(5.0), 16000)
+    out = tmp_path / "long.bvh"
+    rc, _, err = run(capsys, "generate", "--audio", wav, "--style", files["style"], "--out", out, "--checkpoint",
+                     files["ckpt"], "--steps", "2", "--quiet", "--seed", "5")
+    assert rc == 0, err
+    m = read_bvh(out)
+    assert m.n_frames == 300
+    pieces = list(long_take.generate_segments(str(wav), StyleSpec(clip=files["style"]), load_checkpoint(files["ckpt"]),
+                                              seed=5, segment_s=2.0, steps=2))
+    assert len(pieces) == 3
+    np.testing.assert_allclose(m.positions[:, 0], np.concatenate([p.positions[:, 0] for p in pieces]), atol=1e-4)
+    assert not list(tmp_path.glob(".gesture-*"))
