@@ -348,10 +348,10 @@ def remove_stale_temps(folder: Path) -> None:
 def run_job(p: Prepared, loaded, device, quiet: bool) -> None:
     from tqdm import tqdm
 
+    from . import long_take
     from .audio import SAMPLE_RATE, n_frames_for
     from .bvh import write_bvh_pieces
     from .generate import FPS, generate_result
-    from . import long_take
 
     bar = tqdm(total=1, file=sys.stderr, disable=quiet, delay=1.0, leave=False, desc=p.out.name, unit="step")
 
