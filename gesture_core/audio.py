@@ -217,6 +217,14 @@ def load_audio_array(wave, sr: int, target_sr: int = SAMPLE_RATE, source: str = 
 # ---------------------------------------------------------------------------------------- features
 
 
+def wave_of_frames(wave: np.ndarray, lo: int, hi: int, sr: int = SAMPLE_RATE, fps: float = FPS) -> np.ndarray:
+    """The part of a waveform that motion frames lo..hi-1 cover, exactly hi - lo frames long (zeros past its end)."""
+    per = sr / fps
+    s0, n = int(round(lo * per)), int(round((hi - lo) * per))
+    out = np.asarray(wave[s0 : s0 + n], dtype=np.float32)
+    return out if len(out) == n else np.concatenate([out, np.zeros(n - len(out), np.float32)])
+
+
 def frame_centres(n_frames: int, sr: int = SAMPLE_RATE, fps: float = FPS) -> np.ndarray:
     """Sample index nearest to each frame time f / fps (half rounds up), int64 (n_frames,)."""
     return np.floor(np.arange(n_frames, dtype=np.float64) * (sr / fps) + 0.5).astype(np.int64)

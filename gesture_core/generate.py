@@ -474,7 +474,7 @@ def generate_result(
     end_t: int | None = None,
     retime: float | None = None,
     smooth: float | None = None,
-    lead: np.ndarray | None = None,
+    keep: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> GenerationResult:
     """generate() plus the per-frame features and window layout (see the module docstring)."""
     from .features import features_to_motion, motion_to_features, smooth_over_time
@@ -517,14 +517,17 @@ def generate_result(
     src = _AudioSource(audio, kinds)
     F = src.n_frames
     D = int(np.asarray(loaded.stats.mean).shape[-1])
-    lead_x = None
-    if lead is not None:  # frames the take continues from: pinned in every clean estimate, copied into the output
+    keep_x = None
+    if keep is not None:  # frames given (a take continued or mended): pinned in every clean estimate, then copied
         if first_pose is not None:
-            raise ConfigError("give a first pose or frames to continue from (lead), not both")
-        lead = np.asarray(lead, dtype=np.float32)
-        if lead.ndim != 2 or lead.shape[1] != D or not 0 < len(lead) < F:
-            raise ConfigError(f"lead must be (frames, {D}) features with 0 < frames < the clip's {F}, got {lead.shape}")
-        lead_x = torch.as_tensor(np.asarray(loaded.stats.normalize(lead), dtype=np.float32), device=dev)
+            raise ConfigError("give a first pose or frames to keep, not both")
+        keep_at, keep_f = np.asarray(keep[0], dtype=np.int64).ravel(), np.asarray(keep[1], dtype=np.float32)
+        if keep_f.ndim != 2 or keep_f.shape != (len(keep_at), D):
+            raise ConfigError(f"kept frames must be (frames, {D}) features, one row per frame index, got {keep_f.shape} "
+                              f"for {len(keep_at)} indices")
+        if not 0 < len(keep_at) < F or len(np.unique(keep_at)) != len(keep_at) or keep_at.min() < 0 or keep_at.max() >= F:
+            raise ConfigError(f"kept frames must be distinct frames of the clip's {F}, fewer than all of them")
+        keep_x = torch.as_tensor(np.asarray(loaded.stats.normalize(keep_f), dtype=np.float32), device=dev)
 
     J = join_frames(W)
     starts = window_starts(F, W, J)
@@ -552,12 +555,16 @@ def generate_result(
             c_nulls.append(model.with_beats(c_all, torch.zeros_like(channels)))
         c_all = model.with_beats(c_all, channels)
     pin = None
-    if seed_first is not None or lead_x is not None:  # pinned frames of the clean estimate at every step
-        given = seed_first if lead_x is None else lead_x
+    if seed_first is not None or keep_x is not None:  # pinned frames of the clean estimate at every step
+        at = torch.as_tensor(keep_at if keep_x is not None else [0], device=dev)
+        given = seed_first if keep_x is None else keep_x
         pin = torch.zeros(1, L, 1, device=dev)
-        pin[0, : 1 if lead_x is None else len(lead_x)] = 1.0
+        pin[0, at] = 1.0
         seed_full = torch.zeros(1, L, D_x, device=dev)
-        seed_full[0, : len(given)] = given if basis is None else given @ basis
+        if keep_x is None:
+            seed_full[0, : len(given)] = given if basis is None else given @ basis
+        else:
+            seed_full[0, at] = given if basis is None else given @ basis
 
     def denoise(xs, t, c, cns):
         """eps (B, W, D) for windows xs, guided against each null branch's condition in cns."""
@@ -604,8 +611,8 @@ def generate_result(
     if seed_first is not None:  # start from the given pose, blending into the generated motion
         out[:S] = crossfade(seed_first.cpu().numpy(), out[:S])
     feats = np.asarray(loaded.stats.denormalize(out[:F]), dtype=np.float32)
-    if lead is not None:
-        feats[: len(lead)] = lead
+    if keep is not None:
+        feats[keep_at] = keep_f
     motion = features_to_motion(feats, loaded.skeleton, fps=FPS, root_joint=loaded.config.root_joint)
     windows = [(a, min(a + W, F)) for a in starts]
     beat_frames = np.flatnonzero(beats.cpu().numpy()[:F]) if beats is not None else np.zeros(0, np.int64)

@@ -1,7 +1,7 @@
 """Takes of any length in bounded memory: generated a segment at a time and written out as they come.
 
 Each segment is sampled with the speech of a little more than itself: its first LEAD_FRAMES are the last frames of the
-segment before, pinned in every clean estimate (generate_result's ``lead``), and LOOKAHEAD_FRAMES after its end are
+segment before, pinned in every clean estimate (generate_result's ``keep``), and LOOKAHEAD_FRAMES after its end are
 sampled and dropped, so no segment ends as if the take ended. Its root is integrated on from where the previous one
 stopped, its stroke ends are retimed within the segment (the warp keeps a segment's first and last frame in place,
 so the joins stay continuous), and the style is drawn once for the whole take. Pinning alone left joins that moved
@@ -54,14 +54,6 @@ def _wave(audio) -> np.ndarray:
     return audio_mod.load_audio_array(np.asarray(audio), audio_mod.SAMPLE_RATE)
 
 
-def _piece(wave: np.ndarray, lo: int, hi: int) -> np.ndarray:
-    """The waveform of frames lo..hi-1, exactly hi - lo frames long (zeros past the end)."""
-    per = audio_mod.SAMPLE_RATE / FPS
-    s0, n = int(round(lo * per)), int(round((hi - lo) * per))
-    out = wave[s0 : s0 + n]
-    return out if len(out) == n else np.concatenate([out, np.zeros(n - len(out), np.float32)])
-
-
 def _drawn_once(loaded, style, temperature: float, seed: int):
     """The style with its embedding(s) drawn as the whole take's generate_result would draw them."""
     gen = torch.Generator(device=next(loaded.model.parameters()).device).manual_seed(seed + 0x5EED)
@@ -111,9 +103,10 @@ def generate_segments(audio, style, checkpoint=None, seed: int = 0, segment_s: f
             if progress is not None:
                 progress(i * 1000 + (1000 * done) // max(total, 1), n * 1000)
 
-        r = generate_result(_piece(wave, lo, hi), _shifted(drawn, lo / FPS), loaded, seed=(seed + 7919 * i) % 2**63,
+        r = generate_result(audio_mod.wave_of_frames(wave, lo, hi), _shifted(drawn, lo / FPS), loaded, seed=(seed + 7919 * i) % 2**63,
                             progress=step, device=device, first_pose=first_pose if i == 0 else None, retime=0.0,
-                            temperature=temperature, lead=lead, **sampling)
+                            temperature=temperature,
+                            keep=None if lead is None else (np.arange(len(lead)), lead), **sampling)
         f = r.features
         k0, k1 = a - lo, b - lo
         if tail is not None:

@@ -107,18 +107,21 @@ def test_bvh_written_in_pieces_is_the_bvh_of_the_whole(tmp_path):
             write_bvh_pieces(iter(pieces), tmp_path / "bad.bvh", m.skeleton, n, m.fps)
 
 
-def test_lead_frames_are_kept_exactly_and_checked(tiny):
-    """generate_result(lead=...): the output starts with exactly those features; a wrong shape, a lead as long as
-    the clip or a lead beside a first pose is refused."""
+def test_kept_frames_are_kept_exactly_and_checked(tiny):
+    """generate_result(keep=(frames, features)): the output has exactly those features there and differs elsewhere;
+    a wrong shape, frames outside the clip, every frame, or a kept frame beside a first pose is refused."""
     wave, spec = speech_like(2.0), StyleSpec(clip=gesture_motion(120))
     free = generate_result(wave, spec, tiny, seed=2, steps=3)
-    lead = free.features[60:90]
-    r = generate_result(wave, spec, tiny, seed=2, steps=3, lead=lead)
-    np.testing.assert_array_equal(r.features[:30], lead)
-    assert not np.allclose(r.features[30:], free.features[30:])
-    D = lead.shape[1]
-    for bad, needle in ((lead[:, :5], f"lead must be \\(frames, {D}\\)"), (free.features, "0 < frames < the clip's")):
+    at = np.r_[0:30, 100:120]
+    given = free.features[40:90]
+    r = generate_result(wave, spec, tiny, seed=2, steps=3, keep=(at, given))
+    np.testing.assert_array_equal(r.features[at], given)
+    assert not np.allclose(r.features[30:100], free.features[30:100])
+    D = given.shape[1]
+    for bad, needle in (((at, given[:, :5]), f"must be \\(frames, {D}\\) features"),
+                        ((np.r_[0:49, 500], given), "distinct frames of the clip's 120"),
+                        ((np.arange(120), free.features), "fewer than all")):
         with pytest.raises(ConfigError, match=needle):
-            generate_result(wave, spec, tiny, steps=3, lead=bad)
+            generate_result(wave, spec, tiny, steps=3, keep=bad)
     with pytest.raises(ConfigError, match="not both"):
-        generate_result(wave, spec, tiny, steps=3, lead=lead, first_pose=gesture_motion(10))
+        generate_result(wave, spec, tiny, steps=3, keep=(at, given), first_pose=gesture_motion(10))
