@@ -60,9 +60,14 @@ def build_parser() -> argparse.ArgumentParser:
                    help="BVH frames START..END-1 (as gesture generate); for --style-action scene frames START..END")
     p.add_argument("--blend", help="second style: a BVH path, an action name or a label")
     p.add_argument("--blend-weight", type=float, help="weight of --blend in [0, 1] (default 0.5)")
-    p.add_argument("--armature", help="armature object to animate (default: the active or only ZeroEGGS armature)")
-    p.add_argument("--character", help="FBX of a ZeroEGGS-named character (e.g. LaForgeFemale.fbx) to animate in a "
-                   "built scene instead of our own armature")
+    p.add_argument("--armature", help="armature object to animate: the ZeroEGGS rig or any humanoid, retargeted "
+                   "(default: the active or only armature)")
+    p.add_argument("--bone-map", help="bone map JSON ({\"bones\": {target bone: ZeroEGGS joint}}) overriding the "
+                   "detected one (retargets even a ZeroEGGS-named rig)")
+    p.add_argument("--in-place", action="store_true", help="retargeting: keep the hips over their rest spot "
+                   "(default: the root's travel, scaled by the leg lengths)")
+    p.add_argument("--character", help="FBX character to animate in a built scene instead of our own armature "
+                   "(the ZeroEGGS rig, e.g. LaForgeFemale.fbx, or any humanoid, retargeted)")
     p.add_argument("--out", help="output .blend")
     p.add_argument("--csv", help="CSV of jobs, one take per row")
     p.add_argument("--seed", type=int, default=0)
@@ -193,11 +198,11 @@ def _sound_strip_for(scene, audio: str, frame_start: int):
     return compat.new_sound_strip(scene, Path(audio).stem, audio, channel, frame_start)
 
 
-def _import_character(path: str):
-    """Import an FBX character with Blender's importer; returns its (checked) 75-joint armature."""
+def _import_character(path: str, bone_map: str | None = None):
+    """Import an FBX character with Blender's importer; returns its armature (ZeroEGGS, or checked for retargeting)."""
     import bpy
 
-    from . import armature as arm
+    from . import operators
 
     if not Path(path).is_file():
         raise UsageError(f"{path}: character file does not exist")
@@ -213,7 +218,7 @@ def _import_character(path: str):
     rigs = [o for o in new if o.type == "ARMATURE"]
     if len(rigs) != 1:
         raise UsageError(f"{path}: expected one armature in the character file, found {len(rigs)}")
-    arm.check_armature(rigs[0])
+    operators.resolve_armature(bpy.context, rigs[0].name, bone_map)
     print(import_summary(path, rigs[0], new, chatter.getvalue()))
     return rigs[0]
 
@@ -259,14 +264,14 @@ def run(args) -> list:
     scene = ctx.scene
     if built:
         # the FBX importer sets the scene rate from the file, so the rig comes first, the rate after
-        ob = _import_character(args.character) if args.character else arm.create_zeggs_armature(ctx)
+        ob = _import_character(args.character, args.bone_map) if args.character else arm.create_zeggs_armature(ctx)
         fps = args.fps or 60.0
         base = 1001.0 if abs(fps - round(fps)) > 1e-6 else 1.0
         scene.render.fps, scene.render.fps_base = int(round(fps * base)), base
         ctx.view_layer.objects.active = ob
         armature_name = ob.name
     else:
-        armature_name = args.armature or operators.resolve_armature(ctx, None).name
+        armature_name = operators.resolve_armature(ctx, args.armature, args.bone_map).name
     ckpt = args.checkpoint or str(backend.default_checkpoint())
     can_strip = compat.sound_strips_supported()
     results = []
@@ -308,6 +313,8 @@ def run(args) -> list:
                 checkpoint=ckpt,
                 device=args.device,
                 first_pose=job["first_pose"],
+                bone_map=args.bone_map,
+                root_motion=not args.in_place,
             )
         except UsageError as e:
             raise UsageError(f"{where}: {e}" if where else str(e)) from None
@@ -384,11 +391,39 @@ def contact_sheet(world_pos, parents, n_cells: int = 8, cols: int = 4, cell: int
 
 def write_preview(ob, action, path, scene=None) -> None:
     """Contact sheet of the keyed action on `ob`, read back through the rig (what Blender will play)."""
-    from . import reading
+    from . import armature, reading
 
-    motion = reading.action_to_motion(ob, action, scene=scene)
-    _, wp = motion.world()
-    write_png(path, contact_sheet(wp, motion.skeleton.parents))
+    if armature.is_zeggs_armature(ob):
+        motion = reading.action_to_motion(ob, action, scene=scene)
+        _, wp = motion.world()
+        write_png(path, contact_sheet(wp, motion.skeleton.parents))
+        return
+    wp, parents = posed_heads(ob, action, scene)
+    write_png(path, contact_sheet(wp, parents))
+
+
+def posed_heads(ob, action, scene=None, n_frames: int = 8):
+    """Bone heads of any armature at n_frames frames over the action, in gesture axes (x left, y up), and parents.
+
+    Reads what Blender evaluates (frame_set), so it shows the keys as they play."""
+    import bpy
+    import numpy as np
+
+    from gesture_core import retarget as rt
+
+    from . import reading, retarget_rig
+
+    scene = scene or bpy.context.scene
+    rest = retarget_rig.target_rest(ob)
+    axes = rt.Retargeter(rest, retarget_rig.bone_map_for(ob))
+    a, b = reading.action_frame_range(action)
+    keep = scene.frame_current
+    out = []
+    for f in np.linspace(a, b, n_frames).round().astype(int):
+        scene.frame_set(int(f))
+        out.append([tuple(pb.head) for pb in (ob.pose.bones[n] for n in rest.names)])
+    scene.frame_set(keep)
+    return axes.armature_to_gesture(np.array(out)), rest.parents
 
 
 # ----------------------------------------------------------------------------------------------- main

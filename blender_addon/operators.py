@@ -41,29 +41,53 @@ class Prepared:
     style_name: str
     push_to_nla: bool = False
     seeds: list[int] = field(default_factory=list)
+    bone_map: str | None = None  # JSON file forcing retargeting with this map (None: ZeroEGGS rig or detected map)
+    root_motion: bool = True  # retargeting: keep the root's travel (False: in place)
 
 
-def resolve_armature(context, name: str | None = None):
-    """The ZeroEGGS armature to animate, or SkeletonError saying which bones the candidate lacks."""
+def resolve_armature(context, name: str | None = None, bone_map: str | None = None):
+    """The armature to animate: the ZeroEGGS rig, or any humanoid that a bone map fits (detected, or the
+    JSON file `bone_map`); SkeletonError names what the candidate lacks."""
     from . import armature as arm
 
     if name:
         ob = bpy.data.objects.get(name)
         if ob is None:
             raise SkeletonError(f"no object named {name!r} in this file")
-        arm.check_armature(ob)
-        return ob
+        return _usable(ob, bone_map)
     active = getattr(context, "active_object", None)
     if active is not None and active.type == "ARMATURE":
-        arm.check_armature(active)  # the user picked this one: name its missing bones rather than look elsewhere
-        return active
+        return _usable(active, bone_map)  # the user picked this one: name what it lacks rather than look elsewhere
     ob = arm.find_armature(context)
     if ob is not None:
         return ob
     others = [o for o in context.scene.objects if o.type == "ARMATURE"]
     if len(others) == 1:
-        arm.check_armature(others[0])
+        return _usable(others[0], bone_map)
     arm.check_armature(None)
+
+
+def _usable(ob, bone_map: str | None = None):
+    """`ob` when it is the ZeroEGGS rig (and no bone map is forced) or a humanoid that can be retargeted."""
+    from . import armature as arm
+    from . import retarget_rig
+
+    if ob.type != "ARMATURE":
+        arm.check_armature(ob)
+    if bone_map is None and arm.is_zeggs_armature(ob):
+        return ob
+    miss = arm.missing_bones(ob)
+    if bone_map is None and not miss:
+        arm.check_armature(ob)  # ZeroEGGS names with another hierarchy: say so
+    try:
+        retarget_rig.bone_map_for(ob, bone_map)
+    except SkeletonError as e:
+        if bone_map is not None:
+            raise
+        why = str(e).removeprefix(f"armature {ob.name!r} ")
+        raise SkeletonError(f"armature {ob.name!r} is not the ZeroEGGS rig ({len(miss)} of 75 bones missing) and {why}"
+                            ) from None  # fmt: skip
+    return ob
 
 
 def style_armature_for(action, target):
@@ -149,6 +173,8 @@ def prepare_job(
     checkpoint: str | None = None,
     device: str | None = None,
     first_pose: str | None = None,
+    bone_map: str | None = None,
+    root_motion: bool = True,
 ) -> Prepared:
     """Read and check all inputs (see the module docstring). style/blend: {"kind": "ACTION"|"LABEL"|"BVH",
     "action"|"label"|"bvh": ...}; style_range: scene frames (start, end) inclusive for an action, BVH frames
@@ -157,7 +183,7 @@ def prepare_job(
     from . import preferences, reading
 
     scene = context.scene
-    ob = resolve_armature(context, armature)
+    ob = resolve_armature(context, armature, bone_map or None)
     ckpt = str(backend.check_checkpoint(checkpoint or preferences.checkpoint_path(context)))
     if sampler not in backend.SAMPLERS:
         raise ConfigError(f"unknown sampler {sampler!r}; choose one of {', '.join(backend.SAMPLERS)}")
@@ -221,7 +247,8 @@ def prepare_job(
         audio_name=audio_name,
         temp_dir=temp_dir,
     )
-    return Prepared(job, ob.name, scene.name, start, n_frames, audio_name, style_name, bool(push_to_nla), seeds)
+    return Prepared(job, ob.name, scene.name, start, n_frames, audio_name, style_name, bool(push_to_nla), seeds,
+                    bone_map or None, bool(root_motion))  # fmt: skip
 
 
 # --------------------------------------------------------------------------------------- apply
@@ -250,15 +277,19 @@ def fit_to_scene_frames(motion, n_scene: int, scene_fps: float):
 
 def apply_result(context, prepared: Prepared, motions) -> list:
     """Key every take as a new action on the armature, all or nothing; returns the keying.KeyResults."""
-    from . import compat
-    from .armature import rig_conversion
+    from . import compat, retarget_rig
+    from .armature import is_zeggs_armature, rig_conversion
     from .keying import key_motion, take_action_name
 
     ob = bpy.data.objects.get(prepared.armature)
     if ob is None:
         raise SkeletonError(f"armature {prepared.armature!r} was removed while generating")
     scene = bpy.data.scenes.get(prepared.scene) or context.scene
-    rig_conversion(ob)  # raises before anything changes
+    bmap = None
+    if prepared.bone_map is None and is_zeggs_armature(ob):
+        rig_conversion(ob)  # raises before anything changes
+    else:  # any other humanoid: retarget (the map is checked before anything changes)
+        bmap = retarget_rig.bone_map_for(ob, prepared.bone_map)
     if len(motions) != len(prepared.seeds):
         raise GestureError(f"expected {len(prepared.seeds)} takes, got {len(motions)}")
     fps = compat.scene_fps(scene)
@@ -279,7 +310,11 @@ def apply_result(context, prepared: Prepared, motions) -> list:
     try:
         for motion, seed in zip(motions, prepared.seeds):
             name = take_action_name(prepared.audio_name, prepared.style_name, seed)
-            made.append(key_motion(ob, motion, name, prepared.frame_start, scene, prepared.push_to_nla))
+            if bmap is None:
+                made.append(key_motion(ob, motion, name, prepared.frame_start, scene, prepared.push_to_nla))
+            else:
+                made.append(retarget_rig.key_retargeted(ob, motion, name, prepared.frame_start, scene,
+                                                        prepared.push_to_nla, bmap, prepared.root_motion))  # fmt: skip
     except Exception:
         _roll_back(ob, before, made)
         raise
