@@ -19,7 +19,9 @@ Method (quaternions wxyz; the target's rest matrices in its armature space).
    A_r the two frames and R_b the target bone's rest rotation, the target bone's armature
    rotation is B_b(t) = G S_j(t) inv(S_j0) A_s0 inv(A_r) R_b (G: gesture axes -> the
    target's left / up / forward), so each mapped bone's frame follows the source's, twist
-   included; unmapped bones keep their rest pose relative to their parent. Blender's pose
+   included (a target bone spanning several source joints, as a 3-bone spine on the 4 ZeroEGGS
+   ones, is first swung so it aims at its segment's end joint); unmapped bones keep their rest
+   pose relative to their parent. Blender's pose
    basis follows from B: basis_b = inv(R_b) R_p inv(B_p) B_b.
 4. Root: the hips head moves by ratio * G (p(t) - p_ref), ratio = target leg length / source
    leg length; p_ref holds the source's standing hips height (and, in place, the current
@@ -443,7 +445,7 @@ class Retargeter:
         self.G = rot.matrix_to_quat(np.stack([left_t, up_t, fwd_t], axis=1))  # gesture axes -> armature axes
 
         cont = _continuations(sk)
-        post = {}
+        post, ends = {}, {}
         for b, j in self.mapped.items():
             name = sk.names[j]
             # primary directions: the source segment to its continuation and the target's to the bone mapped to it
@@ -455,15 +457,18 @@ class Retargeter:
             for c in chain:
                 t = by_src.get(sk.names[c])
                 if t is not None and self._below(t, b):
-                    end_t, end_s = H[t], P0[c]
+                    end_t, end_s, ends[b] = H[t], P0[c], c
                     break
             if end_t is None:
                 end_t = T[b]
                 end_s = P0[chain[0]] if chain else 2 * P0[j] - P0[sk.parents[j]]
+                if chain:
+                    ends[b] = chain[0]
             ps, pt = end_s - P0[j], end_t - H[b]
             side = "Left" if name.startswith("Left") else "Right" if name.startswith("Right") else ""
             if name == "Hips":
                 ps, pt, ss, st, fs, ft = left_s, left_t, up_s, up_t, fwd_s, fwd_t
+                ends.pop(b, None)
             elif name.endswith(("Foot", "ToeBase")):
                 ss, st, fs, ft = up_s, up_t, fwd_s, fwd_t
             else:
@@ -477,6 +482,9 @@ class Retargeter:
             q = rot.quat_mul(q, rot.quat_mul(rot.quat_conj(A_r), self.rest_rot[b]))
             post[b] = rot.quat_normalize(q)
         self._post = post
+        # segments spanning several source joints (a 3-bone spine on the 4 ZeroEGGS ones): aim at the segment's end
+        self._ends = {b: (self.mapped[b], e, rot.quat_rotate(rot.quat_conj(S0[self.mapped[b]]), P0[e] - P0[self.mapped[b]]))
+                      for b, e in ends.items() if sk.parents[e] != self.mapped[b]}  # fmt: skip
         self.keyed = sorted({b for m in self.mapped for b in (m, *self._ancestors(m))})
         self.hips = by_src["Hips"]
         legs = [(sk.index(f"{s}Leg"), sk.index(f"{s}Foot")) for s in ("Left", "Right")]
@@ -504,13 +512,17 @@ class Retargeter:
         """(F, B, 4) armature-space rotations of every target bone for the motion's frames."""
         if motion.skeleton.names != self.source.names:
             raise SkeletonError("motion skeleton differs from the retargeter's source skeleton (ZeroEGGS order)")
-        W, _ = motion.world()
+        W, P = motion.world()
         F = motion.n_frames
         B = np.empty((F, len(self.target.names), 4))
         par = self.target.parents
         for b in self.target.order():
             if b in self._post:
-                B[:, b] = rot.quat_mul(rot.quat_mul(self.G, W[:, self.mapped[b]]), self._post[b])
+                S = W[:, self.mapped[b]]
+                if b in self._ends:  # swing the joint's frame so its reference segment points at the segment's end
+                    j, e, local = self._ends[b]
+                    S = rot.quat_mul(rot.quat_between(rot.quat_rotate(S, local), P[:, e] - P[:, j]), S)
+                B[:, b] = rot.quat_mul(rot.quat_mul(self.G, S), self._post[b])
             elif par[b] >= 0:
                 p = par[b]
                 B[:, b] = rot.quat_mul(B[:, p], rot.quat_mul(rot.quat_conj(self.rest_rot[p]), self.rest_rot[b]))

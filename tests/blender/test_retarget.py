@@ -11,7 +11,9 @@ from pathlib import Path
 
 import pytest
 
+from . import retarget_rigs as rigs
 from .runner import REPO, run_blender
+from .test_ui_ops import assets  # noqa: F401  (fixture)
 
 pytestmark = pytest.mark.blender
 
@@ -152,3 +154,77 @@ def test_unmappable_rig_and_bad_bone_map_are_refused(tmp_path):
     kind, msg = r["bad_map"]
     assert kind == "SkeletonError" and "no bone(s) named 'mixamorig:Tail'" in msg and str(Path("map.json")) in msg
     assert r["unchanged"]
+
+
+SCENE = """
+metarig()
+mixamo()
+scene.render.fps, scene.render.fps_base = 60, 1.0
+bpy.ops.wm.save_as_mainfile(filepath=PARAMS["blend"])
+emit({"objects": sorted(o.name for o in bpy.data.objects)})
+"""
+
+READ_OUT = """
+bpy.ops.wm.open_mainfile(filepath=PARAMS["blend"])
+scene = bpy.context.scene
+take = read_bvh(PARAMS["bvh"])
+out = {}
+for kind, name in (("metarig", "metarig"), ("mixamo", "Armature")):
+    ob = bpy.data.objects[name]
+    ad = ob.animation_data
+    out[kind] = None if ad is None or ad.action is None else ad.action.name
+    if out[kind]:
+        frames = np.arange(0, take.n_frames, 4)
+        out[kind + "_err"] = measure(ob, kind, take, 1, frames)
+emit(out)
+"""
+
+
+def test_batch_retargets_onto_the_named_armature(assets, tmp_path):  # noqa: F811
+    """`--armature metarig` keys the CLI's take (same job, same seed) onto the metarig; a bad --bone-map is refused
+    with one line naming the bone, and no file is written."""
+    from gesture_core.cli import main as cli_main
+
+    from .test_batch import _batch
+
+    scene = tmp_path / "rigs.blend"
+    run_blender(RIGS + SCENE, tmp_path, blend=str(scene))
+    # the bundled model: a real take (the tiny test model's random joints crumple the spine beyond any measure)
+    common = ["--audio", assets["wav"], "--style", BVH, "--seed", "2"]
+    cli_bvh = tmp_path / "cli.bvh"
+    assert cli_main(["generate", *common, "--out", str(cli_bvh), "--quiet"]) == 0
+    out = tmp_path / "out.blend"
+    png = tmp_path / "sheet.png"
+    proc = _batch([*common, "--scene", str(scene), "--armature", "metarig", "--out", str(out), "--preview", str(png)],
+                  tmp_path)  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    r = run_blender(RIGS + READ_OUT, tmp_path, blend=str(out), bvh=str(cli_bvh))
+    assert r["metarig"] == "speech_style_oration_s2" and r["mixamo"] is None
+    print(json.dumps(r["metarig_err"]))
+    _check(r["metarig_err"])
+
+    # the Mixamo rig through --bone-map (the detected map saved as a file), in place
+    from gesture_core import retarget as rt
+
+    names = [n for n, *_ in rigs.mixamo_layout()]
+    parents = [names.index(p) if p else -1 for _, p, *_ in rigs.mixamo_layout()]
+    good = tmp_path / "mixamo_map.json"
+    rt.save_bone_map(rt.detect_bone_map(names, parents), good)
+    out3 = tmp_path / "out3.blend"
+    proc = _batch([*common, "--scene", str(scene), "--armature", "Armature", "--bone-map", str(good), "--in-place",
+                   "--out", str(out3)], tmp_path)  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    r = run_blender(RIGS + READ_OUT, tmp_path, blend=str(out3), bvh=str(cli_bvh))
+    assert r["mixamo"] == "speech_style_oration_s2" and r["metarig"] is None
+    print(json.dumps(r["mixamo_err"]))
+    _check(r["mixamo_err"])
+
+    bad = tmp_path / "bad_map.json"
+    bad.write_text(json.dumps({"bones": {"mixamorig:Hips": "Hips", "mixamorig:Wing": "LeftArm"}}))
+    out2 = tmp_path / "out2.blend"
+    proc = _batch([*common, "--scene", str(scene), "--armature", "Armature", "--bone-map", str(bad), "--out",
+                   str(out2)], tmp_path)  # fmt: skip
+    assert proc.returncode == 2 and not out2.exists()
+    line = proc.stderr.strip().splitlines()[-1]
+    assert "no bone(s) named 'mixamorig:Wing'" in line and "bad_map.json" in line, proc.stderr
