@@ -62,7 +62,10 @@ class GESTURE_PT_main(_SidebarPanel, bpy.types.Panel):
         box.prop(s, "armature")
         ob, problem = _armature_status(context, s)
         if ob is not None:
-            box.label(text=f"Animating {ob.name!r} (75 ZeroEGGS bones)", icon="CHECKMARK")
+            from .armature import is_zeggs_armature
+
+            what = "75 ZeroEGGS bones" if is_zeggs_armature(ob) else "retargeted: see Bone Map"
+            box.label(text=f"Animating {ob.name!r} ({what})", icon="CHECKMARK")
         else:
             _wrapped(box, problem, "ERROR")
             box.operator("gesture.add_zeggs_armature", text="Add ZeroEGGS Armature", icon="ADD")

@@ -53,7 +53,13 @@ class GESTURE_PG_settings(bpy.types.PropertyGroup):
         name="Armature",
         type=bpy.types.Object,
         poll=_is_armature,
-        description="ZeroEGGS armature to animate (empty: the active object, or the only ZeroEGGS armature)",
+        description="Armature to animate: the ZeroEGGS rig, or any humanoid (retargeted through its bone map); "
+        "empty: the active object, or the only armature",
+    )
+    root_motion: BoolProperty(
+        name="Root Motion",
+        default=True,
+        description="Retargeting: move the hips with the take's travel, scaled by the leg lengths (off: in place)",
     )
     audio_source: EnumProperty(
         name="Audio",
@@ -170,5 +176,6 @@ def keywords(settings) -> dict:
         "retime": None if settings.use_model_guidance else settings.retime,
         "temperature": settings.temperature,
         "push_to_nla": settings.push_to_nla,
+        "root_motion": settings.root_motion,
     }
     return kw

@@ -43,12 +43,9 @@ def bone_map_for(ob, path: str | None = None) -> rt.BoneMap:
 
         path = bpy.path.abspath(path)
         return rt.validate_bone_map(rt.load_bone_map(path), names, path)
-    stored = ob.data.get(BONE_MAP_PROP)
-    if stored:
-        import json
-
-        bmap = rt.BoneMap(dict(json.loads(str(stored))["bones"]))
-        return rt.validate_bone_map(bmap, names, f"bone map stored on {ob.name!r}")
+    stored = stored_map(ob)
+    if stored is not None:
+        return rt.validate_bone_map(stored, names, f"bone map stored on {ob.name!r}")
     rest = target_rest(ob)
     bmap = rt.check_detected(rt.detect_bone_map(rest.names, rest.parents), ob.name)
     return rt.validate_bone_map(bmap, names, f"bone map detected on {ob.name!r}")
@@ -111,9 +108,27 @@ def store_bone_map(ob, bmap: rt.BoneMap) -> None:
     ob.data[BONE_MAP_PROP] = bmap.to_json()
 
 
+def stored_map(ob) -> rt.BoneMap | None:
+    """The bone map saved on the armature data, or None."""
+    import json
+
+    text = ob.data.get(BONE_MAP_PROP) if ob is not None and ob.type == "ARMATURE" else None
+    if not text:
+        return None
+    return rt.BoneMap(dict(json.loads(str(text))["bones"]))
+
+
 def map_rows(ob) -> list[rt.Row]:
-    """The detected map of `ob` as rows for display (failed rows have ok=False); never raises."""
+    """The map of `ob` as rows for display (failed rows have ok=False); never raises.
+
+    A stored map: one row per entry (failed: the bone is not in the armature); else the detected body parts.
+    """
     if ob is None or ob.type != "ARMATURE":
         return []
+    stored = stored_map(ob)
+    if stored is not None:
+        have = set(ob.data.bones.keys())
+        return [rt.Row(src, src, bone, bone in have, "" if bone in have else "no such bone")
+                for bone, src in stored.bones.items()]  # fmt: skip
     rest = target_rest(ob)
     return rt.detect_bone_map(rest.names, rest.parents).rows

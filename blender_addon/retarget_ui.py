@@ -1,0 +1,143 @@
+"""The Bone Map sub-panel and its preset operators: see and save / load the map of a rig that is not ZeroEGGS.
+
+Why separate: the map belongs to retargeting only; the ZeroEGGS path and its panels stay as they were.
+A map is edited as its JSON file (Save Preset, edit, Load Preset); a loaded map is stored on the armature.
+"""
+
+from __future__ import annotations
+
+import bpy
+from bpy.props import StringProperty
+
+from gesture_core.errors import GestureError, SkeletonError
+
+from .panels import _armature_status, _SettingsPanel
+
+
+def _line(e: BaseException) -> str:
+    return " ".join(str(e).split())
+
+
+def _map_target(context):
+    """The armature whose bone map the preset operators act on: the panel's target, else the active armature."""
+    s = getattr(context.scene, "gesture_settings", None)
+    ob = s.armature if s is not None and s.armature is not None else getattr(context, "active_object", None)
+    if ob is None or ob.type != "ARMATURE":
+        raise SkeletonError("no target armature: choose one in the panel or make it active")
+    return ob
+
+
+class GESTURE_OT_bone_map_save(bpy.types.Operator):
+    """Save the target's bone map (saved on the armature, or detected) as a JSON preset to edit and share"""
+
+    bl_idname = "gesture.bone_map_save"
+    bl_label = "Save Bone Map"
+
+    filepath: StringProperty(subtype="FILE_PATH", description="Bone map JSON file to write")
+    filter_glob: StringProperty(default="*.json", options={"HIDDEN"})
+
+    def invoke(self, context, event):
+        self.filepath = self.filepath or "bone_map.json"
+        context.window_manager.fileselect_add(self)
+        return {"RUNNING_MODAL"}
+
+    def execute(self, context):
+        from gesture_core import retarget as rt
+
+        from . import retarget_rig
+
+        try:
+            ob = _map_target(context)
+            bmap = retarget_rig.bone_map_for(ob)
+            rt.save_bone_map(bmap, bpy.path.abspath(self.filepath))
+        except (GestureError, OSError) as e:
+            self.report({"ERROR"}, _line(e))
+            return {"CANCELLED"}
+        self.report({"INFO"}, f"Saved the bone map of {ob.name!r} ({len(bmap.bones)} bones) to {self.filepath}")
+        return {"FINISHED"}
+
+
+class GESTURE_OT_bone_map_load(bpy.types.Operator):
+    """Load a bone map JSON preset onto the target armature (checked against its bones; overrides detection)"""
+
+    bl_idname = "gesture.bone_map_load"
+    bl_label = "Load Bone Map"
+    bl_options = {"REGISTER", "UNDO"}
+
+    filepath: StringProperty(subtype="FILE_PATH", description="Bone map JSON file to read")
+    filter_glob: StringProperty(default="*.json", options={"HIDDEN"})
+
+    def invoke(self, context, event):
+        context.window_manager.fileselect_add(self)
+        return {"RUNNING_MODAL"}
+
+    def execute(self, context):
+        from . import retarget_rig
+
+        try:
+            ob = _map_target(context)
+            bmap = retarget_rig.bone_map_for(ob, self.filepath)
+        except GestureError as e:
+            self.report({"ERROR"}, _line(e))
+            return {"CANCELLED"}
+        retarget_rig.store_bone_map(ob, bmap)
+        self.report({"INFO"}, f"Bone map of {ob.name!r}: {len(bmap.bones)} bones from {self.filepath}")
+        return {"FINISHED"}
+
+
+class GESTURE_OT_bone_map_clear(bpy.types.Operator):
+    """Forget the bone map saved on the target armature and detect it from the bone names again"""
+
+    bl_idname = "gesture.bone_map_clear"
+    bl_label = "Detect Bone Map Again"
+    bl_options = {"REGISTER", "UNDO"}
+
+    def execute(self, context):
+        from . import retarget_rig
+
+        try:
+            ob = _map_target(context)
+        except GestureError as e:
+            self.report({"ERROR"}, _line(e))
+            return {"CANCELLED"}
+        if retarget_rig.BONE_MAP_PROP in ob.data:
+            del ob.data[retarget_rig.BONE_MAP_PROP]
+        return {"FINISHED"}
+
+
+class GESTURE_PT_bone_map(_SettingsPanel, bpy.types.Panel):
+    """The bone map of a rig that is not the ZeroEGGS one: each body part and its bone, failed rows marked."""
+
+    bl_label = "Bone Map"
+    bl_idname = "GESTURE_PT_bone_map"
+
+    def draw(self, context):
+        from . import retarget_rig
+        from .armature import is_zeggs_armature
+
+        s = context.scene.gesture_settings
+        layout = self.layout
+        ob, _ = _armature_status(context, s)
+        ob = ob or s.armature or getattr(context, "active_object", None)
+        if ob is None or ob.type != "ARMATURE":
+            layout.label(text="Choose a target armature")
+            return
+        if is_zeggs_armature(ob):
+            layout.label(text="ZeroEGGS rig: keyed bone for bone, no map", icon="CHECKMARK")
+            return
+        layout.prop(s, "root_motion")
+        stored = retarget_rig.stored_map(ob)
+        layout.label(text="Map saved on the armature" if stored else "Detected from bone names", icon="INFO")
+        col = layout.column(align=True)
+        for row in retarget_rig.map_rows(ob):
+            r = col.row(align=True)
+            r.label(text=row.part, icon="CHECKMARK" if row.ok and row.target else "ERROR" if not row.ok else "DOT")
+            r.label(text=row.target or f"({row.note})")
+        row = layout.row(align=True)
+        row.operator("gesture.bone_map_save", text="Save Preset", icon="EXPORT")
+        row.operator("gesture.bone_map_load", text="Load Preset", icon="IMPORT")
+        if stored:
+            layout.operator("gesture.bone_map_clear", text="Detect Again", icon="FILE_REFRESH")
+
+
+classes = (GESTURE_OT_bone_map_save, GESTURE_OT_bone_map_load, GESTURE_OT_bone_map_clear, GESTURE_PT_bone_map)
