@@ -7,7 +7,7 @@ Method (quaternions wxyz; the target's rest matrices in its armature space).
 1. Bone map: target bone -> ZeroEGGS joint, detected from bone names (any `prefix:`, sides as
    `.L`, `_l`, `Left...`, `L_...`) and parent links (hips = common ancestor of the thighs,
    chest = common ancestor of the shoulders, spine and neck = the chains between), or read
-   from a small JSON file.
+   from a small JSON file. A leading 'Root_' / 'Bip01 ' / 'DEF-' segment is looked behind.
 2. Anatomical frames: for every mapped bone a frame [primary, secondary, primary x secondary]
    built from joint positions, the same way on both rigs: primary = the bone's direction to
    its mapped continuation (upper arm -> forearm, hand -> middle finger), secondary = the
@@ -106,6 +106,32 @@ def _part_of(base: str) -> tuple[str, int] | None:
     return None
 
 
+def _tails(name: str):
+    """The name, then without each leading 'Prefix_' / 'Bip01 ' / 'DEF-' segment in turn (up to three)."""
+    yield name
+    rest = name.rsplit(":", 1)[-1]
+    for _ in range(3):
+        parts = re.split(r"[_\s\-]", rest, maxsplit=1)
+        if len(parts) < 2 or not parts[1]:
+            return
+        rest = parts[1]
+        yield rest
+
+
+def _known(name: str):
+    """(side, part, number) of a limb or finger bone, also behind a prefix such as 'Root_'; None otherwise."""
+    for cand in _tails(name):
+        side, base = parse_name(cand)
+        got = _part_of(base) if side else None
+        if got:
+            return (side, *got)
+    return None
+
+
+def _is_head(name: str) -> bool:
+    return any(parse_name(c) == ("", "head") for c in _tails(name))
+
+
 def _stem(name: str) -> str:
     return re.sub(r"[._\-\s]*\d+$", "", name.rsplit(":", 1)[-1]).lower()
 
@@ -198,10 +224,9 @@ def detect_bone_map(names, parents) -> BoneMap:
     tree = _Tree(names, parents)
     cands: dict[tuple[str, str, int], list[int]] = {}
     for j, n in enumerate(tree.names):
-        side, base = parse_name(n)
-        got = _part_of(base) if side else None
+        got = _known(n)
         if got:
-            cands.setdefault((side, *got), []).append(j)
+            cands.setdefault(got, []).append(j)
     rows: list[Row] = []
     bones: dict[str, str] = {}
     found: dict[tuple[str, str], int] = {}
@@ -256,7 +281,7 @@ def detect_bone_map(names, parents) -> BoneMap:
     for j, s in _spread(spine, SPINE_SOURCE, -1):
         bones[tree.names[j]] = s
     if ok:
-        heads = [j for j, n in enumerate(tree.names) if parse_name(n) == ("", "head") and tree.is_below(j, chest)]
+        heads = [j for j, n in enumerate(tree.names) if _is_head(n) and tree.is_below(j, chest)]
         if heads:
             head = min(heads, key=lambda j: tree.depth[j])
         else:  # a chain continuing the spine's name (Rigify: spine.004 .. spine.006): its last bone is the head

@@ -192,3 +192,28 @@ def test_hips_height_scaled_by_leg_length(take):
     _, heads_in_place, _ = _measure(rest, bmap, take, {k: "mixamorig:" + v for k, v in MIXAMO_POINTS.items()}, False)
     np.testing.assert_allclose(heads_in_place[:, r.hips, :2], np.broadcast_to([0, 0.01], (take.n_frames, 2)),
                                atol=1e-9)  # fmt: skip
+
+
+def test_y_up_centimetre_rig_under_a_root_bone(take):
+    """FBX-like armature space (Y up, cm, facing +Z... here -Z) with a 'root' bone above the hips: same angles."""
+    conv = np.array([[1.0, 0, 0], [0, 0, 1.0], [0, -1.0, 0]]) * 100.0  # Blender (x, y, z) m -> (x, z, -y) cm
+    layout = [[n, p, conv @ h, conv @ t, r] for n, p, h, t, r in rigs.mixamo_layout("Root_")]
+    layout[0][1] = "Root_root"
+    layout.insert(0, ["Root_root", None, np.zeros(3), np.array([0.0, 20.0, 0.0]), 0.3])
+    rest = _rest(layout)
+    bmap = rt.check_detected(rt.detect_bone_map(rest.names, rest.parents), "FBX")
+    assert "Root_root" not in bmap.bones and bmap.bones["Root_Hips"] == "Hips"
+    r, heads, err = _measure(rest, bmap, take, {k: "Root_" + v for k, v in MIXAMO_POINTS.items()})
+    _assert_close(err)
+    assert r.ratio == pytest.approx(100 * (0.40 + np.hypot(0.02, 0.42)) / 78.7, rel=0.02)
+    assert 0 in r.keyed  # the root above the hips is keyed at rest, so the hips move from a known frame
+
+
+@pytest.mark.parametrize(
+    "name,want",
+    [("Bip01 L UpperArm", ("L", "upper_arm", 0)), ("DEF-upper_arm.L", ("L", "upper_arm", 0)),
+     ("Character1_RightForeArm", ("R", "forearm", 0)), ("mixamorig1:LeftHandMiddle2", ("L", "finger:Middle", 2)),
+     ("thumb.03.R", ("R", "finger:Thumb", 3)), ("Root_root", None), ("heel.02.L", None), ("lid.T.L", None)],
+)  # fmt: skip
+def test_prefixed_names(name, want):
+    assert rt._known(name) == want
