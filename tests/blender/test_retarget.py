@@ -13,7 +13,7 @@ import pytest
 
 from . import retarget_rigs as rigs
 from .runner import REPO, run_blender
-from .test_ui_ops import assets  # noqa: F401  (fixture)
+from .test_ui_ops import assets  # noqa: F401  (fixture of real_take)
 
 pytestmark = pytest.mark.blender
 
@@ -169,7 +169,7 @@ bpy.ops.wm.open_mainfile(filepath=PARAMS["blend"])
 scene = bpy.context.scene
 take = read_bvh(PARAMS["bvh"])
 out = {}
-for kind, name in (("metarig", "metarig"), ("mixamo", "Armature")):
+for kind, name in PARAMS.get("rigs", [["metarig", "metarig"], ["mixamo", "Armature"]]):
     ob = bpy.data.objects[name]
     ad = ob.animation_data
     out[kind] = None if ad is None or ad.action is None else ad.action.name
@@ -180,19 +180,28 @@ emit(out)
 """
 
 
-def test_batch_retargets_onto_the_named_armature(assets, tmp_path):  # noqa: F811
-    """`--armature metarig` keys the CLI's take (same job, same seed) onto the metarig; a bad --bone-map is refused
-    with one line naming the bone, and no file is written."""
+@pytest.fixture(scope="module")
+def real_take(assets, tmp_path_factory):  # noqa: F811
+    """The CLI's take of a 2 s job with the bundled model: (common flags, BVH path).
+
+    The bundled model gives a real take; the tiny test model's random joints crumple the spine beyond any measure.
+    """
     from gesture_core.cli import main as cli_main
 
+    common = ["--audio", assets["wav"], "--style", BVH, "--seed", "2"]
+    cli_bvh = tmp_path_factory.mktemp("take") / "cli.bvh"
+    assert cli_main(["generate", *common, "--out", str(cli_bvh), "--quiet"]) == 0
+    return common, cli_bvh
+
+
+def test_batch_retargets_onto_the_named_armature(real_take, tmp_path):
+    """`--armature metarig` keys the CLI's take (same job, same seed) onto the metarig; a bad --bone-map is refused
+    with one line naming the bone, and no file is written."""
     from .test_batch import _batch
 
     scene = tmp_path / "rigs.blend"
     run_blender(RIGS + SCENE, tmp_path, blend=str(scene))
-    # the bundled model: a real take (the tiny test model's random joints crumple the spine beyond any measure)
-    common = ["--audio", assets["wav"], "--style", BVH, "--seed", "2"]
-    cli_bvh = tmp_path / "cli.bvh"
-    assert cli_main(["generate", *common, "--out", str(cli_bvh), "--quiet"]) == 0
+    common, cli_bvh = real_take
     out = tmp_path / "out.blend"
     png = tmp_path / "sheet.png"
     proc = _batch([*common, "--scene", str(scene), "--armature", "metarig", "--out", str(out), "--preview", str(png)],
@@ -228,3 +237,29 @@ def test_batch_retargets_onto_the_named_armature(assets, tmp_path):  # noqa: F81
     assert proc.returncode == 2 and not out2.exists()
     line = proc.stderr.strip().splitlines()[-1]
     assert "no bone(s) named 'mixamorig:Wing'" in line and "bad_map.json" in line, proc.stderr
+
+
+EXPORT_FBX = """
+ob = mixamo()
+ob.select_set(True)
+bpy.ops.export_scene.fbx(filepath=PARAMS["fbx"], use_selection=True, object_types={"ARMATURE"}, add_leaf_bones=False)
+emit({"bones": len(ob.data.bones)})
+"""
+
+
+def test_batch_character_fbx_of_another_humanoid(real_take, tmp_path):
+    """`--character` takes an FBX of any humanoid (here the Mixamo-named rig through Blender's FBX exporter and
+    importer, which change its axes and units) and retargets onto it in a built scene."""
+    from .test_batch import _batch
+
+    fbx = tmp_path / "mixamo.fbx"
+    run_blender(RIGS + EXPORT_FBX, tmp_path, fbx=str(fbx))
+    common, cli_bvh = real_take
+    out = tmp_path / "out.blend"
+    proc = _batch([*common, "--character", str(fbx), "--out", str(out)], tmp_path)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "imported mixamo.fbx: armature 'Armature'" in proc.stdout
+    r = run_blender(RIGS + READ_OUT, tmp_path, blend=str(out), bvh=str(cli_bvh), rigs=[["mixamo", "Armature"]])
+    assert r["mixamo"] == "speech_style_oration_s2"
+    print(json.dumps(r["mixamo_err"]))
+    _check(r["mixamo_err"])
