@@ -270,6 +270,8 @@ def detect_bone_map(names, parents) -> BoneMap:
         chest = tree.common(*arm_tops)
         if chest in arm_tops:
             chest = None
+    if hips is not None and chest is not None and not tree.is_below(chest, hips):
+        hips = tree.common(hips, chest)  # thighs under a pelvis bone beside the spine: the hips are above both
     rows.insert(0, Row("hips", "Hips", tree.names[hips] if hips is not None else "", hips is not None,
                        "" if hips is not None else "no common parent of both thighs"))  # fmt: skip
     if hips is not None:

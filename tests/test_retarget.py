@@ -217,3 +217,15 @@ def test_y_up_centimetre_rig_under_a_root_bone(take):
 )  # fmt: skip
 def test_prefixed_names(name, want):
     assert rt._known(name) == want
+
+
+def test_thighs_under_a_pelvis_bone_beside_the_spine():
+    """Hips -> Pelvis -> thighs and Hips -> Spine: the hips are the bone above both, the pelvis stays unmapped."""
+    layout = [list(b) for b in rigs.mixamo_layout("")]
+    layout.insert(1, ["Pelvis", "Hips", layout[0][2], layout[0][2] + np.array([0, 0, -0.05]), 0.0])
+    for b in layout:
+        if b[0] in ("LeftUpLeg", "RightUpLeg"):
+            b[1] = "Pelvis"
+    rest = _rest(layout)
+    bmap = rt.check_detected(rt.detect_bone_map(rest.names, rest.parents), "Pelvis")
+    assert bmap.bones["Hips"] == "Hips" and "Pelvis" not in bmap.bones and bmap.bones["Spine"] == "Spine"
