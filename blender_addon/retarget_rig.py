@@ -128,7 +128,9 @@ def map_rows(ob) -> list[rt.Row]:
     stored = stored_map(ob)
     if stored is not None:
         have = set(ob.data.bones.keys())
-        return [rt.Row(src, src, bone, bone in have, "" if bone in have else "no such bone")
+        rows = [rt.Row(src, src, bone, bone in have, "" if bone in have else "no such bone")
                 for bone, src in stored.bones.items()]  # fmt: skip
+        mapped = set(stored.bones.values())
+        return [rt.Row(j, j, "", False, "required, not mapped") for j in rt.REQUIRED_SOURCES if j not in mapped] + rows
     rest = target_rest(ob)
     return rt.detect_bone_map(rest.names, rest.parents).rows

@@ -1,7 +1,8 @@
 """The Bone Map sub-panel and its preset operators: see and save / load the map of a rig that is not ZeroEGGS.
 
 Why separate: the map belongs to retargeting only; the ZeroEGGS path and its panels stay as they were.
-A map is edited as its JSON file (Save Preset, edit, Load Preset); a loaded map is stored on the armature.
+A row is edited with its pencil (a bone search), or the whole map as its JSON file (Save Preset, edit, Load
+Preset); an edited or loaded map is stored on the armature and overrides detection.
 """
 
 from __future__ import annotations
@@ -10,8 +11,11 @@ import bpy
 from bpy.props import StringProperty
 
 from gesture_core.errors import GestureError, SkeletonError
+from gesture_core.skeleton import ZEGGS_JOINTS
 
 from .panels import _armature_status, _SettingsPanel
+
+_JOINTS = frozenset(ZEGGS_JOINTS)
 
 
 def _line(e: BaseException) -> str:
@@ -105,6 +109,62 @@ class GESTURE_OT_bone_map_clear(bpy.types.Operator):
         return {"FINISHED"}
 
 
+_bone_items: list = []
+
+
+def _bone_enum_items(self, context):
+    try:
+        ob = _map_target(context)
+    except GestureError:
+        ob = None
+    _bone_items[:] = [("", "(none: unmapped)", "Leave this joint unmapped: the bone keeps its rest pose")]
+    _bone_items.extend((b.name, b.name, f"Bone {b.name!r}") for b in (ob.data.bones if ob is not None else ()))
+    return _bone_items
+
+
+class GESTURE_OT_bone_map_set(bpy.types.Operator):
+    """Map a ZeroEGGS joint to another bone of the target (or unmap it); the map is then stored on the armature"""
+
+    bl_idname = "gesture.bone_map_set"
+    bl_label = "Set Bone"
+    bl_options = {"REGISTER", "UNDO"}
+    bl_property = "bone_choice"
+
+    joint: StringProperty(name="Joint", description="ZeroEGGS joint whose bone is chosen")
+    bone: StringProperty(name="Bone", description="Target bone for the joint (empty: unmapped)")
+    bone_choice: bpy.props.EnumProperty(name="Bone", items=_bone_enum_items, description="Target bone for the joint")
+
+    def invoke(self, context, event):
+        context.window_manager.invoke_search_popup(self)
+        return {"RUNNING_MODAL"}
+
+    def execute(self, context):
+        from gesture_core import retarget as rt
+        from gesture_core.skeleton import zeggs
+
+        from . import retarget_rig
+
+        bone = self.bone or (self.bone_choice if self.properties.is_property_set("bone_choice") else "")
+        try:
+            ob = _map_target(context)
+            if self.joint not in zeggs().names:
+                raise SkeletonError(f"{self.joint!r} is not a ZeroEGGS joint")
+            if bone and bone not in ob.data.bones:
+                raise SkeletonError(f"armature {ob.name!r} has no bone named {bone!r}")
+        except GestureError as e:
+            self.report({"ERROR"}, _line(e))
+            return {"CANCELLED"}
+        current = retarget_rig.stored_map(ob)
+        if current is None:
+            rest = retarget_rig.target_rest(ob)
+            current = rt.detect_bone_map(rest.names, rest.parents)
+        bones = {b: j for b, j in current.bones.items() if j != self.joint and b != bone}
+        if bone:
+            bones[bone] = self.joint
+        retarget_rig.store_bone_map(ob, rt.BoneMap(bones))
+        return {"FINISHED"}
+
+
 class GESTURE_PT_bone_map(_SettingsPanel, bpy.types.Panel):
     """The bone map of a rig that is not the ZeroEGGS one: each body part and its bone, failed rows marked."""
 
@@ -133,6 +193,8 @@ class GESTURE_PT_bone_map(_SettingsPanel, bpy.types.Panel):
             r = col.row(align=True)
             r.label(text=row.part, icon="CHECKMARK" if row.ok and row.target else "ERROR" if not row.ok else "DOT")
             r.label(text=row.target or f"({row.note})")
+            if row.source in _JOINTS:
+                r.operator("gesture.bone_map_set", text="", icon="GREASEPENCIL").joint = row.source
         row = layout.row(align=True)
         row.operator("gesture.bone_map_save", text="Save Preset", icon="EXPORT")
         row.operator("gesture.bone_map_load", text="Load Preset", icon="IMPORT")
@@ -140,4 +202,5 @@ class GESTURE_PT_bone_map(_SettingsPanel, bpy.types.Panel):
             layout.operator("gesture.bone_map_clear", text="Detect Again", icon="FILE_REFRESH")
 
 
-classes = (GESTURE_OT_bone_map_save, GESTURE_OT_bone_map_load, GESTURE_OT_bone_map_clear, GESTURE_PT_bone_map)
+classes = (GESTURE_OT_bone_map_save, GESTURE_OT_bone_map_load, GESTURE_OT_bone_map_clear, GESTURE_OT_bone_map_set,
+           GESTURE_PT_bone_map)  # fmt: skip

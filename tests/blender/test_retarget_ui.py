@@ -61,6 +61,7 @@ class Recorder:
         self.log.append([icon, text])
     def operator(self, idname, **k):
         self.log.append(["op", idname])
+        return types.SimpleNamespace()
 def draw():
     log = []
     retarget_ui.GESTURE_PT_bone_map.draw(types.SimpleNamespace(layout=Recorder(log)), ctx)
@@ -95,6 +96,23 @@ except RuntimeError as e:
 out["stored_after_bad"] = len(json.loads(mix.data["gesture_bone_map"])["bones"])
 out["drawn_stored"] = draw()
 out["saved_n"] = len(saved["bones"])
+
+# one row edited: the left arm joint onto another bone, then unmapped (generation then names what is missing)
+out["set_ok"] = sorted(bpy.ops.gesture.bone_map_set(joint="Head", bone="mixamorig:HeadTop_End"))
+stored = json.loads(mix.data["gesture_bone_map"])["bones"]
+out["head_now"] = [b for b, j in stored.items() if j == "Head"]
+try:
+    bpy.ops.gesture.bone_map_set(joint="LeftArm", bone="mixamorig:Wing")
+    out["set_bad"] = None
+except RuntimeError as e:
+    out["set_bad"] = " ".join(str(e).split())
+bpy.ops.gesture.bone_map_set(joint="LeftArm", bone="")
+out["drawn_unmapped"] = draw()
+try:
+    operators.prepare_job(ctx, **properties.keywords(s))
+    out["prepare_unmapped"] = None
+except GestureError as e:
+    out["prepare_unmapped"] = " ".join(str(e).split())
 emit(out)
 """
 
@@ -116,3 +134,7 @@ def test_panel_path_retargets_and_presets(assets, tmp_path):  # noqa: F811
     assert r["stored_n"] == r["saved_n"] - 6 and r["stored_after_bad"] == r["stored_n"]
     assert "no bone(s) named 'mixamorig:Tail'" in r["bad"]
     assert ["INFO", "Map saved on the armature"] in r["drawn_stored"]
+    assert r["set_ok"] == ["FINISHED"] and r["head_now"] == ["mixamorig:HeadTop_End"]
+    assert "no bone named 'mixamorig:Wing'" in r["set_bad"]
+    assert ["ERROR", "LeftArm"] in r["drawn_unmapped"] and ["op", "gesture.bone_map_set"] in r["drawn_unmapped"]
+    assert "no bone mapped to the required joint(s) LeftArm" in r["prepare_unmapped"]
