@@ -457,15 +457,15 @@ class Retargeter:
         def tgt(n):
             return H[by_src[n]]
 
-        up_s = _unit(src("Head") - src("Hips"))
+        # "up" on both rigs: hips to the highest mapped joint of the trunk (the head, else the chest ...)
+        top = next((n for n in ("Head", "Neck1", "Neck", *SPINE_SOURCE[::-1]) if n in by_src), None)
+        if top is not None:
+            up_s, up_t = _unit(src(top) - src("Hips")), _unit(tgt(top) - tgt("Hips"))
+        else:
+            up_s = _unit((src("LeftArm") + src("RightArm")) / 2 - src("Hips"))
+            up_t = _unit((tgt("LeftArm") + tgt("RightArm")) / 2 - tgt("Hips"))
         left_s = _unit(src("LeftUpLeg") - src("RightUpLeg"))
         fwd_s = _unit(np.cross(left_s, up_s))
-        head_t = tgt("Head") if "Head" in by_src else H[by_src["Spine3"]] if "Spine3" in by_src else None
-        if head_t is None:
-            chest = max((t for t, s in self.mapped.items() if sk.names[s] in SPINE_SOURCE), key=lambda t: H[t][2],
-                        default=None)  # fmt: skip
-            head_t = H[chest] if chest is not None else (H[by_src["LeftArm"]] + H[by_src["RightArm"]]) / 2
-        up_t = _unit(head_t - tgt("Hips"))
         left_t = tgt("LeftUpLeg") - tgt("RightUpLeg")
         left_t = _unit(left_t - up_t * (left_t @ up_t))
         fwd_t = np.cross(left_t, up_t)

@@ -163,7 +163,6 @@ def test_ignoring_the_rest_pose_would_fail(take):
     bmap = rt.detect_bone_map(rest.names, rest.parents)
     r = rt.Retargeter(rest, bmap)
     basis, loc = r.pose(take)
-    six = {n: i for i, n in enumerate(take.skeleton.names)}
     naive = np.tile(np.array([1.0, 0, 0, 0]), basis.shape[:2] + (1,))
     for b, j in r.mapped.items():
         naive[:, b] = take.rotations[:, j]
@@ -172,7 +171,7 @@ def test_ignoring_the_rest_pose_would_fail(take):
     src = rigs.arm_measures(rigs.source_points(wp, take.skeleton.names))
     tgt = rigs.arm_measures(_target_points(rest, {k: "mixamorig:" + v for k, v in MIXAMO_POINTS.items()}, heads))
     err = rigs.compare(src, tgt, r.armature_to_gesture)
-    assert max(err[f"{s}_elevation_median"] for s, _ in rigs.SIDES) > 10.0 and six
+    assert max(err[f"{s}_elevation_median"] for s, _ in rigs.SIDES) > 10.0
 
 
 def test_hips_height_scaled_by_leg_length(take):
