@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from gesture_core import bone_map as bm
 from gesture_core import retarget as rt
 from gesture_core.errors import GestureError, SkeletonError
 from gesture_core.motion import Motion
@@ -30,7 +31,7 @@ def target_rest(ob) -> rt.TargetRest:
     return rt.TargetRest([b.name for b in bones], parents, rest, tails, local)
 
 
-def bone_map_for(ob, path: str | None = None) -> rt.BoneMap:
+def bone_map_for(ob, path: str | None = None) -> bm.BoneMap:
     """The bone map for `ob`: from `path` (a JSON file), else one saved on the armature, else detected.
 
     Raises SkeletonError (or BoneMapError) naming what is missing or wrong.
@@ -42,13 +43,13 @@ def bone_map_for(ob, path: str | None = None) -> rt.BoneMap:
         import bpy
 
         path = bpy.path.abspath(path)
-        return rt.validate_bone_map(rt.load_bone_map(path), names, path)
+        return bm.validate_bone_map(bm.load_bone_map(path), names, path)
     stored = stored_map(ob)
     if stored is not None:
-        return rt.validate_bone_map(stored, names, f"bone map stored on {ob.name!r}")
+        return bm.validate_bone_map(stored, names, f"bone map stored on {ob.name!r}")
     rest = target_rest(ob)
-    bmap = rt.check_detected(rt.detect_bone_map(rest.names, rest.parents), ob.name)
-    return rt.validate_bone_map(bmap, names, f"bone map detected on {ob.name!r}")
+    bmap = bm.check_detected(bm.detect_bone_map(rest.names, rest.parents), ob.name)
+    return bm.validate_bone_map(bmap, names, f"bone map detected on {ob.name!r}")
 
 
 def retarget_channels(r: rt.Retargeter, basis: np.ndarray, loc: np.ndarray) -> list:
@@ -70,7 +71,7 @@ def key_retargeted(
     start_frame: int,
     scene=None,
     push_to_nla: bool = False,
-    bone_map: rt.BoneMap | None = None,
+    bone_map: bm.BoneMap | None = None,
     root_motion: bool = True,
 ) -> KeyResult:
     """Key ZeroEGGS `motion` onto any humanoid armature `ob` as a NEW action (same contract as keying.key_motion)."""
@@ -103,22 +104,22 @@ def key_retargeted(
     return KeyResult(action, slot, int(frames[0]), int(frames[-1]), strip)
 
 
-def store_bone_map(ob, bmap: rt.BoneMap) -> None:
+def store_bone_map(ob, bmap: bm.BoneMap) -> None:
     """Save a bone map on the armature data (it then overrides detection for this armature)."""
     ob.data[BONE_MAP_PROP] = bmap.to_json()
 
 
-def stored_map(ob) -> rt.BoneMap | None:
+def stored_map(ob) -> bm.BoneMap | None:
     """The bone map saved on the armature data, or None."""
     import json
 
     text = ob.data.get(BONE_MAP_PROP) if ob is not None and ob.type == "ARMATURE" else None
     if not text:
         return None
-    return rt.BoneMap(dict(json.loads(str(text))["bones"]))
+    return bm.BoneMap(dict(json.loads(str(text))["bones"]))
 
 
-def map_rows(ob) -> list[rt.Row]:
+def map_rows(ob) -> list[bm.Row]:
     """The map of `ob` as rows for display (failed rows have ok=False); never raises.
 
     A stored map: one row per entry (failed: the bone is not in the armature); else the detected body parts.
@@ -128,9 +129,9 @@ def map_rows(ob) -> list[rt.Row]:
     stored = stored_map(ob)
     if stored is not None:
         have = set(ob.data.bones.keys())
-        rows = [rt.Row(src, src, bone, bone in have, "" if bone in have else "no such bone")
+        rows = [bm.Row(src, src, bone, bone in have, "" if bone in have else "no such bone")
                 for bone, src in stored.bones.items()]  # fmt: skip
         mapped = set(stored.bones.values())
-        return [rt.Row(j, j, "", False, "required, not mapped") for j in rt.REQUIRED_SOURCES if j not in mapped] + rows
+        return [bm.Row(j, j, "", False, "required, not mapped") for j in bm.REQUIRED_SOURCES if j not in mapped] + rows
     rest = target_rest(ob)
-    return rt.detect_bone_map(rest.names, rest.parents).rows
+    return bm.detect_bone_map(rest.names, rest.parents).rows

@@ -46,14 +46,14 @@ class GESTURE_OT_bone_map_save(bpy.types.Operator):
         return {"RUNNING_MODAL"}
 
     def execute(self, context):
-        from gesture_core import retarget as rt
+        from gesture_core import bone_map as bm
 
         from . import retarget_rig
 
         try:
             ob = _map_target(context)
             bmap = retarget_rig.bone_map_for(ob)
-            rt.save_bone_map(bmap, bpy.path.abspath(self.filepath))
+            bm.save_bone_map(bmap, bpy.path.abspath(self.filepath))
         except (GestureError, OSError) as e:
             self.report({"ERROR"}, _line(e))
             return {"CANCELLED"}
@@ -139,7 +139,7 @@ class GESTURE_OT_bone_map_set(bpy.types.Operator):
         return {"RUNNING_MODAL"}
 
     def execute(self, context):
-        from gesture_core import retarget as rt
+        from gesture_core import bone_map as bm
         from gesture_core.skeleton import zeggs
 
         from . import retarget_rig
@@ -157,11 +157,11 @@ class GESTURE_OT_bone_map_set(bpy.types.Operator):
         current = retarget_rig.stored_map(ob)
         if current is None:
             rest = retarget_rig.target_rest(ob)
-            current = rt.detect_bone_map(rest.names, rest.parents)
+            current = bm.detect_bone_map(rest.names, rest.parents)
         bones = {b: j for b, j in current.bones.items() if j != self.joint and b != bone}
         if bone:
             bones[bone] = self.joint
-        retarget_rig.store_bone_map(ob, rt.BoneMap(bones))
+        retarget_rig.store_bone_map(ob, bm.BoneMap(bones))
         return {"FINISHED"}
 
 

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 from blender import retarget_rigs as rigs
 
+from gesture_core import bone_map as bm
 from gesture_core import retarget as rt
 from gesture_core.bvh import read_bvh
 from gesture_core.errors import SkeletonError
@@ -52,7 +53,7 @@ MIXAMO_POINTS = {"spine": "Spine", "neck": "Neck"} | {
 @pytest.mark.parametrize("prefix", ["mixamorig:", "mixamorig1:", ""])
 def test_mixamo_detection(prefix):
     rest = _rest(rigs.mixamo_layout(prefix))
-    bmap = rt.check_detected(rt.detect_bone_map(rest.names, rest.parents), "Armature")
+    bmap = bm.check_detected(bm.detect_bone_map(rest.names, rest.parents), "Armature")
     want = {prefix + n: n for n in ("Hips", "Spine", "Neck", "Head", "LeftArm", "RightForeArm",
                                      "LeftHand", "RightUpLeg", "LeftLeg", "LeftFoot", "RightToeBase",
                                      "LeftHandIndex1", "RightHandPinky3")}  # fmt: skip
@@ -63,7 +64,7 @@ def test_mixamo_detection(prefix):
 
 def test_zeggs_names_map_to_themselves():
     sk = zeggs()
-    bmap = rt.check_detected(rt.detect_bone_map(sk.names, sk.parents), "ZeroEGGS")
+    bmap = bm.check_detected(bm.detect_bone_map(sk.names, sk.parents), "ZeroEGGS")
     core = [n for n in sk.names if not n.endswith(("End", "4"))]
     assert all(bmap.bones.get(n) == n for n in core), {n: bmap.bones.get(n) for n in core if bmap.bones.get(n) != n}
 
@@ -75,7 +76,7 @@ def test_zeggs_names_map_to_themselves():
      ("f_index.01.R", "R", "findex01"), ("Spine", "", "spine"), ("Leg", "", "leg"), ("hand_right", "R", "hand")],
 )  # fmt: skip
 def test_name_variants(name, side, base):
-    assert rt.parse_name(name) == (side, base)
+    assert bm.parse_name(name) == (side, base)
 
 
 def test_variant_names_detected():
@@ -87,7 +88,7 @@ def test_variant_names_detected():
            "clavicle_r": "spine_02", "upperarm_r": "clavicle_r", "LowerArm_R": "upperarm_r", "hand_r": "LowerArm_R",
            "Thigh_L": "pelvis", "calf_l": "Thigh_L", "foot_l": "calf_l", "thigh_r": "pelvis", "calf_r": "thigh_r",
            "foot_r": "calf_r"}  # fmt: skip
-    bmap = rt.check_detected(rt.detect_bone_map(names, [names.index(par[n]) if n in par else -1 for n in names]), "UE")
+    bmap = bm.check_detected(bm.detect_bone_map(names, [names.index(par[n]) if n in par else -1 for n in names]), "UE")
     assert bmap.bones["pelvis"] == "Hips" and bmap.bones["UpperArm_L"] == "LeftArm"
     assert bmap.bones["LowerArm_R"] == "RightForeArm" and bmap.bones["calf_l"] == "LeftLeg"
     assert bmap.bones["spine_02"] == "Spine3" and bmap.bones["neck_01"] == "Neck"
@@ -97,7 +98,7 @@ def test_rig_without_arms_is_refused_naming_what_is_missing():
     layout = [b for b in rigs.mixamo_layout() if not any(k in b[0] for k in ("Arm", "Hand", "Shoulder"))]
     rest = _rest(layout)
     with pytest.raises(SkeletonError) as e:
-        rt.check_detected(rt.detect_bone_map(rest.names, rest.parents), "Legs")
+        bm.check_detected(bm.detect_bone_map(rest.names, rest.parents), "Legs")
     msg = str(e.value)
     assert "'Legs' cannot be retargeted" in msg
     for part in ("upper arm.L", "forearm.R", "hand.L"):
@@ -107,27 +108,27 @@ def test_rig_without_arms_is_refused_naming_what_is_missing():
 
 def test_bone_map_file_round_trip_and_errors(tmp_path):
     rest = _rest(rigs.mixamo_layout())
-    bmap = rt.detect_bone_map(rest.names, rest.parents)
+    bmap = bm.detect_bone_map(rest.names, rest.parents)
     path = tmp_path / "map.json"
-    rt.save_bone_map(bmap, path)
-    back = rt.load_bone_map(path)
+    bm.save_bone_map(bmap, path)
+    back = bm.load_bone_map(path)
     assert back.bones == bmap.bones
-    rt.validate_bone_map(back, rest.names)
+    bm.validate_bone_map(back, rest.names)
     bad = dict(bmap.bones, **{"mixamorig:Tail": "Spine", "Wing.L": "LeftArm"})
     path.write_text(json.dumps({"bones": bad}))
     with pytest.raises(SkeletonError, match="no bone\\(s\\) named 'mixamorig:Tail', 'Wing.L'"):
-        rt.validate_bone_map(rt.load_bone_map(path), rest.names, "map.json")
+        bm.validate_bone_map(bm.load_bone_map(path), rest.names, "map.json")
     path.write_text(json.dumps({"bones": dict(bmap.bones, **{"mixamorig:Hips": "Pelvis"})}))
     with pytest.raises(SkeletonError, match="not ZeroEGGS joint\\(s\\): 'Pelvis'"):
-        rt.validate_bone_map(rt.load_bone_map(path), rest.names)
+        bm.validate_bone_map(bm.load_bone_map(path), rest.names)
     path.write_text('{"bones": {"a": ')
-    with pytest.raises(rt.BoneMapError, match="not valid JSON"):
-        rt.load_bone_map(path)
-    with pytest.raises(rt.BoneMapError, match="not found"):
-        rt.load_bone_map(tmp_path / "nope.json")
+    with pytest.raises(bm.BoneMapError, match="not valid JSON"):
+        bm.load_bone_map(path)
+    with pytest.raises(bm.BoneMapError, match="not found"):
+        bm.load_bone_map(tmp_path / "nope.json")
     only = {k: v for k, v in bmap.bones.items() if "Left" not in v}
     with pytest.raises(SkeletonError, match="LeftArm, LeftForeArm, LeftHand"):
-        rt.validate_bone_map(rt.BoneMap(only), rest.names)
+        bm.validate_bone_map(bm.BoneMap(only), rest.names)
 
 
 def _measure(rest, bmap, motion, points, root_motion=True):
@@ -150,7 +151,7 @@ def _assert_close(err):
 def test_transfer_matches_source_angles_on_an_a_pose_rig(take, arm_down):
     """A-pose, T-pose and arms-down rests with random rolls: the same elbow / elevation / palm as the source."""
     rest = _rest(rigs.mixamo_layout("mixamorig:", arm_down, seed=int(arm_down)))
-    bmap = rt.detect_bone_map(rest.names, rest.parents)
+    bmap = bm.detect_bone_map(rest.names, rest.parents)
     points = {k: "mixamorig:" + v for k, v in MIXAMO_POINTS.items()}
     _, _, err = _measure(rest, bmap, take, points)
     _assert_close(err)
@@ -160,7 +161,7 @@ def test_transfer_matches_source_angles_on_an_a_pose_rig(take, arm_down):
 def test_ignoring_the_rest_pose_would_fail(take):
     """The measure can fail: keying the source's local rotations as they are is far off on this rig."""
     rest = _rest(rigs.mixamo_layout())
-    bmap = rt.detect_bone_map(rest.names, rest.parents)
+    bmap = bm.detect_bone_map(rest.names, rest.parents)
     r = rt.Retargeter(rest, bmap)
     basis, loc = r.pose(take)
     naive = np.tile(np.array([1.0, 0, 0, 0]), basis.shape[:2] + (1,))
@@ -176,7 +177,7 @@ def test_ignoring_the_rest_pose_would_fail(take):
 
 def test_hips_height_scaled_by_leg_length(take):
     rest = _rest(rigs.mixamo_layout())
-    bmap = rt.detect_bone_map(rest.names, rest.parents)
+    bmap = bm.detect_bone_map(rest.names, rest.parents)
     r, heads, _ = _measure(rest, bmap, take, {k: "mixamorig:" + v for k, v in MIXAMO_POINTS.items()})
     leg_t = 0.40 + np.hypot(0.02, 0.42)
     sk = take.skeleton
@@ -200,7 +201,7 @@ def test_y_up_centimetre_rig_under_a_root_bone(take):
     layout[0][1] = "Root_root"
     layout.insert(0, ["Root_root", None, np.zeros(3), np.array([0.0, 20.0, 0.0]), 0.3])
     rest = _rest(layout)
-    bmap = rt.check_detected(rt.detect_bone_map(rest.names, rest.parents), "FBX")
+    bmap = bm.check_detected(bm.detect_bone_map(rest.names, rest.parents), "FBX")
     assert "Root_root" not in bmap.bones and bmap.bones["Root_Hips"] == "Hips"
     r, heads, err = _measure(rest, bmap, take, {k: "Root_" + v for k, v in MIXAMO_POINTS.items()})
     _assert_close(err)
@@ -215,7 +216,7 @@ def test_y_up_centimetre_rig_under_a_root_bone(take):
      ("thumb.03.R", ("R", "finger:Thumb", 3)), ("Root_root", None), ("heel.02.L", None), ("lid.T.L", None)],
 )  # fmt: skip
 def test_prefixed_names(name, want):
-    assert rt._known(name) == want
+    assert bm._known(name) == want
 
 
 def test_thighs_under_a_pelvis_bone_beside_the_spine():
@@ -226,5 +227,5 @@ def test_thighs_under_a_pelvis_bone_beside_the_spine():
         if b[0] in ("LeftUpLeg", "RightUpLeg"):
             b[1] = "Pelvis"
     rest = _rest(layout)
-    bmap = rt.check_detected(rt.detect_bone_map(rest.names, rest.parents), "Pelvis")
+    bmap = bm.check_detected(bm.detect_bone_map(rest.names, rest.parents), "Pelvis")
     assert bmap.bones["Hips"] == "Hips" and "Pelvis" not in bmap.bones and bmap.bones["Spine"] == "Spine"

@@ -214,12 +214,12 @@ def test_batch_retargets_onto_the_named_armature(real_take, tmp_path):
     _check(r["metarig_err"])
 
     # the Mixamo rig through --bone-map (the detected map saved as a file), in place
-    from gesture_core import retarget as rt
+    from gesture_core import bone_map as bm
 
     names = [n for n, *_ in rigs.mixamo_layout()]
     parents = [names.index(p) if p else -1 for _, p, *_ in rigs.mixamo_layout()]
     good = tmp_path / "mixamo_map.json"
-    rt.save_bone_map(rt.detect_bone_map(names, parents), good)
+    bm.save_bone_map(bm.detect_bone_map(names, parents), good)
     out3 = tmp_path / "out3.blend"
     proc = _batch([*common, "--scene", str(scene), "--armature", "Armature", "--bone-map", str(good), "--in-place",
                    "--out", str(out3)], tmp_path)  # fmt: skip
