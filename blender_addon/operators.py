@@ -76,6 +76,11 @@ def _usable(ob, bone_map: str | None = None):
         arm.check_armature(ob)
     if bone_map is None and arm.is_zeggs_armature(ob):
         return ob
+    from . import rigify_rig
+
+    if bone_map is None and rigify_rig.is_generated_rigify(ob):
+        rigify_rig.bone_map(ob)  # its FK controls, through the ORG layer
+        return ob
     miss = arm.missing_bones(ob)
     if bone_map is None and not miss:
         arm.check_armature(ob)  # ZeroEGGS names with another hierarchy: say so
@@ -277,7 +282,7 @@ def fit_to_scene_frames(motion, n_scene: int, scene_fps: float):
 
 def apply_result(context, prepared: Prepared, motions) -> list:
     """Key every take as a new action on the armature, all or nothing; returns the keying.KeyResults."""
-    from . import compat, retarget_rig
+    from . import compat, retarget_rig, rigify_rig
     from .armature import is_zeggs_armature, rig_conversion
     from .keying import key_motion, take_action_name
 
@@ -285,9 +290,11 @@ def apply_result(context, prepared: Prepared, motions) -> list:
     if ob is None:
         raise SkeletonError(f"armature {prepared.armature!r} was removed while generating")
     scene = bpy.data.scenes.get(prepared.scene) or context.scene
-    bmap = None
+    bmap = rigify = None
     if prepared.bone_map is None and is_zeggs_armature(ob):
         rig_conversion(ob)  # raises before anything changes
+    elif prepared.bone_map is None and rigify_rig.is_generated_rigify(ob):
+        rigify = rigify_rig.bone_map(ob)
     else:  # any other humanoid: retarget (the map is checked before anything changes)
         bmap = retarget_rig.bone_map_for(ob, prepared.bone_map)
     if len(motions) != len(prepared.seeds):
@@ -310,7 +317,10 @@ def apply_result(context, prepared: Prepared, motions) -> list:
     try:
         for motion, seed in zip(motions, prepared.seeds):
             name = take_action_name(prepared.audio_name, prepared.style_name, seed)
-            if bmap is None:
+            if rigify is not None:
+                made.append(rigify_rig.key_rigify(ob, motion, name, prepared.frame_start, scene, prepared.push_to_nla,
+                                                  prepared.root_motion))  # fmt: skip
+            elif bmap is None:
                 made.append(key_motion(ob, motion, name, prepared.frame_start, scene, prepared.push_to_nla))
             else:
                 made.append(retarget_rig.key_retargeted(ob, motion, name, prepared.frame_start, scene,

@@ -263,3 +263,39 @@ def test_batch_character_fbx_of_another_humanoid(real_take, tmp_path):
     assert r["mixamo"] == "speech_style_oration_s2"
     print(json.dumps(r["mixamo_err"]))
     _check(r["mixamo_err"])
+
+
+RIGIFY = """
+import os
+from blender_addon import compat, rigify_rig
+take = read_bvh(PARAMS["bvh"]).slice(0, 240)
+scene.render.fps, scene.render.fps_base = 60, 1.0
+metarig()
+bpy.ops.pose.rigify_generate()
+rig = bpy.data.objects["rig"]
+before = sorted(o.name for o in bpy.data.objects)
+res = rigify_rig.key_rigify(rig, take, "take_rigify", 1, scene)
+POINTS["rigify"] = {k: (tuple("ORG-" + x for x in v) if k == "axes" else "ORG-" + v) for k, v in POINTS["metarig"].items()}
+err = measure(rig, "rigify", take, 1, np.arange(0, take.n_frames, 10))
+paths = sorted({fc.data_path.split('"')[1] for fc in compat.action_fcurves(res.action, res.slot, rig)})
+emit({"err": err, "same_objects": sorted(o.name for o in bpy.data.objects) == before, "keyed": paths,
+      "actions": sorted(a.name for a in bpy.data.actions), "fk": rig.pose.bones["upper_arm_parent.L"]["IK_FK"]})
+import sys
+sys.stdout.flush()
+os._exit(0)  # Rigify's registered classes can hang bpy 4.5 at exit
+"""
+
+
+def test_generated_rigify_rig_fk_controls(tmp_path):
+    """A rig made by Rigify's Generate: its FK controls keyed (arms and legs switched to FK) through a bake."""
+    r = run_blender(RIGS + RIGIFY, tmp_path, timeout=300, bvh=BVH)
+    print(json.dumps(r["err"]))
+    for side in ("Left", "Right"):
+        assert r["err"][f"{side}_elbow_median"] <= 5.0 and r["err"][f"{side}_elevation_median"] <= 5.0, r["err"]
+        # the finger bases ride Rigify's palm and finger MCH chain, not pinned here: about 31 degrees at worst
+        assert r["err"][f"{side}_palm_max"] <= 45.0, r["err"]
+    assert r["same_objects"] and r["actions"] == ["take_rigify"]  # the helper armature and its action are gone
+    keyed = set(r["keyed"])
+    assert {"upper_arm_fk.L", "forearm_fk.R", "hand_fk.L", "thigh_fk.R", "upper_arm_parent.L"} <= keyed
+    assert not any(n.startswith(("ORG-", "MCH-", "DEF-")) for n in keyed)
+    assert r["fk"] == 1.0
