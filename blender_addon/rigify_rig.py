@@ -53,8 +53,8 @@ def drivers(ob, org_names) -> dict[str, str]:
 
 
 def org_hierarchy(ob, org_names) -> list[int]:
-    """Parent index of each ORG bone in the metarig's hierarchy: the nearest ORG ancestor, else (the generated
-    spine hangs off tweak bones) the ORG bone whose tail is this bone's head."""
+    """Parent index of each ORG bone in the metarig's hierarchy: the nearest ORG ancestor (a DEF bone standing for
+    its ORG twin), else (the generated spine hangs off tweak bones) the ORG bone whose tail is this bone's head."""
     bones = ob.data.bones
     ix = {n: i for i, n in enumerate(org_names)}
     tails = np.array([tuple(bones[n].tail_local) for n in org_names])
@@ -63,6 +63,10 @@ def org_hierarchy(ob, org_names) -> list[int]:
     for n in org_names:
         p = bones[n].parent
         while p is not None and p.name not in ix:
+            twin = "ORG-" + p.name.removeprefix("DEF-")  # palm bones hang off DEF-hand: its ORG twin is the parent
+            if p.name.startswith("DEF-") and twin in ix:
+                p = bones[twin]
+                break
             p = p.parent
         if p is None:
             d = np.linalg.norm(tails - np.array(tuple(bones[n].head_local)), axis=1)

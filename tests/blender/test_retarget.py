@@ -292,10 +292,10 @@ def test_generated_rigify_rig_fk_controls(tmp_path):
     print(json.dumps(r["err"]))
     for side in ("Left", "Right"):
         assert r["err"][f"{side}_elbow_median"] <= 5.0 and r["err"][f"{side}_elevation_median"] <= 5.0, r["err"]
-        # the finger bases ride Rigify's palm and finger MCH chain, not pinned here: about 31 degrees at worst
-        assert r["err"][f"{side}_palm_max"] <= 45.0, r["err"]
+        assert r["err"][f"{side}_palm_max"] <= 30.0, r["err"]
     assert r["same_objects"] and r["actions"] == ["take_rigify"]  # the helper armature and its action are gone
     keyed = set(r["keyed"])
-    assert {"upper_arm_fk.L", "forearm_fk.R", "hand_fk.L", "thigh_fk.R", "upper_arm_parent.L"} <= keyed
+    assert {"upper_arm_fk.L", "forearm_fk.R", "hand_fk.L", "thigh_fk.R", "upper_arm_parent.L", "f_index.01.L",
+            "thumb.02.R", "head", "tweak_spine.001"} <= keyed
     assert not any(n.startswith(("ORG-", "MCH-", "DEF-")) for n in keyed)
     assert r["fk"] == 1.0
