@@ -9,9 +9,8 @@ the spinning OpenMP policy that was torch's default; and the Blender add-on's Ge
 and with every one of DDPM's 1000 steps); their peak memory is the GPU's (torch.cuda.max_memory_allocated).
 
 Random-weight models (speed does not depend on training), style from a stored label embedding, CPU. Preset
-"bundled" is the architecture of the bundled model (the config in its checkpoint JSON; with audio dropout
-switched on for rows with audio guidance, which adds only the null frame). cfg = style guidance, acfg = audio
-guidance: each one != 1 is one more denoiser pass per step. retime = seconds of retiming onto the speech
+"bundled" is the architecture of the bundled model (the config in its checkpoint JSON). cfg = style guidance:
+!= 1 is one more denoiser pass per step. retime = seconds of retiming onto the speech
 (gesture_core.rhythm, after sampling; 0 = off).
 Every row runs in a fresh process: one warm-up window first (imports, allocator, mel basis), then the timed
 clip. Peak memory = increase of the process's peak RSS (resource.getrusage ru_maxrss, after minus before the
@@ -37,33 +36,30 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 SECONDS = 60.0
-# (preset, sampler, steps, style guidance, audio guidance, seconds actually generated; < 60 = scaled by windows
+# (preset, sampler, steps, style guidance, seconds actually generated; < 60 = scaled by windows
 # [, retime seconds])
 ROWS = [
-    ("fast", "dpmpp", 8, 1.0, 1.0, 60.0),
-    ("fast", "dpmpp", 12, 1.0, 1.0, 60.0),
-    ("fast", "dpmpp", 20, 1.0, 1.0, 60.0),
-    ("fast", "dpmpp", 12, 2.0, 1.0, 60.0),
-    ("fast", "ddim", 50, 1.0, 1.0, 60.0),
-    ("fast", "ddpm", 1000, 1.0, 1.0, 5.0),
-    ("bundled", "dpmpp", 12, 1.0, 1.0, 60.0),
-    ("bundled", "dpmpp", 12, 1.5, 1.0, 60.0),
-    ("bundled", "dpmpp", 12, 1.5, 1.0, 60.0, 0.25),  # the bundled model's defaults (its JSON's sampling)
-    ("bundled", "dpmpp", 8, 2.0, 1.0, 60.0),
-    ("bundled", "dpmpp", 8, 1.0, 2.0, 60.0),
-    ("bundled", "dpmpp", 6, 2.0, 2.0, 60.0),
-    ("bundled", "dpmpp", 12, 2.0, 2.0, 60.0),
-    ("paper", "dpmpp", 12, 1.0, 1.0, 10.0),
-    ("paper", "dpmpp", 20, 1.0, 1.0, 10.0),
+    ("fast", "dpmpp", 8, 1.0, 60.0),
+    ("fast", "dpmpp", 12, 1.0, 60.0),
+    ("fast", "dpmpp", 20, 1.0, 60.0),
+    ("fast", "dpmpp", 12, 2.0, 60.0),
+    ("fast", "ddim", 50, 1.0, 60.0),
+    ("fast", "ddpm", 1000, 1.0, 5.0),
+    ("bundled", "dpmpp", 12, 1.0, 60.0),
+    ("bundled", "dpmpp", 12, 1.5, 60.0),
+    ("bundled", "dpmpp", 12, 1.5, 60.0, 0.25),  # the bundled model's defaults (its JSON's sampling)
+    ("bundled", "dpmpp", 8, 2.0, 60.0),
+    ("paper", "dpmpp", 12, 1.0, 10.0),
+    ("paper", "dpmpp", 20, 1.0, 10.0),
 ]
-QUICK_ROWS = [("fast", "dpmpp", 12, 1.0, 1.0, 60.0), ("fast", "ddpm", 1000, 1.0, 1.0, 3.0),
-              ("bundled", "dpmpp", 12, 1.0, 1.0, 60.0), ("bundled", "dpmpp", 12, 1.5, 1.0, 60.0),
-              ("bundled", "dpmpp", 12, 1.5, 1.0, 60.0, 0.25), ("paper", "dpmpp", 12, 1.0, 1.0, 10.0)]
-GPU_ROWS = [("bundled", "dpmpp", 12, 1.5, 1.0, 60.0, 0.25), ("fast", "ddpm", 1000, 1.0, 1.0, 20.0),
-            ("paper", "dpmpp", 12, 1.0, 1.0, 60.0), ("paper", "ddpm", 1000, 1.0, 1.0, 20.0)]
+QUICK_ROWS = [("fast", "dpmpp", 12, 1.0, 60.0), ("fast", "ddpm", 1000, 1.0, 3.0),
+              ("bundled", "dpmpp", 12, 1.0, 60.0), ("bundled", "dpmpp", 12, 1.5, 60.0),
+              ("bundled", "dpmpp", 12, 1.5, 60.0, 0.25), ("paper", "dpmpp", 12, 1.0, 10.0)]
+GPU_ROWS = [("bundled", "dpmpp", 12, 1.5, 60.0, 0.25), ("fast", "ddpm", 1000, 1.0, 20.0),
+            ("paper", "dpmpp", 12, 1.0, 60.0), ("paper", "ddpm", 1000, 1.0, 20.0)]
 
 
-def model_config(preset: str, audio_guidance: float):
+def model_config(preset: str):
     """ModelConfig of a named preset, or of the bundled model ("bundled", read from its checkpoint JSON)."""
     from gesture_core.checkpoint import DEFAULT_CHECKPOINT
     from gesture_core.models.gesture_model import ModelConfig
@@ -71,12 +67,10 @@ def model_config(preset: str, audio_guidance: float):
     if preset != "bundled":
         return ModelConfig.preset(preset)
     d = json.loads(DEFAULT_CHECKPOINT.with_suffix(".json").read_text())["config"]
-    if audio_guidance != 1.0 and not d.get("audio_dropout"):
-        d["audio_dropout"] = 0.15
     return ModelConfig.from_checkpoint_dict(d)
 
 
-def child(preset: str, sampler: str, steps: int, guidance: float, audio_guidance: float, seconds: float,
+def child(preset: str, sampler: str, steps: int, guidance: float, seconds: float,
           retime: float = 0.0) -> dict:
     import numpy as np
     import torch
@@ -90,7 +84,7 @@ def child(preset: str, sampler: str, steps: int, guidance: float, audio_guidance
     torch.set_num_threads(int(os.environ.get("BENCH_THREADS", "1")))
     device = os.environ.get("BENCH_DEVICE", "cpu")
     torch.manual_seed(0)
-    cfg = model_config(preset, audio_guidance)
+    cfg = model_config(preset)
     model = GestureModel(cfg)
     with torch.no_grad():  # adaLN-Zero starts at zero; perturb so the network does real work
         for p in model.parameters():
@@ -107,7 +101,7 @@ def child(preset: str, sampler: str, steps: int, guidance: float, audio_guidance
         return (0.1 * rng.standard_normal(int(sec * 16000))).astype(np.float32)
 
     generate_result(wave(cfg.window / 60), style, checkpoint=loaded, sampler=sampler, steps=min(steps, 20),
-                    guidance=guidance, audio_guidance=audio_guidance, retime=retime)  # fmt: skip
+                    guidance=guidance, retime=retime)  # fmt: skip
     before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     if device == "cuda":
         torch.cuda.synchronize()
@@ -115,7 +109,7 @@ def child(preset: str, sampler: str, steps: int, guidance: float, audio_guidance
     w = wave(seconds)
     t0 = time.perf_counter()
     r = generate_result(w, style, checkpoint=loaded, sampler=sampler, steps=steps, guidance=guidance,
-                        audio_guidance=audio_guidance, retime=retime)
+                        retime=retime)
     if device == "cuda":
         torch.cuda.synchronize()
     dt = time.perf_counter() - t0
@@ -126,7 +120,7 @@ def child(preset: str, sampler: str, steps: int, guidance: float, audio_guidance
     n_win_60 = len(window_starts(round(SECONDS * 60), cfg.window, join_frames(cfg.window)))
     per60 = dt / n_win * n_win_60 if seconds < SECONDS else dt * SECONDS / seconds
     return {
-        "preset": preset, "sampler": sampler, "steps": steps, "guidance": guidance, "audio_guidance": audio_guidance,
+        "preset": preset, "sampler": sampler, "steps": steps, "guidance": guidance,
         "retime": retime, "seconds": seconds,
         "windows": n_win, "windows_60": n_win_60, "time": dt, "per60": per60, "rss_mib": (after - before) / 1024,
         "params": sum(p.numel() for p in model.parameters()), "threads": torch.get_num_threads(), "device": device,
@@ -181,8 +175,8 @@ def as_users_run_it() -> list[tuple[str, float]]:
 
 def main() -> int:
     if len(sys.argv) > 1 and sys.argv[1] == "--child":
-        p, s, k, g, ag, sec, rt = sys.argv[2:9]
-        print("RESULT " + json.dumps(child(p, s, int(k), float(g), float(ag), float(sec), float(rt))))
+        p, s, k, g, sec, rt = sys.argv[2:8]
+        print("RESULT " + json.dumps(child(p, s, int(k), float(g), float(sec), float(rt))))
         return 0
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="a few rows only")
@@ -196,9 +190,9 @@ def main() -> int:
         rows += [(r, "cuda") for r in GPU_ROWS]
     threads = str(args.threads)
     results = []
-    for (preset, sampler, steps, guidance, audio_guidance, seconds, *rest), device in rows:
+    for (preset, sampler, steps, guidance, seconds, *rest), device in rows:
         retime = rest[0] if rest else 0.0
-        cmd = [sys.executable, __file__, "--child", preset, sampler, str(steps), str(guidance), str(audio_guidance),
+        cmd = [sys.executable, __file__, "--child", preset, sampler, str(steps), str(guidance),
                str(seconds), str(retime)]  # fmt: skip
         env = {**os.environ, "PYTHONPATH": str(REPO), "BENCH_THREADS": threads, "BENCH_DEVICE": device}
         out = subprocess.run(cmd, capture_output=True, text=True, env=env)
@@ -217,7 +211,7 @@ def main() -> int:
     print("peak mem = ru_maxrss increase during the timed run (fresh process, after one warm-up window)\n")
     gpu = f", GPU rows on {torch.cuda.get_device_name(0)}" if torch.cuda.is_available() else ""
     print(f"CPU rows on {os.cpu_count()} CPUs{gpu}\n")
-    hdr = f"{'device':<6} {'preset':<7} {'params':>7} {'sampler':<7} {'steps':>5} {'cfg':>4} {'acfg':>4} {'retime':>6} {'s/60s audio':>11} {'RTF':>6} " \
+    hdr = f"{'device':<6} {'preset':<7} {'params':>7} {'sampler':<7} {'steps':>5} {'cfg':>4} {'retime':>6} {'s/60s audio':>11} {'RTF':>6} " \
           f"{'peak mem':>9} {'vs DDPM-1000':>12}  note"  # fmt: skip
     print(hdr)
     print("-" * len(hdr))
@@ -230,11 +224,11 @@ def main() -> int:
         if (r["preset"], r["device"]) not in ref and base:
             note += (", " if note else "") + "speed-up vs fast DDPM-1000"
         print(f"{r['device']:<6} {r['preset']:<7} {r['params'] / 1e6:>6.1f}M {r['sampler']:<7} {r['steps']:>5} {r['guidance']:>4g} "
-              f"{r['audio_guidance']:>4g} {r['retime']:>6g} "
+              f"{r['retime']:>6g} "
               f"{r['per60']:>11.2f} {r['per60'] / SECONDS:>6.3f} {r['rss_mib']:>7.0f}Mi {speed:>11.0f}x  {note}")  # fmt: skip
     fast_few = [r for r in results if r["preset"] == "fast" and r["sampler"] == "dpmpp" and r["steps"] == 12
                 and r["device"] == "cpu"
-                and r["guidance"] == 1 and r["audio_guidance"] == 1 and not r["retime"]]
+                and r["guidance"] == 1 and not r["retime"]]
     if fast_few:
         ok = fast_few[0]["per60"] <= 6.0
         print(f"\nfloor (fast + dpmpp-12, 60 s of audio in <= 6 s): {'PASS' if ok else 'FAIL'} ({fast_few[0]['per60']:.2f} s)")

@@ -77,8 +77,6 @@ class Job:
     sampler: str = "dpmpp"
     steps: int | None = None
     guidance: float | None = None  # None: the checkpoint's recommended scale (1 where it names none)
-    audio_guidance: float | None = None
-    beat_guidance: float | None = None
     end_t: int | None = None  # None: the checkpoint's (gesture_core.checkpoint.LoadedModel.end_t)
     retime: float | None = None  # seconds; None: the checkpoint's (gesture_core.checkpoint.LoadedModel.retime)
     temperature: float = 1.0
@@ -181,8 +179,6 @@ def run_job(job: Job, progress=None, cancel=None) -> list:
             sampler=job.sampler,
             steps=steps,
             guidance=job.guidance,
-            audio_guidance=job.audio_guidance,
-            beat_guidance=job.beat_guidance,
             end_t=job.end_t,
             retime=job.retime,
             temperature=job.temperature,
@@ -252,7 +248,7 @@ def job_to_files(job: Job, folder) -> Path:
     d = {
         k: getattr(job, k)
         for k in ("audio_path", "seeds", "audio_offset", "audio_duration", "blend_weight", "sampler", "steps",
-                  "guidance", "audio_guidance", "beat_guidance", "end_t", "retime", "temperature", "first_pose",
+                  "guidance", "end_t", "retime", "temperature", "first_pose",
                   "checkpoint", "device", "audio_name")
     }  # fmt: skip
     d["style"] = style(job.style, "style")
@@ -319,26 +315,6 @@ def _model_config(path, key: str, default, kind=lambda v: v):
         raise CheckpointError(sidecar, f"checkpoint JSON unreadable: {e}") from None
 
 
-def check_audio_guidance(path, scale: float | None) -> None:
-    """ConfigError when guidance on the speech is asked of a checkpoint trained without audio dropout (None: the
-    checkpoint's own scale, which loading checks)."""
-    if scale is None or float(scale) == 1.0:
-        return
-    if _model_config(path, "audio_dropout", 0.0, float) <= 0:
-        raise ConfigError(f"audio guidance {scale:g} needs a model trained with audio dropout; {Path(path).name} "
-                          "was trained without it (set Audio Guidance to 1)")
-
-
-def check_beat_guidance(path, scale: float | None) -> None:
-    """ConfigError when guidance on stroke ends is asked of a checkpoint without beat events (None: the
-    checkpoint's own scale)."""
-    if scale is None or float(scale) == 1.0:
-        return
-    if _model_config(path, "beat_events", False) is not True:
-        raise ConfigError(f"beat guidance {scale:g} needs a model with beat events; {Path(path).name} has none "
-                          "(set Beat Guidance to 1)")
-
-
 def check_end_t(path, end_t: int | None) -> None:
     """ConfigError when the timestep the chain should stop at is not one of the checkpoint's diffusion (None: the
     checkpoint's own, which loading checks)."""
@@ -357,7 +333,6 @@ def check_retime(retime: float | None) -> None:
         check(retime, "retime")
 
 
-GUIDANCE_KEYS = ("guidance", "audio_guidance", "beat_guidance")  # gesture_core.checkpoint's, without torch
 _SIDECARS: dict = {}  # (what, JSON path) -> (mtime, value): the panel redraws often, the JSON rarely changes
 
 
@@ -379,11 +354,9 @@ def _from_sidecar(path, what: str, read, fallback):
     return hit[1]
 
 
-def checkpoint_guidance(path) -> dict:
-    """The guidance scales a checkpoint recommends ({key: scale}, 1 where its JSON names none), for the panel."""
-    scales = _from_sidecar(path, "guidance", lambda meta: {k: float(meta.get("sampling", {}).get(k, 1.0))
-                                                          for k in GUIDANCE_KEYS}, dict.fromkeys(GUIDANCE_KEYS, 1.0))
-    return dict(scales)
+def checkpoint_guidance(path) -> float:
+    """The guidance scale on style a checkpoint recommends (1 where its JSON names none), for the panel."""
+    return float(_from_sidecar(path, "guidance", lambda meta: float(meta.get("sampling", {}).get("guidance", 1.0)), 1.0))
 
 
 def checkpoint_end_t(path) -> int:

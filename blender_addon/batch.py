@@ -4,7 +4,7 @@
     python -m blender_addon.batch [--scene IN.blend] --audio A --label L --out OUT.blend [--preview P.png]
 
 Style: --style S.bvh | --style-action NAME | --label L. Generation flags and defaults are those of
-`gesture generate` (--sampler --steps --guidance --audio-guidance --beat-guidance --end-t --retime --temperature
+`gesture generate` (--sampler --steps --guidance --end-t --retime --temperature
 --style-range --blend --blend-weight --first-pose --device --checkpoint), and the job is run exactly as the
 CLI runs it, so the same job and seed give the same motion. --csv JOBS.csv adds one take per row (the CLI's
 columns; paths relative to the CSV; `out` is ignored, `action` names the take). Without a scene file a scene is built: our ZeroEGGS
@@ -70,10 +70,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--sampler", default="dpmpp", help="ddpm | ddim | dpmpp (default)")
     p.add_argument("--steps", type=int, help="sampling steps (default: the sampler's)")
     p.add_argument("--guidance", type=float, help="guidance on the style (default: the model's)")
-    p.add_argument("--audio-guidance", type=float, help="guidance on the speech (models trained with audio dropout; "
-                   "default: the model's)")
-    p.add_argument("--beat-guidance", type=float, help="guidance on the stroke ends drawn from the speech (models "
-                   "with beat events; default: the model's)")
     p.add_argument("--end-t", type=int, help="diffusion timestep the sampling chain stops at (0 = all the way; "
                    "default: the model's)")
     p.add_argument("--retime", type=float, help="seconds the stroke ends may be moved onto the speech's onsets (0 = "
@@ -90,16 +86,15 @@ def build_parser() -> argparse.ArgumentParser:
 # ----------------------------------------------------------------------------------------------- jobs
 
 _CSV_KEYS = {"audio", "style", "style_action", "label", "style_range", "style_range_start", "style_range_end",
-             "blend", "blend_weight", "seed", "sampler", "steps", "guidance", "audio_guidance", "beat_guidance",
-             "end_t", "retime", "temperature", "first_pose", "out", "action"}  # fmt: skip
+             "blend", "blend_weight", "seed", "sampler", "steps", "guidance", "end_t",
+             "retime", "temperature", "first_pose", "out", "action"}  # fmt: skip
 
 
 def _rows(args) -> list[dict]:
     """One dict of job settings per take source: the command line, or each CSV row over it."""
     base = {k: getattr(args, k) for k in ("audio", "style", "style_action", "label", "style_range", "blend",
-                                          "blend_weight", "seed", "sampler", "steps", "guidance", "audio_guidance",
-                                          "beat_guidance", "end_t", "retime", "temperature",
-                                          "first_pose")}  # fmt: skip
+                                          "blend_weight", "seed", "sampler", "steps", "guidance", "end_t",
+                                          "retime", "temperature", "first_pose")}  # fmt: skip
     base["action"] = None
     if not args.csv:
         return [base]
@@ -140,8 +135,8 @@ def _rows(args) -> list[dict]:
                 job["style_range"] = (int(parts[0]), int(parts[1]))
             elif cell.get("style_range_start") or cell.get("style_range_end"):
                 job["style_range"] = (int(cell.get("style_range_start") or 0), int(cell.get("style_range_end") or -1))
-            for k, conv in (("seed", int), ("steps", int), ("guidance", float), ("audio_guidance", float),
-                            ("beat_guidance", float), ("end_t", int), ("retime", float), ("temperature", float),
+            for k, conv in (("seed", int), ("steps", int), ("guidance", float), ("end_t", int),
+                            ("retime", float), ("temperature", float),
                             ("blend_weight", float)):  # fmt: skip
                 if cell.get(k):
                     job[k] = conv(cell[k])
@@ -299,8 +294,6 @@ def run(args) -> list:
                 sampler=job["sampler"],
                 steps=job["steps"],
                 guidance=job["guidance"],
-                audio_guidance=job["audio_guidance"],
-                beat_guidance=job["beat_guidance"],
                 end_t=job["end_t"],
                 retime=job["retime"],
                 temperature=job["temperature"],

@@ -140,8 +140,6 @@ def prepare_job(
     sampler: str = "dpmpp",
     steps: int | None = None,
     guidance: float | None = None,
-    audio_guidance: float | None = None,
-    beat_guidance: float | None = None,
     end_t: int | None = None,
     retime: float | None = None,
     temperature: float = 1.0,
@@ -163,8 +161,6 @@ def prepare_job(
         raise ConfigError(f"unknown sampler {sampler!r}; choose one of {', '.join(backend.SAMPLERS)}")
     if int(takes) < 1:
         raise ConfigError(f"takes must be at least 1, got {takes}")
-    backend.check_audio_guidance(ckpt, audio_guidance)
-    backend.check_beat_guidance(ckpt, beat_guidance)
     backend.check_end_t(ckpt, end_t)
     backend.check_retime(retime)
     temp_dir = None
@@ -210,8 +206,6 @@ def prepare_job(
         sampler=sampler,
         steps=int(steps) if steps else None,
         guidance=_scale(guidance),
-        audio_guidance=_scale(audio_guidance),
-        beat_guidance=_scale(beat_guidance),
         end_t=None if end_t is None else int(end_t),
         retime=None if retime is None else float(retime),
         temperature=float(temperature),

@@ -27,11 +27,10 @@ def _wrapped(layout, text: str, icon: str = "NONE", width: int = 48):
         col.label(text=line, icon=icon if i == 0 else "BLANK1")
 
 
-def _guidance_text(scales: dict, end_t: int = 0, retime: float = 0.0) -> str:
-    """The model's guidance scales (chain end, retiming) in a few characters, e.g. 'style 1.5, stop t 40, retime
-    0.25 s' ('off' when all scales are 1, the chain runs to 0 and nothing is retimed)."""
-    short = {"guidance": "style", "audio_guidance": "speech", "beat_guidance": "beats"}
-    on = [f"{short[k]} {v:g}" for k, v in scales.items() if v != 1.0] + ([f"stop t {end_t}"] if end_t else [])
+def _guidance_text(guidance: float, end_t: int = 0, retime: float = 0.0) -> str:
+    """The model's guidance scale (chain end, retiming) in a few characters, e.g. 'style 1.5, stop t 40, retime
+    0.25 s' ('off' when the scale is 1, the chain runs to 0 and nothing is retimed)."""
+    on = ([f"style {guidance:g}"] if guidance != 1.0 else []) + ([f"stop t {end_t}"] if end_t else [])
     on += [f"retime {retime:g} s"] if retime else []
     return ", ".join(on) if on else "off"
 
@@ -156,7 +155,7 @@ class GESTURE_PT_guidance(_SettingsPanel, bpy.types.Panel):
         col.prop(s, "use_model_guidance", text=f"Model's Guidance ({model})")
         sub = col.column(align=True)
         sub.enabled = not s.use_model_guidance
-        for name in ("guidance", "audio_guidance", "beat_guidance", "end_t", "retime"):
+        for name in ("guidance", "end_t", "retime"):
             sub.prop(s, name)
 
 

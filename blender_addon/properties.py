@@ -96,18 +96,10 @@ class GESTURE_PG_settings(bpy.types.PropertyGroup):
     steps: IntProperty(name="Steps", default=0, min=0, description="Sampling steps (0: the sampler's default)")
     use_model_guidance: BoolProperty(
         name="Model's Guidance", default=True,
-        description="Use the guidance scales, chain end and retiming the model recommends (shown beside); off: the "
+        description="Use the guidance scale, chain end and retiming the model recommends (shown beside); off: the "
                     "fields below",
     )
     guidance: FloatProperty(name="Guidance", default=1.0, min=0.0, soft_max=5.0, description="Style guidance (1: off)")
-    audio_guidance: FloatProperty(
-        name="Audio Guidance", default=1.0, min=0.0, soft_max=5.0,
-        description="Guidance on the speech (1: off); needs a model trained with audio dropout",
-    )
-    beat_guidance: FloatProperty(
-        name="Beat Guidance", default=1.0, min=0.0, soft_max=5.0,
-        description="Guidance on the stroke ends drawn from the speech (1: off); needs a model with beat events",
-    )
     end_t: IntProperty(
         name="Stop At t", default=0, min=0, max=999,
         description="Diffusion timestep the sampling stops at, keeping its clean estimate (0: all the way); later "
@@ -162,10 +154,8 @@ def keywords(settings) -> dict:
         "takes": settings.takes,
         "sampler": settings.sampler,
         "steps": settings.steps or None,
-        # None: the checkpoint's recommended scales
+        # None: the checkpoint's recommended scale
         "guidance": None if settings.use_model_guidance else settings.guidance,
-        "audio_guidance": None if settings.use_model_guidance else settings.audio_guidance,
-        "beat_guidance": None if settings.use_model_guidance else settings.beat_guidance,
         "end_t": None if settings.use_model_guidance else settings.end_t,
         "retime": None if settings.use_model_guidance else settings.retime,
         "temperature": settings.temperature,

@@ -29,9 +29,11 @@ _STATS_STD = "stats.std"
 _LABEL_EMB = "labels.embeddings"
 _AUDIO = "audio_stats."  # audio_stats.<kind>.mean / .std
 
-# Guidance scales a checkpoint can recommend (its JSON's "sampling"; 1 = off). Generation uses them wherever the
-# caller gives none, so a model that strokes on the speech only under beat guidance gets it by default.
-GUIDANCE_KEYS = ("guidance", "audio_guidance", "beat_guidance")
+# The classifier-free guidance scale on style a checkpoint can recommend (its JSON's "sampling"; 1 = off).
+# Generation uses it wherever the caller gives none.
+GUIDANCE_KEY = "guidance"
+# Guidance scales of removed switches (audio dropout, beat events): older JSON may name them at 1 (off)
+REMOVED_GUIDANCE_KEYS = ("audio_guidance", "beat_guidance")
 # ... and the timestep the sampling chain stops at (gesture_core.diffusion.check_end_t; absent = 0, the whole chain)
 END_T_KEY = "end_t"
 # ... and how far (s) the generated stroke ends may be retimed onto the speech's onsets (gesture_core.rhythm; 0 = off)
@@ -55,7 +57,7 @@ class LoadedModel:
     label_embeddings: torch.Tensor | None = None  # (L, D_s) mean style embedding per label
     audio_stats: dict = field(default_factory=dict)  # kind -> FeatureStats, empty when audio is not normalised
     training_info: dict = field(default_factory=dict)
-    sampling: dict = field(default_factory=dict)  # recommended guidance scales (GUIDANCE_KEYS; absent = 1), end_t, retime
+    sampling: dict = field(default_factory=dict)  # recommended guidance scale (absent = 1), end_t, retime
     path: Path | None = None
     format_version: int = FORMAT_VERSION
 
@@ -78,13 +80,9 @@ class LoadedModel:
             self.label_embeddings = self.label_embeddings.to(device)
         return self
 
-    def guidance_scales(self, **given) -> dict:
-        """{key: scale} for GUIDANCE_KEYS: the given scale where one is given (not None), else the checkpoint's."""
-        unknown = sorted(set(given) - set(GUIDANCE_KEYS))
-        if unknown:
-            raise TypeError(f"unknown guidance keys {unknown}")
-        return {k: float(given[k]) if given.get(k) is not None else float(self.sampling.get(k, 1.0))
-                for k in GUIDANCE_KEYS}
+    def guidance(self, given: float | None = None) -> float:
+        """The guidance scale on style: the given one where given (not None), else the checkpoint's (1 = off)."""
+        return float(given) if given is not None else float(self.sampling.get(GUIDANCE_KEY, 1.0))
 
     def end_t(self, given: int | None = None) -> int:
         """The timestep sampling stops at: the given one where given (not None, passed on as it is for
@@ -112,16 +110,20 @@ def _config_to_dict(config) -> dict:
 
 
 def check_sampling(sampling, config) -> dict:
-    """Recommended guidance scales as {key: float} (end_t as an int, retime in s), or ConfigError naming the key:
-    unknown keys, values that are not numbers >= 0 (end_t: not a timestep of the model's diffusion; retime: not
-    within rhythm.check_retime's range), and scales the model cannot use (beat guidance without beat events, audio
-    guidance without audio dropout)."""
-    known = (*GUIDANCE_KEYS, END_T_KEY, RETIME_KEY)
+    """Recommended sampling settings as {key: value} (guidance a float, end_t an int, retime in s), or ConfigError
+    naming the key: unknown keys, values that are not numbers >= 0 (end_t: not a timestep of the model's diffusion;
+    retime: not within rhythm.check_retime's range), and a removed guidance scale other than 1 (off)."""
+    known = (GUIDANCE_KEY, END_T_KEY, RETIME_KEY)
     if not isinstance(sampling, dict):
         raise ConfigError(f"sampling must be an object of {', '.join(known)}, got {sampling!r}")
     out = {}
     cfg = _config_to_dict(config)
     for key, value in sampling.items():
+        if key in REMOVED_GUIDANCE_KEYS:
+            if value != 1:
+                raise ConfigError(f"sampling.{key} = {value!r}: this guidance was removed with the switch it needs; "
+                                  "only 1 (off) can be read")
+            continue
         if key not in known:
             raise ConfigError(f"unknown sampling key {key!r}; known: {', '.join(known)}")
         if key == END_T_KEY:
@@ -143,10 +145,6 @@ def check_sampling(sampling, config) -> dict:
         if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 <= value < math.inf:
             raise ConfigError(f"sampling.{key} must be a finite number >= 0, got {value!r}")
         out[key] = float(value)
-    if out.get("beat_guidance", 1.0) != 1.0 and not cfg.get("beat_events"):
-        raise ConfigError("sampling.beat_guidance needs a model with beat events (model.beat_events)")
-    if out.get("audio_guidance", 1.0) != 1.0 and not cfg.get("audio_dropout"):
-        raise ConfigError("sampling.audio_guidance needs a model trained with audio dropout (model.audio_dropout)")
     return out
 
 

@@ -37,10 +37,6 @@ CSV_COLUMNS = {
     "sampler": "ddpm | ddim | dpmpp (default dpmpp)",
     "steps": "sampling steps (default: 12 for dpmpp, 50 for ddim, all for ddpm)",
     "guidance": "classifier-free guidance scale on style (1 = off; default: the model's, see gesture info)",
-    "audio_guidance": "classifier-free guidance scale on the speech (1 = off; default: the model's; models trained "
-                      "with audio dropout)",
-    "beat_guidance": "classifier-free guidance scale on the drawn stroke ends (1 = off; default: the model's; models "
-                     "with beat events)",
     "end_t": "diffusion timestep the sampling chain stops at, keeping its clean estimate (0 = all the way; "
              "default: the model's)",
     "retime": "seconds the stroke ends may be moved onto the speech's onsets (0 = off; at most 0.5; default: the "
@@ -80,8 +76,6 @@ class Job:
     sampler: str = "dpmpp"
     steps: int | None = None
     guidance: float | None = None  # None: the checkpoint's recommended scale (1 where it names none)
-    audio_guidance: float | None = None
-    beat_guidance: float | None = None
     end_t: int | None = None  # None: the checkpoint's (0 where it names none)
     retime: float | None = None  # None: the checkpoint's (0, off, where it names none)
     temperature: float = 1.0
@@ -120,12 +114,6 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--steps", help="sampling steps (default: 12 dpmpp, 50 ddim, all for ddpm)")
     g.add_argument("--guidance", type=float, default=None,
                    help="classifier-free guidance scale on style (1 = off; default: the model's, see gesture info)")
-    g.add_argument("--audio-guidance", type=float, default=None,
-                   help="classifier-free guidance scale on the speech (1 = off; default: the model's; needs a model "
-                        "trained with audio dropout)")
-    g.add_argument("--beat-guidance", type=float, default=None,
-                   help="classifier-free guidance scale on the drawn stroke ends (1 = off; default: the model's; needs "
-                        "a model with beat events)")
     g.add_argument("--end-t", help="diffusion timestep the sampling chain stops at, keeping its clean estimate "
                                    "(0 = all the way; default: the model's, see gesture info)")
     g.add_argument("--retime", type=float, default=None, metavar="SECONDS",
@@ -235,10 +223,8 @@ def prepare(job: Job, loaded) -> Prepared:
                               "checkpoint JSON": json_path_for(loaded.path) if loaded.path else None})
     check_seed(job.seed, "--seed")
     check_temperature(job.temperature, "--temperature")
-    for flag, value in (("--guidance", job.guidance), ("--audio-guidance", job.audio_guidance),
-                        ("--beat-guidance", job.beat_guidance)):
-        if value is not None:
-            check_scale(value, flag)
+    if job.guidance is not None:
+        check_scale(job.guidance, "--guidance")
     if not job.audio:
         raise UsageError("--audio is required")
     if not Path(job.audio).exists():
@@ -272,11 +258,6 @@ def prepare(job: Job, loaded) -> Prepared:
         raise UsageError(f"--end-t must be a timestep from 0 to {n_train - 1} of {loaded.path}, got {job.end_t}")
     if job.retime is not None:
         check_retime(job.retime, "--retime")  # ConfigError: one line, exit code 2
-    if job.audio_guidance not in (None, 1.0) and not loaded.model.has_null_audio:
-        raise UsageError(f"--audio-guidance needs a model trained with audio dropout; {loaded.path} was trained "
-                         "without it")
-    if job.beat_guidance not in (None, 1.0) and not loaded.config.beat_events:
-        raise UsageError(f"--beat-guidance needs a model with beat events; {loaded.path} has none")
     first = None
     if job.first_pose is not None:
         if not Path(job.first_pose).exists():
@@ -313,7 +294,6 @@ def write_output(result, out: Path) -> None:
                     parents=m.skeleton.parents,
                     offsets=m.skeleton.offsets.astype(np.float32),
                     features=result.features.astype(np.float32),
-                    beats=np.asarray(result.beats, dtype=np.int64),
                     timing=(result.timing if result.timing is not None else np.arange(m.n_frames)).astype(np.float32),
                 )
         os.replace(tmp, out)
@@ -358,8 +338,6 @@ def run_job(p: Prepared, loaded, device, quiet: bool) -> None:
             sampler=j.sampler,
             steps=p.steps,
             guidance=j.guidance,
-            audio_guidance=j.audio_guidance,
-            beat_guidance=j.beat_guidance,
             end_t=j.end_t,
             retime=j.retime,
             temperature=j.temperature,
@@ -433,8 +411,6 @@ def read_jobs(csv_path: str, out_dir: str) -> list[Job]:
                 sampler=cell.get("sampler") or "dpmpp",
                 steps=_int(cell["steps"], "steps") if cell.get("steps") else None,
                 guidance=_float(cell["guidance"], "guidance") if cell.get("guidance") else None,
-                audio_guidance=_float(cell["audio_guidance"], "audio_guidance") if cell.get("audio_guidance") else None,
-                beat_guidance=_float(cell["beat_guidance"], "beat_guidance") if cell.get("beat_guidance") else None,
                 end_t=_int(cell["end_t"], "end_t") if cell.get("end_t") else None,
                 retime=_float(cell["retime"], "retime") if cell.get("retime") else None,
                 temperature=_float(cell["temperature"], "temperature") if cell.get("temperature") else 1.0,
@@ -489,8 +465,6 @@ def cmd_generate(args) -> int:
                 sampler=args.sampler,
                 steps=_int(args.steps, "--steps") if args.steps is not None else None,
                 guidance=args.guidance,
-                audio_guidance=args.audio_guidance,
-                beat_guidance=args.beat_guidance,
                 end_t=_int(args.end_t, "--end-t") if args.end_t is not None else None,
                 retime=args.retime,
                 temperature=args.temperature,
@@ -559,8 +533,7 @@ def cmd_info(args) -> int:
     print(f"audio inputs:   {', '.join(kinds)}")
     print(f"skeleton:       {loaded.skeleton.n_joints} joints")
     print(f"labels ({len(loaded.labels)}):    {', '.join(loaded.labels) if loaded.labels else '(none)'}")
-    print("guidance:       " + ", ".join(f"{k} {v:g}" for k, v in loaded.guidance_scales().items())
-          + " (the defaults; 1 = off)")
+    print(f"guidance:       style {loaded.guidance():g} (the default; 1 = off)")
     end_t = loaded.end_t()
     print(f"sampling ends:  t = {end_t}" + (" (the whole chain)" if end_t == 0 else
                                             " (the chain stops there and keeps its clean estimate)"))

@@ -1,4 +1,4 @@
-"""Gaussian diffusion over pose-feature sequences: forward process, epsilon loss, DDPM / DDIM / DPM-Solver++ samplers.
+"""Gaussian diffusion over pose-feature sequences: forward process, DDPM / DDIM / DPM-Solver++ samplers.
 
 Timesteps are integers 0..steps-1; index t stands for the paper's t+1 (beta_1 = betas[0]). All schedule
 arithmetic is float64 and only cast to the sample's dtype when applied, because with the paper's linear
@@ -99,25 +99,6 @@ class GaussianDiffusion:
     def sample_t(self, batch: int, device=None, generator: torch.Generator | None = None) -> torch.Tensor:
         """Uniform training timesteps (B,) long."""
         return torch.randint(0, self.steps, (batch,), device=device, generator=generator)
-
-    def training_losses(
-        self, model_fn: ModelFn, x0: torch.Tensor, t: torch.Tensor | None = None, noise: torch.Tensor | None = None
-    ) -> dict[str, torch.Tensor]:
-        """Eq. (4): MSE between the true and predicted noise; also returns x_t, t and x0_hat for other losses."""
-        if t is None:
-            t = self.sample_t(x0.shape[0], x0.device)
-        if noise is None:
-            noise = torch.randn_like(x0)
-        x_t = self.q_sample(x0, t, noise)
-        eps_hat = model_fn(x_t, t)
-        return {
-            "loss": torch.mean((eps_hat - noise) ** 2),
-            "eps_hat": eps_hat,
-            "eps": noise,
-            "x_t": x_t,
-            "t": t,
-            "x0_hat": self.predict_x0(x_t, t, eps_hat),
-        }
 
     # ----------------------------------------------------------------------------------------------------------
     # Sampling

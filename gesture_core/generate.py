@@ -15,15 +15,8 @@ How a clip is generated:
 - Style: an example clip (encoded by the model's style VAE; temperature scales the posterior spread, 0 =
   its mean), a stored label embedding, a blend of two styles (linear interpolation of embeddings), or a
   StyleSchedule whose per-frame embedding moves between keys with a smoothstep transition. Classifier-free
-  guidance mixes the noise predictions with the style and with the model's null style (`guidance`), and, for
-  models trained with audio dropout, with the speech and the model's null audio (`audio_guidance`):
-  eps = eps_c + (g_s - 1)(eps_c - eps_no_style) + (g_a - 1)(eps_c - eps_no_audio), one batched network
-  call per step for all the branches.
-- Beats (models with ModelConfig.beat_events): the beat head's stroke-end probabilities of every window are
-  joined over the overlaps, stroke ends are drawn once for the whole clip (a third generator, from `seed`), and
-  every window and guidance branch reads them; `beat_guidance` adds a branch without them (the same speech and
-  style), g_b as above. GenerationResult.beats lists the frames. A scale left as None is the checkpoint's
-  recommended one (LoadedModel.guidance_scales).
+  guidance mixes the noise predictions with the style and with the model's null style (`guidance`, one batched
+  network call per step for both); None is the checkpoint's recommended scale (LoadedModel.guidance).
 - End of the chain: `end_t` > 0 stops sampling at that timestep and keeps its clean estimate (the last
   light-noise steps added stops of their own; gesture_core.diffusion, above check_end_t); None = the
   checkpoint's recommendation (LoadedModel.end_t), 0 where it names none.
@@ -50,7 +43,7 @@ import torch
 from . import audio as audio_mod
 from . import rhythm
 from .diffusion import check_end_t
-from .diffusion import guidance as cfg_mix
+from .diffusion import guidance as guide
 from .errors import Cancelled, ConfigError, SkeletonError
 from .motion import Motion
 from .skeleton import Skeleton
@@ -327,8 +320,6 @@ class GenerationResult:
     features: np.ndarray  # (F, D) unnormalised pose features, the ones the motion was integrated from
     windows: list[tuple[int, int]] = field(default_factory=list)  # [start, stop) of each window, in frames
     overlap: int = 0  # frames that consecutive windows share
-    # frames of the stroke ends the motion was drawn to (models with ModelConfig.beat_events; else empty), after retiming
-    beats: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
     # (F,) the frame of the sampled motion shown at each frame (rhythm.retime_to_speech); None = not retimed
     timing: np.ndarray | None = None
     sampled: Motion | None = None  # the motion as sampled, before retiming (None = not retimed)
@@ -413,7 +404,7 @@ def _diffusion_for(loaded):
     return loaded.model.diffusion
 
 
-MAX_SEED = 2**63 - 1  # torch generators take 64-bit seeds; the style and beat streams add small offsets
+MAX_SEED = 2**63 - 1  # torch generators take 64-bit seeds; the style stream adds a small offset
 MAX_TEMPERATURE = 10.0  # the style posterior's std times 10 is already far outside anything trained
 MAX_SCALE = 100.0  # guidance scales beyond this only amplify the network's error
 
@@ -465,8 +456,6 @@ def generate_result(
     cancel: Callable[[], bool] | None = None,
     device=None,
     eta: float = 0.0,
-    audio_guidance: float | None = None,
-    beat_guidance: float | None = None,
     end_t: int | None = None,
     retime: float | None = None,
 ) -> GenerationResult:
@@ -475,21 +464,13 @@ def generate_result(
 
     seed, temperature = check_seed(seed), check_temperature(temperature)
     loaded = resolve_checkpoint(checkpoint, device)
-    scale = loaded.guidance_scales(guidance=guidance, audio_guidance=audio_guidance, beat_guidance=beat_guidance)
-    guidance, audio_guidance, beat_guidance = (check_scale(scale[k], k) for k in ("guidance", "audio_guidance",
-                                                                                  "beat_guidance"))
+    guidance = check_scale(loaded.guidance(guidance))
     model = loaded.model
     dev = _model_device(model)
     diffusion = _diffusion_for(loaded)
     n_steps = check_steps(sampler, steps, int(diffusion.steps))
     end_t = check_end_t(loaded.end_t(end_t), int(diffusion.steps))
     retime = rhythm.check_retime(loaded.retime(retime))
-    if beat_guidance != 1.0 and not loaded.config.beat_events:
-        raise ConfigError(f"beat guidance {beat_guidance} needs a model with beat events; {loaded.path or 'the given model'} "
-                          "has none (ModelConfig.beat_events = false)")
-    if audio_guidance != 1.0 and not model.has_null_audio:
-        raise ConfigError(f"audio guidance {audio_guidance} needs a model trained with audio dropout; "
-                          f"{loaded.path or 'the given model'} was trained without it (ModelConfig.audio_dropout = 0)")
     W, S, kinds = _model_geometry(loaded.config)
     if style is None:
         raise ConfigError("a style is required (an example clip, a label, or a schedule)")
@@ -520,22 +501,11 @@ def generate_result(
     L = starts[-1] + W  # frames covered by the windows, cut to F at the end
     if cancel is not None and cancel():
         raise Cancelled("generation cancelled")
-    scales = [float(guidance), float(audio_guidance), float(beat_guidance)]  # per null branch: no style, audio, beats
-    branches = [i for i, g in enumerate(scales) if g != 1.0]
-    conds = [_window_condition(loaded, src, a, W, keys, schedule, dev, nulls=[j for j in branches if j < 2])
-             for a in starts]
+    guided = guidance != 1.0
+    conds = [_window_condition(loaded, src, a, W, keys, schedule, dev, guided) for a in starts]
     c_all = torch.cat([c for c, _ in conds])  # (n_windows, W, D_c)
-    c_nulls = [torch.cat([cn[j] for _, cn in conds]) for j in range(len(conds[0][1]))]  # per branch (n_windows, W, D_c)
+    c_null = torch.cat([cn for _, cn in conds]) if guided else None  # the null style's (n_windows, W, D_c)
     taper = torch.as_tensor(window_tapers(len(starts), W, J), dtype=c_all.dtype, device=dev)  # (n, W, 1)
-    beats = None
-    if loaded.config.beat_events:  # stroke ends drawn once over the whole clip, then every branch reads them
-        gen_beats = torch.Generator(device=dev).manual_seed(int(seed) + 0xBEA7)
-        beat_logits = torch.cat([_window_beat_logits(loaded, src, a, W, keys, schedule, dev) for a in starts])  # (n, W)
-        beats, channels = _draw_beats(beat_logits, starts, taper, L, gen_beats)
-        c_nulls = [model.with_beats(cn, channels) for cn in c_nulls]
-        if beat_guidance != 1.0:  # the same speech and style without stroke ends
-            c_nulls.append(model.with_beats(c_all, torch.zeros_like(channels)))
-        c_all = model.with_beats(c_all, channels)
     pin = None
     if seed_first is not None:  # the first pose is frame 0 of the clean estimate at every step
         pin = torch.zeros(1, L, 1, device=dev)
@@ -543,17 +513,13 @@ def generate_result(
         seed_full = torch.zeros(1, L, D_x, device=dev)
         seed_full[0, :S] = seed_first if basis is None else seed_first @ basis
 
-    def denoise(xs, t, c, cns):
-        """eps (B, W, D) for windows xs, guided against each null branch's condition in cns."""
+    def denoise(xs, t, c, cn):
+        """eps (B, W, D) for windows xs, guided against the null style's condition cn (None: unguided)."""
         lat = basis is not None
-        if not cns:
+        if cn is None:
             return model.denoise(xs, t, c, latent=lat)
-        k = 1 + len(cns)
-        eps_c, *eps_n = model.denoise(torch.cat([xs] * k), torch.cat([t] * k), torch.cat([c, *cns]),
-                                      latent=lat).chunk(k)
-        if k == 2:
-            return cfg_mix(eps_n[0], eps_c, scales[branches[0]])
-        return eps_c + sum(cfg_mix(e_n, eps_c, scales[j]) - eps_c for j, e_n in zip(branches, eps_n))
+        eps_c, eps_n = model.denoise(torch.cat([xs] * 2), torch.cat([t] * 2), torch.cat([c, cn]), latent=lat).chunk(2)
+        return guide(eps_n, eps_c, guidance)
 
     def model_fn(x_t, t):
         """eps for the whole clip (1, L, D or basis k): every window denoised (JOINT_BATCH at a time), the clean estimates
@@ -565,7 +531,7 @@ def generate_result(
                 raise Cancelled("generation cancelled")
             sl = slice(i, i + JOINT_BATCH)
             tt = t[:1].expand(xs[sl].shape[0])
-            est = diffusion.predict_x0(xs[sl], tt, denoise(xs[sl], tt, c_all[sl], [cn[sl] for cn in c_nulls]))
+            est = diffusion.predict_x0(xs[sl], tt, denoise(xs[sl], tt, c_all[sl], None if c_null is None else c_null[sl]))
             for a, w, e in zip(starts[sl], taper[sl], est):
                 x0[a : a + W] += w * e
         x0 = x0[None]
@@ -587,30 +553,23 @@ def generate_result(
     feats = np.asarray(loaded.stats.denormalize(out[:F]), dtype=np.float32)
     motion = features_to_motion(feats, loaded.skeleton, fps=FPS, root_joint=loaded.config.root_joint)
     windows = [(a, min(a + W, F)) for a in starts]
-    beat_frames = np.flatnonzero(beats.cpu().numpy()[:F]) if beats is not None else np.zeros(0, np.int64)
     timing, sampled = None, None
     if retime > 0:
         sampled = motion
         motion, timing = rhythm.retime_to_speech(motion, src.log_mel(), retime)
         feats = motion_to_features(motion, loaded.config.root_joint)
-        # where each drawn stroke end is shown now: the first output frame showing it or later
-        beat_frames = np.unique(np.minimum(np.searchsorted(timing, beat_frames - 1e-6), F - 1)).astype(np.int64)
-    return GenerationResult(motion=motion, features=feats, windows=windows, overlap=J, beats=beat_frames, timing=timing,
-                            sampled=sampled)
+    return GenerationResult(motion=motion, features=feats, windows=windows, overlap=J, timing=timing, sampled=sampled)
 
 
 def generate(audio, style=None, checkpoint=None, seed=0, sampler="dpmpp", steps=None, guidance=None, temperature=1.0,
-             first_pose=None, progress=None, cancel=None, device=None, eta=0.0, audio_guidance=None,
-             beat_guidance=None, end_t=None, retime=None) -> Motion:
+             first_pose=None, progress=None, cancel=None, device=None, eta=0.0, end_t=None, retime=None) -> Motion:
     """Motion (75 joints, 60 fps, round(duration * 60) frames) for speech audio in a given style.
 
     audio: a file path, a 16 kHz waveform array or AudioFeatures. style: StyleSpec, StyleSchedule or a raw
     (D_s,) embedding. checkpoint: path, LoadedModel or None (bundled). sampler: ddpm | ddim | dpmpp;
-    steps: None = the sampler's default. guidance: classifier-free guidance scale on style (1 = none);
-    audio_guidance: the same on the speech (models trained with audio dropout only); beat_guidance: the same on
-    the drawn stroke ends (models with ModelConfig.beat_events only); each None = the checkpoint's recommended
-    scale (its JSON's "sampling", LoadedModel.guidance_scales), 1 where it names none. end_t: the timestep the
-    chain stops at, returning its clean estimate (0 = all the way; None = the checkpoint's "sampling".end_t, else 0).
+    steps: None = the sampler's default. guidance: classifier-free guidance scale on style (1 = none; None = the
+    checkpoint's recommended scale, its JSON's "sampling", LoadedModel.guidance, 1 where it names none).
+    end_t: the timestep the chain stops at, returning its clean estimate (0 = all the way; None = the checkpoint's "sampling".end_t, else 0).
     retime: how far (s) stroke ends may be moved onto the speech's onsets (0 = off; None = the checkpoint's
     "sampling".retime, else 0).
     temperature: scales the style posterior's spread (0 = its mean). first_pose: BVH path or Motion whose
@@ -618,24 +577,22 @@ def generate(audio, style=None, checkpoint=None, seed=0, sampler="dpmpp", steps=
     raises Cancelled.
     """
     return generate_result(audio, style, checkpoint, seed, sampler, steps, guidance, temperature, first_pose,
-                           progress, cancel, device, eta, audio_guidance, beat_guidance, end_t, retime).motion
+                           progress, cancel, device, eta, end_t, retime).motion
 
 
 # ------------------------------------------------------------------------------------------- helpers
 
 
 
-def _window_condition(loaded, src: _AudioSource, a: int, W: int, keys, schedule, dev, nulls=()):
-    """(c, c_nulls) (1, W, D_c) for frames a..a+W: audio encoded with context on both sides, then fused with the
-    style; a schedule mixes the conditions of its keys per frame. c_nulls: one condition per entry of nulls,
-    0 = the null style (same audio), 1 = the null audio (same style): the branches of classifier-free guidance."""
+def _window_condition(loaded, src: _AudioSource, a: int, W: int, keys, schedule, dev, null: bool = False):
+    """(c, c_null) (1, W, D_c) for frames a..a+W: audio encoded with context on both sides, then fused with the
+    style; a schedule mixes the conditions of its keys per frame. c_null (with null, else None): the same audio
+    with the null style, classifier-free guidance's other branch."""
     m = AUDIO_CONTEXT
     model = loaded.model
     a_emb = model.encode_audio(_window_audio(loaded, src, a, W, dev))[:, m : m + W]
     c = _fused(model, a_emb, keys, schedule, a, W, dev)
-    nulls = [model.condition(a_emb, None) if j == 0 else _fused(model, model.drop_audio(a_emb, None), keys,
-                                                                  schedule, a, W, dev) for j in nulls]
-    return c, nulls
+    return c, (model.condition(a_emb, None) if null else None)
 
 
 def _window_audio(loaded, src: _AudioSource, a: int, W: int, dev) -> dict[str, torch.Tensor]:
@@ -647,33 +604,6 @@ def _window_audio(loaded, src: _AudioSource, a: int, W: int, dev) -> dict[str, t
         arr = st.normalize(arr) if st is not None else arr
         feats[kind] = torch.as_tensor(np.asarray(arr, dtype=np.float32), device=dev)[None]
     return feats
-
-
-def _window_beat_logits(loaded, src: _AudioSource, a: int, W: int, keys, schedule, dev) -> torch.Tensor:
-    """The beat head's stroke-end logits (1, W) for frames a..a+W (it reads the context frames too) in the style of
-    keys / schedule (per frame, so a style change moves the stroke rate with it)."""
-    m = AUDIO_CONTEXT
-    style = keys[:1]
-    if schedule is not None:
-        w = schedule.weights(np.arange(a - m, a + W + m))  # (W + 2m, K)
-        style = (torch.as_tensor(w, dtype=keys.dtype, device=dev) @ keys)[None]
-    return loaded.model.beat_logits(_window_audio(loaded, src, a, W, dev), style)[:, m : m + W]
-
-
-def _draw_beats(logits, starts, taper, L: int, generator) -> tuple[torch.Tensor, torch.Tensor]:
-    """(events (L,), channels (n_windows, W, BEAT_CHANNELS)): the windows' stroke-end probabilities (from logits
-    (n, W)) joined over the overlaps with the tapers, stroke ends drawn on the whole clip, each window's slice of
-    their channels (built on the clip, so an event just outside a window still shows in its edge frames)."""
-    from .models.beats import beat_channels, sample_beats
-
-    W = logits.shape[1]
-    prob = torch.sigmoid(logits)
-    p = torch.zeros(L, dtype=prob.dtype, device=prob.device)
-    for a, w, pr in zip(starts, taper[..., 0], prob):
-        p[a : a + W] += w * pr
-    events = sample_beats(p[None], generator)[0]
-    ch = beat_channels(events[None])[0]  # (L, BEAT_CHANNELS)
-    return events, torch.stack([ch[a : a + W] for a in starts])
 
 
 def _fused(model, a_emb, keys, schedule, a: int, W: int, dev):

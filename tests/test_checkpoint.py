@@ -186,19 +186,20 @@ def test_bad_config_key(tmp_path):
 
 
 def test_recommended_guidance_is_stored_and_checked(tmp_path):
-    """A checkpoint's recommended guidance scales come back from its JSON, given scales win over them, and a JSON
+    """A checkpoint's recommended guidance scale comes back from its JSON, a given scale wins over it, and a JSON
     recommending what the model cannot do (or nonsense) is refused naming the file and the key."""
-    path, *_ = make_tiny(tmp_path / "b.safetensors", sampling={"beat_guidance": 2.5, "guidance": 1.5}, beat_events=True)
+    path, *_ = make_tiny(tmp_path / "b.safetensors", sampling={"guidance": 1.5})
     loaded = load_checkpoint(path)
-    assert loaded.sampling == {"beat_guidance": 2.5, "guidance": 1.5}
-    assert loaded.guidance_scales() == {"guidance": 1.5, "audio_guidance": 1.0, "beat_guidance": 2.5}
-    assert loaded.guidance_scales(beat_guidance=1, guidance=None) == {"guidance": 1.5, "audio_guidance": 1.0,
-                                                                       "beat_guidance": 1.0}
+    assert loaded.sampling == {"guidance": 1.5}
+    assert loaded.guidance() == 1.5 and loaded.guidance(1) == 1.0 and loaded.guidance(None) == 1.5
     plain, *_ = make_tiny(tmp_path / "p.safetensors")
-    assert load_checkpoint(plain).guidance_scales() == {"guidance": 1.0, "audio_guidance": 1.0, "beat_guidance": 1.0}
-    with pytest.raises(ConfigError, match="beat events"):
+    assert load_checkpoint(plain).guidance() == 1.0
+    with pytest.raises(ConfigError, match="beat_guidance = 2.0: this guidance was removed"):
         make_tiny(tmp_path / "x.safetensors", sampling={"beat_guidance": 2.0})
     assert not (tmp_path / "x.safetensors").exists()
+    # older JSON naming a removed guidance scale at 1 (off) still loads
+    old, *_ = make_tiny(tmp_path / "o.safetensors", sampling={"guidance": 1.5, "audio_guidance": 1.0, "beat_guidance": 1})
+    assert load_checkpoint(old).sampling == {"guidance": 1.5}
     meta = json.loads(json_path_for(plain).read_text())
     # the timestep the chain stops at travels the same way (any model), as an int; given values win
     stop, *_ = make_tiny(tmp_path / "e.safetensors", sampling={"end_t": 40.0, "guidance": 1.5})
@@ -209,7 +210,8 @@ def test_recommended_guidance_is_stored_and_checked(tmp_path):
     late, *_ = make_tiny(tmp_path / "r.safetensors", sampling={"retime": 0.25})
     assert load_checkpoint(late).retime() == 0.25 and load_checkpoint(late).retime(0) == 0
     assert load_checkpoint(plain).retime() == 0.0
-    for bad, needle in (({"beat_guidance": 2.0}, "beat events"), ({"audio_guidance": 3}, "audio dropout"),
+    for bad, needle in (({"beat_guidance": 2.0}, "sampling.beat_guidance = 2.0: this guidance was removed"),
+                        ({"audio_guidance": 3}, "sampling.audio_guidance = 3"),
                         ({"end_t": -1}, "sampling.end_t must be a whole timestep in [0, 999]"),
                         ({"end_t": 1000}, "[0, 999], got 1000"), ({"end_t": 2.5}, "got 2.5"), ({"end_t": "40"}, "got '40'"),
                         ({"guidance": -1}, "sampling.guidance must be a finite number >= 0"), ({"guidance": "2"}, "number"),
@@ -247,6 +249,27 @@ def test_checkpoint_from_before_a_config_key_existed_loads_as_written(tmp_path):
     with torch.no_grad():
         want = model.eval().denoise(x, torch.tensor([300]), c)
         assert torch.equal(loaded.model.eval().denoise(x, torch.tensor([300]), c), want)
+
+
+@pytest.mark.parametrize("key, on", [("speech_prior", True), ("beat_events", True), ("audio_dropout", 0.15)])
+def test_checkpoint_naming_a_removed_switch_loads_when_off_and_is_refused_when_on(tmp_path, key, on):
+    """A checkpoint written while the switch existed names it in its config: off, it loads and predicts as saved;
+    on (the network it needs is gone), loading fails naming the JSON file and the field."""
+    path, model, _, _ = make_tiny(tmp_path / "old.safetensors")
+    meta = json.loads(json_path_for(path).read_text())
+    off = {"speech_prior": False, "beat_events": False, "audio_dropout": 0.0, "sigma_data": 0.5}
+    json_path_for(path).write_text(json.dumps({**meta, "config": {**meta["config"], **off}}))
+    loaded = load_checkpoint(path)
+    cfg = loaded.config
+    g = torch.Generator().manual_seed(0)
+    x, c = torch.randn(1, cfg.window, cfg.pose_dim, generator=g), torch.randn(1, cfg.window, cfg.c_dim, generator=g)
+    with torch.no_grad():
+        assert torch.equal(loaded.model.eval().denoise(x, torch.tensor([300]), c),
+                           model.eval().denoise(x, torch.tensor([300]), c))
+    json_path_for(path).write_text(json.dumps({**meta, "config": {**meta["config"], key: on}}))
+    with pytest.raises(CheckpointError, match="old.json") as ei:
+        load_checkpoint(path)
+    assert f"ModelConfig.{key} = {on!r}: this switch was removed" in str(ei.value)
 
 
 def _edit_json(path, fn):

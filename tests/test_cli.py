@@ -100,8 +100,8 @@ BAD = {
     "neither style nor label": (lambda f, d: ["--style", None], "required"),
     "bad first pose": (lambda f, d: ["--first-pose", f["dir"] / "small.bvh"], "missing"),
     "negative temperature": (lambda f, d: ["--temperature", "-1"], "temperature"),
-    "audio guidance, no null audio": (lambda f, d: ["--audio-guidance", "2"], "trained with audio dropout"),
-    "beat guidance, no beat events": (lambda f, d: ["--beat-guidance", "2"], "beat events"),
+    "removed audio guidance": (lambda f, d: ["--audio-guidance", "2"], "unrecognized arguments: --audio-guidance 2"),
+    "removed beat guidance": (lambda f, d: ["--beat-guidance", "2"], "unrecognized arguments: --beat-guidance 2"),
     "end t too late": (lambda f, d: ["--end-t", "1000"], "--end-t must be a timestep from 0 to 999"),
     "end t negative": (lambda f, d: ["--end-t", "-5"], "got -5"),
     "end t text": (lambda f, d: ["--end-t", "late"], "--end-t must be an integer, got 'late'"),
@@ -188,59 +188,16 @@ def test_batch_csv(files, capsys, tmp_path):
     csv.write_text("audio,colour,out\nspeech.wav,red,x.bvh\n")
     rc, _, err = run(capsys, "generate", "--csv", csv, "--out-dir", out_dir, "--checkpoint", files["ckpt"])
     assert rc == 2 and "unknown column" in err
+    csv.write_text("audio,style,out,beat_guidance\nspeech.wav,style.bvh,x.bvh,2\n")  # a removed option's column
+    rc, _, err = run(capsys, "generate", "--csv", csv, "--out-dir", out_dir, "--checkpoint", files["ckpt"])
+    assert rc == 2 and "unknown column(s) beat_guidance" in err
     rc, _, err = run(capsys, "generate", "--csv", csv, "--out-dir", tmp_path / "nodir", "--checkpoint", files["ckpt"])
     assert rc == 2 and "does not exist" in err
 
 
-def test_audio_guidance_flag_and_column(files, capsys, tmp_path):
-    ckpt, *_ = make_tiny(tmp_path / "drop.safetensors", audio_dropout=0.2)
-    outs = {}
-    for g in ("1", "3"):
-        out = tmp_path / f"g{g}.npz"
-        rc, _, err = run(capsys, *_apply(gen_args(files, out), ["--checkpoint", str(ckpt), "--audio-guidance", g]))
-        assert rc == 0, err
-        outs[g] = np.load(out)["features"]
-    assert np.abs(outs["3"] - outs["1"]).mean() > 1e-3
-    csv = files["dir"] / "jobs_ag.csv"
-    csv.write_text("audio,style,out,steps,audio_guidance\nspeech.wav,style.bvh,ag.npz,2,3\n")
-    out_dir = tmp_path / "outs"
-    out_dir.mkdir()
-    rc, _, err = run(capsys, "generate", "--csv", csv, "--out-dir", out_dir, "--checkpoint", ckpt, "--quiet")
-    assert rc == 0, err
-    np.testing.assert_array_equal(np.load(out_dir / "ag.npz")["features"], outs["3"])
-
-
-def _frequent_beats(model):
-    """A beat head that expects a stroke end every few frames, whatever the style: events are drawn in a short clip."""
-    model.beat_head.style.weight.zero_()
-    model.beat_head.out.bias.fill_(2.0)
-
-
-def test_beat_guidance_flag_column_and_the_beats_in_the_npz(files, capsys, tmp_path):
-    ckpt, model, *_ = make_tiny(tmp_path / "beats.safetensors", edit=_frequent_beats, beat_events=True)
-    outs = {}
-    for g in ("1", "3"):
-        out = tmp_path / f"b{g}.npz"
-        rc, _, err = run(capsys, *_apply(gen_args(files, out), ["--checkpoint", str(ckpt), "--beat-guidance", g]))
-        assert rc == 0, err
-        outs[g] = np.load(out)
-    beats = outs["1"]["beats"]
-    assert len(beats) >= 3 and beats.dtype == np.int64 and np.array_equal(beats, outs["3"]["beats"])  # same seed, same stroke ends
-    assert np.all(np.diff(beats) > 0) and (len(beats) == 0 or beats.max() < len(outs["1"]["features"]))
-    csv = files["dir"] / "jobs_bg.csv"
-    csv.write_text("audio,style,out,steps,beat_guidance\nspeech.wav,style.bvh,bg.npz,2,3\n")
-    out_dir = tmp_path / "outs"
-    out_dir.mkdir()
-    rc, _, err = run(capsys, "generate", "--csv", csv, "--out-dir", out_dir, "--checkpoint", ckpt, "--quiet")
-    assert rc == 0, err
-    plain = tmp_path / "plain.npz"
-    run(capsys, *_apply(gen_args(files, plain), ["--checkpoint", str(ckpt), "--steps", "2"]))
-    assert np.abs(np.load(out_dir / "bg.npz")["features"] - np.load(plain)["features"]).mean() > 1e-4
-
-
 RECOMMENDED = {  # setting: (checkpoint's sampling, its flag, the recommended value, another value, info lines)
-    "beat_guidance": ({"beat_guidance": 3.0}, "--beat-guidance", "3", "1",
-                      ["guidance:       guidance 1, audio_guidance 1, beat_guidance 3", "sampling ends:  t = 0 (the whole chain)"]),
+    "guidance": ({"guidance": 3.0}, "--guidance", "3", "1",
+                 ["guidance:       style 3 (the default; 1 = off)", "sampling ends:  t = 0 (the whole chain)"]),
     "end_t": ({"end_t": 50}, "--end-t", "50", "0",
               ["sampling ends:  t = 50 (the chain stops there and keeps its clean estimate)"]),
     "retime": ({"retime": 0.3}, "--retime", "0.3", "0",
@@ -253,7 +210,7 @@ def test_the_checkpoints_recommendation_is_the_default(files, capsys, tmp_path, 
     """Without a flag (or CSV cell) generation uses what the checkpoint recommends (a guidance scale, the chain's
     end); a flag or cell overrides it, and `gesture info` shows it."""
     sampling, flag, rec, other, info = RECOMMENDED[key]
-    ckpt, *_ = make_tiny(tmp_path / "rec.safetensors", edit=_frequent_beats, sampling=sampling, beat_events=True)
+    ckpt, *_ = make_tiny(tmp_path / "rec.safetensors", sampling=sampling)
     feats = {}
     for name, extra in (("default", []), ("rec", [flag, rec]), ("other", [flag, other])):
         out = tmp_path / f"{name}.npz"
@@ -386,7 +343,6 @@ def test_a_row_failing_at_run_time_does_not_stop_the_others(files, capsys, tmp_p
 @pytest.mark.parametrize("flags, needle", [
     (["--guidance", "nan"], "--guidance must be a number from 0 to 100"),
     (["--guidance", "inf"], "--guidance must be a number"),
-    (["--audio-guidance=-inf"], "--audio-guidance must be a number"),
     (["--temperature", "inf"], "--temperature must be a number from 0"),
     (["--temperature", "1e30"], "--temperature must be a number from 0"),
     (["--temperature", "nan"], "--temperature must be a number from 0"),

@@ -109,36 +109,6 @@ def test_too_short_split_is_an_error(prepared_dir):
         _ds(prepared_dir, window=100000)
 
 
-def test_beats_are_the_evaluations_stroke_ends_of_each_window(prepared_dir):
-    """beat_joints: each item's 'beats' marks the stroke ends training.metrics finds on the take's world positions
-    (the same detector the evaluation scores), cut to the window; an unknown joint is named."""
-    from gesture_core.errors import DatasetError
-    from gesture_core.features import features_to_motion
-    from gesture_core.skeleton import Skeleton
-    from training.metrics import FPS, HAND_JOINTS, kinematic_beats
-
-    ds = _ds(prepared_dir, beat_joints=HAND_JOINTS)
-    skel = Skeleton.from_dict(ds.index["skeleton"])
-    ids = [skel.names.index(n) for n in HAND_JOINTS]
-    raw = np.load(prepared_dir / "motion.npy", mmap_mode="r")
-    total = 0
-    for p in range(0, 40, 7):
-        it = ds[p]
-        take = ds.takes[int(it["take"])]
-        pos = features_to_motion(np.asarray(raw[take["start"] : take["end"]]), skel).world()[1]
-        frames = np.rint(kinematic_beats(pos, ids) * FPS).astype(int) + take["start"]
-        s = int(it["start"])
-        want = np.zeros(64, np.float32)
-        inside = frames[(frames >= s) & (frames < s + 64)] - s
-        want[inside] = 1.0
-        np.testing.assert_array_equal(it["beats"].numpy(), want)
-        total += len(inside)
-    assert total > 0  # the fake takes do have stroke ends
-    assert "beats" not in _ds(prepared_dir)[0]
-    with pytest.raises(DatasetError, match="NoSuchHand"):
-        _ds(prepared_dir, beat_joints=("NoSuchHand",))
-
-
 def test_fbank_windows_are_what_generation_feeds_the_ast(prepared_dir):
     """A model with the pretrained AST reads 'fbank': the dataset cuts it from the take's stored waveform for the
     window and its context exactly as generation cuts it from the take's audio file (silence past the take's start)."""

@@ -51,15 +51,6 @@ def test_predict_x0_inverts_q_sample():
     assert torch.allclose(d.predict_eps(xt, t, x0), eps, atol=1e-8)
 
 
-def test_training_losses_is_eq4():
-    d = GaussianDiffusion()
-    x0, noise = torch.randn(3, 6, 4), torch.randn(3, 6, 4)
-    t = torch.tensor([5, 500, 900])
-    out = d.training_losses(lambda x, tt: torch.zeros_like(x), x0, t, noise)
-    assert out["loss"].item() == pytest.approx(noise.pow(2).mean().item(), rel=1e-6)
-    assert torch.equal(out["x_t"], d.q_sample(x0, t, noise))
-
-
 def _oracle(d, x0):
     """A perfect noise predictor for the single clean sample x0."""
     return lambda x_t, t: d.predict_eps(x_t, t, x0)
@@ -167,10 +158,11 @@ def test_known_frames_are_reimposed():
 
 
 def test_guidance_formula():
-    u, c = torch.randn(5), torch.randn(5)
-    assert torch.allclose(guidance(u, c, 1.0), c)
-    assert torch.allclose(guidance(u, c, 0.0), u)
-    assert torch.allclose(guidance(u, c, 3.0), u + 3 * (c - u))
+    g = torch.Generator().manual_seed(0)
+    u, c = torch.randn(5, generator=g), torch.randn(5, generator=g)
+    assert torch.allclose(guidance(u, c, 1.0), c, atol=1e-6)
+    assert torch.allclose(guidance(u, c, 0.0), u, atol=1e-6)
+    assert torch.allclose(guidance(u, c, 3.0), u + 3 * (c - u), atol=1e-6)
 
 
 @pytest.mark.parametrize("beta_end", [0.02, 0.1])

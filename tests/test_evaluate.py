@@ -72,52 +72,10 @@ def test_report_has_every_row_metric_and_plot(prepared, tmp_path):
     hand = _joint_ids(corpus.skeleton, metrics.HAND_JOINTS)
     rates = [len(metrics.kinematic_beats(corpus.positions(t, a, b), hand)) / 3.0 for t, (a, b), _ in _segments(corpus, 3.0, 2)]
     assert gt["stroke_ends_per_s"] == chance["stroke_ends_per_s"] == pytest.approx(np.mean(rates))
-    assert report["beat_events"] is None  # this model draws no stroke ends first
     assert json.loads((tmp_path / "report" / "report.json").read_text())["n_clips"] == 2
     md = (tmp_path / "report" / "report.md").read_text()
     assert "| shuffled style |" in md and "| ground truth, other audio |" in md and "FGD floor" in md
     assert "stroke ends /s" in md and "Drawn stroke ends" not in md
-
-
-def test_beat_event_models_report_where_their_beats_land(prepared, tmp_path, monkeypatch):
-    """With beat events the report says whether the drawn stroke ends sit on the onsets and whether the motion
-    stops on them. The (random) head is made to fire every 30 frames of each window so there are events to score,
-    and every number is recomputed from what generation returned."""
-    import gesture_core.generate as gen
-    from training import metrics
-    from training.evaluate import Corpus, _joint_ids, _other_take, _segments, evaluate
-
-    real_draw, real_result, kept = gen._draw_beats, gen.generate_result, []
-
-    def every_30(logits, *args):
-        k = torch.arange(logits.shape[1])
-        return real_draw(torch.where(k % 30 == 0, 20.0, -20.0).expand_as(logits), *args)
-
-    def keep(*args, **kwargs):
-        r = real_result(*args, **kwargs)
-        kept.append(r)
-        return r
-
-    monkeypatch.setattr(gen, "_draw_beats", every_30)
-    monkeypatch.setattr(gen, "generate_result", keep)
-    ckpt = _tiny_checkpoint(tmp_path / "tiny.safetensors", prepared, beat_events=True)
-    report = evaluate(ckpt, prepared, tmp_path / "ev", seconds=3.0, max_clips=2, seeds=1, steps=2, fgd_steps=20,
-                      log=lambda *a: None, probe_takes=0, unseen_examples=0)  # only the table's generations
-    ev = report["beat_events"]
-    corpus = Corpus(prepared, json.loads((prepared / "index.json").read_text()))
-    segs = _segments(corpus, 3.0, 2)
-    onsets = [metrics.onset_times_from_mel(corpus.audio_of(t, a, b).mel) for t, (a, b), _ in segs]
-    hand = _joint_ids(corpus.skeleton, metrics.HAND_JOINTS)
-    model = kept[0::3]  # per clip: the model row, then shuffled audio, then shuffled style
-    events = [r.beats[r.beats < 180] / 60.0 for r in model]
-    assert sum(len(e) for e in events) > 0
-    assert ev["per_s"] == pytest.approx(np.mean([len(e) / 3.0 for e in events]))
-    assert ev["on_onsets"] == pytest.approx(np.mean([metrics.beat_alignment(on, e) for on, e in zip(onsets, events)]))
-    other = [metrics.beat_alignment(onsets[_other_take(segs, i)], e) for i, e in enumerate(events)]
-    assert ev["on_other_audio"] == pytest.approx(np.mean(other))
-    follow = [metrics.beat_alignment(e, metrics.kinematic_beats(r.motion.world()[1][:180], hand)) for e, r in zip(events, model)]
-    assert ev["motion_on_events"] == pytest.approx(np.mean(follow))
-    assert "Drawn stroke ends" in (tmp_path / "ev" / "report.md").read_text()
 
 
 def test_style_accuracy_can_average_several_samples_per_clip(prepared, tmp_path):
@@ -177,9 +135,10 @@ def test_style_temperature_and_end_t_reach_every_generation_and_the_report(prepa
     assert ends and set(ends) == {30}
     assert json.loads((tmp_path / "e30" / "report.json").read_text())["end_t"] == 30
     assert "sampler dpmpp (2 steps, stopping at t = 30)" in (tmp_path / "e30" / "report.md").read_text()
-    # --beat-guidance reaches generate too: this model has no beat events, so it is refused with exit code 2
-    assert main(["--checkpoint", str(ckpt), "--data", str(prepared), "--out", str(tmp_path / "b2"), "--seconds", "3",
-                 "--max-clips", "2", "--seeds", "1", "--steps", "2", "--fgd-steps", "20", "--beat-guidance", "2"]) == 2
+    # the removed beat guidance is no option any more: a usage error, exit code 2
+    with pytest.raises(SystemExit) as ei:
+        main(["--checkpoint", str(ckpt), "--data", str(prepared), "--out", str(tmp_path / "b2"), "--beat-guidance", "2"])
+    assert ei.value.code == 2
 
 
 class _Takes:

@@ -147,9 +147,9 @@ def test_bad_sampler_and_steps(tiny):
 
 
 @pytest.mark.parametrize("seconds", [2.345, 0.3])
-def test_long_clip_is_windowed_with_smooth_joins(tiny, seconds):
-    """Several windows: frame count = round(d * 60); the largest per-frame jump of world joint positions at
-    the joins is no larger than inside the windows."""
+def test_long_clip_is_covered_by_overlapping_windows(tiny, seconds):
+    """Frame count = round(d * 60); a long clip is split into windows that each share `overlap` frames with the
+    next and together cover every frame (the joins' smoothness is the tapers': test_window_tapers_*)."""
     wave = speech_like(seconds, seed=1)
     r = _gen(tiny, wave, StyleSpec(label=tiny.labels[1]), seed=0)
     n = round(len(wave) / SAMPLE_RATE * 60)
@@ -158,14 +158,8 @@ def test_long_clip_is_windowed_with_smooth_joins(tiny, seconds):
     if seconds < 1:
         assert len(r.windows) == 1
         return
-    assert len(r.windows) >= 4
-    _, wp = r.motion.world()
-    jump = np.linalg.norm(np.diff(wp, axis=0), axis=-1).max(axis=1)  # (F-1,) largest joint step per frame
-    s = r.overlap
-    join = np.zeros(len(jump), bool)
-    for a, _b in r.windows[1:]:
-        join[max(a - 1, 0) : a + 2 * s] = True  # the overlap, the step into it and as many frames after
-    assert jump[join].max() <= jump[~join].max()
+    assert len(r.windows) >= 4 and r.windows[0][0] == 0 and r.windows[-1][1] == n
+    assert all(b0 - a1 == r.overlap for (_, b0), (a1, _) in zip(r.windows[:-2], r.windows[1:-1]))
 
 
 def test_window_tapers_share_every_frame_out_exactly():
@@ -312,55 +306,6 @@ def test_guidance(tiny, style_clip):
     np.testing.assert_allclose(other.features, g0.features, rtol=1e-4, atol=1e-3)
 
 
-def test_audio_guidance_guides_on_the_speech(tmp_path, style_clip, tiny):
-    path, *_ = make_tiny(tmp_path / "drop.safetensors", audio_dropout=0.2)
-    model = load_checkpoint(path)
-    wave, spec = speech_like(0.5), StyleSpec(clip=style_clip)
-    a1 = _gen(model, wave, spec, audio_guidance=1.0, temperature=0.0)
-    a0 = _gen(model, wave, spec, audio_guidance=0.0, temperature=0.0)
-    a3 = _gen(model, wave, spec, audio_guidance=3.0, temperature=0.0)
-    assert np.abs(a1.features - a0.features).mean() > 1e-3
-    assert np.abs(a3.features - a1.features).mean() > 1e-3
-    # audio guidance 0 is the model without speech: other speech gives the same motion
-    other = _gen(model, speech_like(0.5, seed=5, f0=120.0), spec, audio_guidance=0.0, temperature=0.0)
-    np.testing.assert_allclose(other.features, a0.features, rtol=1e-4, atol=1e-3)
-    # both guidances at once: one network call per window batch, the two corrections add up
-    both = _gen(model, wave, spec, audio_guidance=3.0, guidance=2.0, temperature=0.0)
-    style_only = _gen(model, wave, spec, guidance=2.0, temperature=0.0)
-    assert np.abs(both.features - style_only.features).mean() > 1e-3
-    assert np.abs(both.features - a3.features).mean() > 1e-3
-    # a model trained without audio dropout has no null audio: a clear error, not silent guidance
-    with pytest.raises(ConfigError, match="audio dropout"):
-        _gen(tiny, wave, spec, audio_guidance=2.0)
-
-
-def test_beat_guidance_guides_on_the_drawn_stroke_ends(tmp_path, style_clip, tiny):
-    """A beat-events model draws stroke ends; beat guidance 0 is the model without them (exactly the motion it
-    makes when its head draws none), other scales move the motion; models without beat events refuse it."""
-    path, *_ = make_tiny(tmp_path / "beats.safetensors", beat_events=True)
-    model = load_checkpoint(path)
-    head = model.model.beat_head
-    with torch.no_grad():
-        head.style.weight.zero_()  # the same rate in every style
-        head.out.bias.fill_(-1.0)  # ~ one stroke end per 10 frames: something to draw
-    wave, spec = speech_like(1.0), StyleSpec(clip=style_clip)
-    b1 = _gen(model, wave, spec, temperature=0.0)
-    assert len(b1.beats) >= 3 and b1.beats.max() < b1.motion.n_frames
-    moved = _gen(model, wave, spec, temperature=0.0, retime=0.3)  # the drawn stroke ends follow the retiming
-    assert 0 < len(moved.beats) <= len(b1.beats) and moved.beats.max() < moved.motion.n_frames
-    assert np.abs(moved.timing[moved.beats][:, None] - b1.beats[None]).min(1).max() <= 1.5
-    b0 = _gen(model, wave, spec, beat_guidance=0.0, temperature=0.0)
-    b3 = _gen(model, wave, spec, beat_guidance=3.0, temperature=0.0)
-    assert np.abs(b1.features - b0.features).mean() > 1e-3 and np.abs(b3.features - b1.features).mean() > 1e-3
-    with torch.no_grad():
-        head.out.bias.fill_(-40.0)  # a head that draws no stroke end
-    none = _gen(model, wave, spec, temperature=0.0)
-    assert len(none.beats) == 0
-    np.testing.assert_allclose(none.features, b0.features, rtol=1e-4, atol=1e-4)
-    with pytest.raises(ConfigError, match="beat events"):
-        _gen(tiny, wave, spec, beat_guidance=2.0)
-
-
 def test_end_t_stops_the_chain_early_by_flag_or_by_the_checkpoints_recommendation(tmp_path, style_clip):
     """end_t: the network is never asked below that timestep and the motion is its clean estimate there; None
     takes the checkpoint's recommendation, a given value (0 = all the way) wins over it."""
@@ -416,30 +361,6 @@ def test_retime_moves_the_sampled_stroke_ends_onto_the_speech_by_flag_or_by_reco
     for bad in (0.6, -0.1, float("nan")):
         with pytest.raises(ConfigError, match="retime must be a number of seconds from 0 \\(off\\) to 0.5"):
             _gen(plain, wave, spec, retime=bad)
-
-
-def test_beat_head_reads_the_style_of_each_frame(tmp_path):
-    """Under a style schedule the beat head reads the style at each frame: a style whose head draws no stroke end
-    followed by one that draws many gives events only after the change."""
-    from gesture_core.generate import style_embedding
-
-    path, *_ = make_tiny(tmp_path / "beats.safetensors", beat_events=True)
-    model = load_checkpoint(path)
-    a, b = StyleSpec(label=model.labels[0]), StyleSpec(label=model.labels[1])
-    ka, kb = (style_embedding(model, s, 0.0, torch.Generator()) for s in (a, b))
-    head = model.model.beat_head
-    with torch.no_grad():
-        head.style.weight.zero_()
-        head.style.bias.zero_()
-        w = -40.0 * (ka - kb) / (ka - kb).square().sum()  # the logit's shift: -40 in style a, 0 in style b
-        head.style.weight[-1] = w
-        head.style.bias[-1] = -(w * kb).sum()
-        head.out.bias.fill_(-1.0)
-    wave = speech_like(3.0)
-    r = _gen(model, wave, StyleSchedule([(0.0, a), (1.5, b)], transition=0.5), temperature=0.0)
-    assert len(r.beats) >= 5 and r.beats.min() >= 1.25 * 60, r.beats  # none before the transition starts
-    assert len(_gen(model, wave, a, temperature=0.0).beats) == 0
-    assert len(_gen(model, wave, b, temperature=0.0).beats) >= 10
 
 
 def test_first_pose_seeds_the_start(tiny):

@@ -153,40 +153,6 @@ def test_style_drop_uses_null(tiny):
     assert torch.allclose(tiny.condition(a, dropped)[0], tiny.condition(a[:1], None)[0], atol=1e-6)
 
 
-def test_audio_drop_uses_the_null_audio_frame():
-    torch.manual_seed(0)
-    m = GestureModel(ModelConfig.preset("tiny", audio_dropout=0.2)).eval()
-    for p in m.dit.parameters():  # make the output depend on c
-        if p.detach().abs().max() == 0:
-            p.data.normal_(0, 0.02)
-    batch = _batch(m.cfg)
-    batch["audio_drop"] = torch.tensor([True, False])
-    batch["t"], batch["noise"] = torch.tensor([300, 300]), torch.randn_like(batch["x0"])
-    batch["seed_mask"] = torch.zeros(2, m.cfg.window, 1)
-    other = dict(batch, audio=_audio(2, m.cfg.window, g=torch.Generator().manual_seed(9)))
-    outs = []
-    with torch.no_grad():
-        for b in (batch, other):
-            torch.manual_seed(2)  # the same style sample
-            outs.append(m.forward_train(b))
-    o1, o2 = outs
-    # the dropped row ignores its audio, the kept one does not
-    assert torch.allclose(o1["x0_hat"][0], o2["x0_hat"][0], atol=1e-6)
-    assert (o1["x0_hat"][1] - o2["x0_hat"][1]).abs().mean() > 1e-4
-    a = m.encode_audio(_audio(2, 16))
-    assert torch.equal(m.drop_audio(a, None), m.null_audio.expand_as(a))
-    # without audio dropout there is no null audio, and no silent stand-in for it
-    plain = GestureModel(ModelConfig.preset("tiny"))
-    assert "null_audio" not in plain.state_dict()
-    with pytest.raises(ConfigError, match="audio dropout"):
-        plain.drop_audio(a, None)
-    with pytest.raises(ConfigError, match="audio_dropout"):
-        ModelConfig.preset("tiny", audio_dropout=1.0)
-    assert ModelConfig.from_checkpoint_dict(plain.cfg.to_dict() | {"audio_dropout": 0.3}).audio_dropout == 0.3
-    old = {k: v for k, v in plain.cfg.to_dict().items() if k != "audio_dropout"}
-    assert ModelConfig.from_checkpoint_dict(old).audio_dropout == 0.0
-
-
 def test_cfg_model_fn_and_sampling_deterministic(tiny):
     tiny.eval()
     for p in tiny.dit.parameters():  # make the output depend on c
@@ -239,6 +205,32 @@ def test_config_roundtrip_and_errors():
     assert ModelConfig.preset("paper").hidden == 1024
 
 
+def test_removed_switches_read_only_at_their_off_value():
+    """Configs that name a removed switch build when it is off and are refused, naming it, when it is on."""
+    base = ModelConfig.preset("tiny").to_dict()
+    off = {"speech_prior": False, "beat_events": False, "audio_dropout": 0.0, "sigma_data": 0.5}
+    assert ModelConfig.from_checkpoint_dict({**base, **off}) == ModelConfig.from_dict(base)
+    for key, on in (("speech_prior", True), ("beat_events", True), ("audio_dropout", 0.15)):
+        with pytest.raises(ConfigError, match=f"ModelConfig.{key} = {on!r}: this switch was removed"):
+            ModelConfig.from_checkpoint_dict({**base, key: on})
+    with pytest.raises(ConfigError, match="x0_skip"):
+        ModelConfig.from_dict({**base, "prediction": "x0_skip"})
+
+
+def test_class_defaults_are_the_bundled_model():
+    """ModelConfig() is the shipped model: the bundled checkpoint's config and training/configs/bundled_fast.json."""
+    import json
+    from pathlib import Path
+
+    from gesture_core.checkpoint import DEFAULT_CHECKPOINT
+
+    bundled = json.loads(DEFAULT_CHECKPOINT.with_suffix(".json").read_text())["config"]
+    assert ModelConfig.from_checkpoint_dict(bundled) == ModelConfig() == ModelConfig.preset("fast")
+    model = json.loads((Path(__file__).parents[1] / "training" / "configs" / "bundled_fast.json").read_text())["model"]
+    defaults = ModelConfig().to_dict()
+    assert model.pop("preset") == "fast" and all(defaults[k] == v for k, v in model.items())
+
+
 def test_raw_audio_input_switch():
     torch.manual_seed(0)
     m = GestureModel(ModelConfig.preset("tiny", audio_input="raw"))
@@ -253,7 +245,7 @@ def test_fast_preset_size_and_forward():
     cfg = ModelConfig.preset("fast")
     m = GestureModel(cfg).eval()
     n_params = sum(p.numel() for p in m.parameters())
-    assert n_params * 4 <= 30e6, n_params  # bundled fp32 safetensors <= 30 MB
+    assert n_params * 2 <= 30e6, n_params  # the bundled float16 safetensors <= 30 MB
     with torch.no_grad():
         out = m.forward_train(_batch(cfg, b=1))
     assert out["eps_hat"].shape == (1, cfg.window, cfg.pose_dim)
@@ -272,7 +264,7 @@ def test_paper_preset_builds_and_runs():
     assert m.dit.hidden == 1024 and m.audio_encoder.freq_stream.n_freq * m.audio_encoder.freq_stream.n_time == 1212
 
 
-@pytest.mark.parametrize("prediction", ["x0", "eps", "x0_skip", "x0_wiener"])
+@pytest.mark.parametrize("prediction", ["x0", "eps", "x0_wiener"])
 def test_predict_returns_a_consistent_eps_and_x0_pair(prediction):
     torch.manual_seed(0)
     latent = 8 if prediction == "x0_wiener" else 0
@@ -286,11 +278,7 @@ def test_predict_returns_a_consistent_eps_and_x0_pair(prediction):
     c = torch.randn(2, 16, m.cfg.c_dim)
     eps, x0 = m.predict(x_t, t, c)
     raw = m.dit(x_t, t, c, None, None)
-    if prediction == "x0_skip":  # x0 = c_skip * x_t / sqrt(ab) + c_out * F (EDM preconditioning)
-        c_skip, c_out, scale = m.preconditioning(t, x_t)
-        assert torch.allclose(x0, c_skip * x_t * scale + c_out * raw, atol=1e-6)
-        assert c_skip[0].item() > 0.8 > c_skip[1].item()  # light noise passes through, heavy noise does not
-    elif prediction == "x0_wiener":  # x0 = F + W_t(x_t)
+    if prediction == "x0_wiener":  # x0 = F + W_t(x_t)
         assert torch.allclose(x0, raw + m.dit.wiener(x_t, m.diffusion.alphas_cumprod[t]), atol=1e-5)
     else:
         assert torch.equal(x0 if prediction == "x0" else eps, raw)  # what the DiT outputs, untouched
@@ -548,7 +536,7 @@ def test_style_prior_gives_the_wiener_estimate_each_styles_posture_and_energy():
     x0_hat.pow(2).sum().backward()
     assert m.dit.prior.weight.grad.abs().sum() > 0
     with pytest.raises(ConfigError, match="style_prior"):
-        ModelConfig.preset("tiny", style_prior=True)  # x0_skip: there is no Wiener estimate to condition
+        ModelConfig.preset("tiny", style_prior=True)  # x0: there is no Wiener estimate to condition
     assert ModelConfig.preset("fast").style_prior and not ModelConfig.preset("paper").style_prior
 
 
@@ -586,7 +574,7 @@ def test_style_prior_is_fitted_by_maximum_likelihood():
         assert est[0].pow(2).mean() < 0.2 * est[1].pow(2).mean()
 
 
-def _fit_speech_prior(dit, params, x0, cond, g, steps=200):
+def _fit_prior(dit, params, x0, cond, g, steps=200):
     """Maximum-likelihood fit of the given prior parameters on training windows x0 with their conditions (Adam,
     batches of 32 drawn with generator g)."""
     opt = torch.optim.Adam(params, lr=3e-3)
@@ -596,39 +584,6 @@ def _fit_speech_prior(dit, params, x0, cond, g, steps=200):
         opt.zero_grad()
         loss.backward()
         opt.step()
-
-
-def test_speech_prior_puts_the_beats_the_condition_implies_into_the_estimate():
-    """speech_prior: the prior's mean follows the per-frame condition. Fitted by maximum likelihood on windows
-    whose motion has a stroke after every onset marked in c_t, the Wiener estimate from pure noise already
-    holds those strokes at the right frames; zero-initialised it is the marginal filter."""
-    torch.manual_seed(0)
-    cfg = ModelConfig.preset("tiny", prediction="x0_wiener", latent_dim=8, beta_end=0.02, speech_prior=True)
-    m = GestureModel(cfg)
-    w, n = cfg.window * 4, 256
-    g = torch.Generator().manual_seed(0)
-    onsets = (torch.rand(n, w, generator=g) < 0.04).float()
-    stroke = torch.exp(-0.5 * ((torch.arange(25.0) - 8) / 3) ** 2)  # a bump peaking 8 frames after the onset
-    bumps = torch.nn.functional.conv1d(torch.nn.functional.pad(onsets[:, None], (24, 0)), stroke.flip(0).view(1, 1, -1))[:, 0]
-    direction = torch.linalg.qr(torch.randn(cfg.pose_dim, 8, generator=g))[0]
-    rest = [0.3 * torch.randn(n, w, generator=g) for _ in range(7)]
-    x0 = torch.stack([bumps * 2.0, *rest], -1) @ direction.T  # (n, W, P): strokes along one direction
-    cond = torch.randn(n, w, cfg.c_dim, generator=g) * 0.1
-    cond[..., 0] = onsets
-    m.dit.fit_basis(x0)
-    ab = m.diffusion.alphas_cumprod[[999]].float().expand(8)
-    noise = torch.randn(8, w, cfg.pose_dim, generator=g)
-    assert torch.equal(m.dit.wiener(noise, ab, None, cond[:8]), m.dit.wiener(noise, ab))  # zero init
-    _fit_speech_prior(m.dit, [p for name, p in m.dit.named_parameters() if name.startswith(("prior_speech", "speech_kernel"))],
-                      x0[:200], cond[:200], g)
-    with torch.no_grad():
-        assert float(m.dit.prior_nll(x0[200:], None, cond[200:])) < -0.03  # held-out windows fit better (one of 8 directions moves)
-        est = m.dit.wiener(noise, ab, None, cond[200:208]) @ direction[:, 0]  # heavy noise: ~the prior mean
-        truth = bumps[200:208] * 2.0
-        r = torch.corrcoef(torch.stack([est.flatten(), truth.flatten()]))[0, 1]
-    assert r > 0.8, r
-    with pytest.raises(ConfigError, match="speech_prior"):
-        ModelConfig.preset("tiny", speech_prior=True)  # x0_skip
 
 
 def test_speech_envelope_puts_the_motion_where_the_speech_has_accents():
@@ -653,7 +608,7 @@ def test_speech_envelope_puts_the_motion_where_the_speech_has_accents():
     stationary = m.dit.wiener(noisy, ab)
     assert torch.allclose(m.dit.wiener(noisy, ab, None, cond[200:]), stationary, atol=1e-6)  # zero init
     assert abs(float(m.dit.prior_nll(x0[200:], None, cond[200:]).detach())) < 1e-6
-    _fit_speech_prior(m.dit, list(m.dit.prior_envelope_head.parameters()), x0[:200], cond[:200], g)
+    _fit_prior(m.dit, list(m.dit.prior_envelope_head.parameters()), x0[:200], cond[:200], g)
     with torch.no_grad():
         assert float(m.dit.prior_nll(x0[200:], None, cond[200:])) < -0.5  # held-out windows fit far better
         env = m.dit.prior_envelope(cond[200:], w)
@@ -666,7 +621,7 @@ def test_speech_envelope_puts_the_motion_where_the_speech_has_accents():
         moving = est.diff(dim=1).pow(2).sum(-1)
         assert moving[active[200:, 1:] > 0].mean() > 5 * moving[active[200:, 1:] == 0].mean()
     with pytest.raises(ConfigError, match="speech_envelope"):
-        ModelConfig.preset("tiny", speech_envelope=True)  # x0_skip
+        ModelConfig.preset("tiny", speech_envelope=True)  # x0: there is no Wiener estimate
     assert not ModelConfig.from_checkpoint_dict({k: v for k, v in cfg.to_dict().items()
                                                  if k != "speech_envelope"}).speech_envelope
 

@@ -94,68 +94,24 @@ def test_pose_basis_is_fitted_saved_and_resumed(prepared_dir, tmp_path):
 
 
 def test_priors_are_trained_and_logged(prepared_dir, tmp_path):
-    """style_prior, speech_prior, speech_envelope: the loop adds the prior's likelihood term (logged as 'prior') and the
+    """style_prior, speech_envelope: the loop adds the prior's likelihood term (logged as 'prior') and the
     priors leave their zero init; the checkpoint rebuilds a model that has them."""
     from gesture_core.checkpoint import load_checkpoint
     from training.train import train
 
-    ov = ("model.latent_dim=8", 'model.prediction="x0_wiener"', "model.style_prior=true", "model.speech_prior=true",
+    ov = ("model.latent_dim=8", 'model.prediction="x0_wiener"', "model.style_prior=true",
           "model.speech_envelope=true", "lr=0.01")
     train(_cfg(prepared_dir, tmp_path / "run", *ov, "steps=4", "log_every=1"))
     rows = list(csv.DictReader((tmp_path / "run" / "log.csv").open()))
     assert rows and all(math.isfinite(float(r["prior"])) for r in rows)
     loaded = load_checkpoint(tmp_path / "run" / "final.safetensors")
     assert loaded.config.style_prior and loaded.model.dit.prior.weight.abs().sum() > 0
-    assert loaded.config.speech_prior and loaded.model.dit.prior_speech.weight.abs().sum() > 0
     assert loaded.config.speech_envelope and loaded.model.dit.prior_envelope_head.weight.abs().sum() > 0
     from gesture_core.generate import StyleSpec, generate
 
     wave = (0.1 * torch.sin(torch.arange(16000) / 16000 * 2 * math.pi * 200)).numpy()
     motion = generate(wave, style=StyleSpec.from_label("Happy"), checkpoint=loaded, steps=2)  # samples with them
     assert motion.n_frames == 60 and math.isfinite(float(abs(motion.rotations).max()))
-
-
-def test_beat_events_are_trained_logged_and_drawn_at_generation(prepared_dir, tmp_path):
-    """beat_events: the loop feeds the motion's stroke ends, logs the head's cross-entropy as 'beat'; the checkpoint
-    rebuilds the head, and generation draws stroke ends (seeded) and says where they are."""
-    import numpy as np
-
-    from gesture_core.checkpoint import load_checkpoint
-    from gesture_core.errors import ConfigError
-    from gesture_core.generate import StyleSpec, generate_result
-    from training.train import train
-
-    with pytest.raises(ConfigError, match="sampling.beat_guidance needs a model with beat events"):
-        train(_cfg(prepared_dir, tmp_path / "plain", "steps=3", "sampling.beat_guidance=2"))
-    assert not list((tmp_path / "plain").glob("*.safetensors"))  # refused before the first step
-    train(_cfg(prepared_dir, tmp_path / "run", "model.beat_events=true", "steps=3", "log_every=1",
-               "sampling.beat_guidance=2.5"))
-    rows = list(csv.DictReader((tmp_path / "run" / "log.csv").open()))
-    assert rows and all(0 < float(r["beat"]) < 1 for r in rows if r["beat"])
-    loaded = load_checkpoint(tmp_path / "run" / "final.safetensors")
-    assert loaded.config.beat_events and hasattr(loaded.model, "beat_head")
-    assert loaded.guidance_scales()["beat_guidance"] == 2.5  # the config's recommendation travels with the weights
-    wave = (0.1 * torch.sin(torch.arange(48000) / 16000 * 2 * math.pi * 200)).numpy()
-    style = StyleSpec.from_label("Happy")
-    first = generate_result(wave, style, checkpoint=loaded, steps=2, seed=4)
-    again = generate_result(wave, style, checkpoint=loaded, steps=2, seed=4)
-    np.testing.assert_array_equal(again.beats, first.beats)  # drawn from the seed
-    np.testing.assert_array_equal(again.features, first.features)
-    # a head sure of a stroke end at every 30th frame of the clip and of nothing else: exactly those are drawn
-    from gesture_core.generate import AUDIO_CONTEXT, join_frames, window_starts
-
-    W = loaded.config.window
-    starts = iter(window_starts(180, W, join_frames(W)))
-
-    def every_30(audio, style):  # called once per window, in order, with AUDIO_CONTEXT frames either side
-        frame = next(starts) - AUDIO_CONTEXT + torch.arange(audio["mel"].shape[1])
-        return torch.where(frame % 30 == 0, 20.0, -20.0)[None]
-
-    loaded.model.beat_logits = every_30
-    r = generate_result(wave, style, checkpoint=loaded, steps=2, seed=4)
-    assert r.motion.n_frames == 180 and r.beats.tolist() == list(range(0, 180, 30))
-    if r.beats.tolist() != first.beats.tolist():
-        assert not np.array_equal(r.features, first.features)  # the denoiser reads the events
 
 
 def test_loss_decreases_on_repeated_batch(prepared_dir):
@@ -190,79 +146,6 @@ def test_loss_decreases_on_repeated_batch(prepared_dir):
     assert losses[-1] < 0.92 * losses[0], losses
 
 
-def test_hold_loss_scores_hand_speed_around_stroke_ends(prepared_dir):
-    from gesture_core.errors import ConfigError
-    from gesture_core.features import feature_slices
-    from gesture_core.skeleton import zeggs
-    from training.dataset import GestureWindows, load_stats
-    from training.losses import LossWeights, ReconLoss
-
-    ds = GestureWindows(prepared_dir, window=60, seed_frames=0, style_min=32, style_max=32, audio_context=30)
-    x0 = ds[0]["motion"][None]  # (1, 60, D) normalised
-    sk = zeggs()
-    recon = ReconLoss(load_stats(prepared_dir), sk, LossWeights(hold=1.0, hold_before=3, hold_after=4))
-    rot = feature_slices(sk.n_joints)["rot6d"]
-    arm = rot.start + 6 * sk.names.index("RightArm")
-    beats = torch.zeros(1, 60)
-    beats[0, 20] = 1.0  # scored: the speeds into frames 17..24
-    w = torch.ones(1, 60)
-
-    def moved(frame):  # the right arm swung at one frame: forearm and hand move, nothing else
-        x = x0.clone()
-        x[0, frame, arm : arm + 6] += 0.5
-        return x
-
-    assert float(recon(x0, x0, w, beats)["hold"]) < 1e-4
-    far, near = recon(moved(45), x0, w, beats), recon(moved(22), x0, w, beats)
-    assert float(far["fd_pos"]) > 1e-3 and float(far["hold"]) < 1e-4  # away from the stroke end: not the hold's
-    assert float(near["hold"]) > 10 * float(near["fd_pos"])  # at it: weighs far more than the all-joint average
-    assert float(recon(moved(22), x0, w, torch.zeros(1, 60))["hold"]) == 0.0  # no stroke ends, nothing scored
-    with pytest.raises(ConfigError, match="loss.hold"):
-        recon(x0, x0, w)
-
-
-def test_hold_loss_trains_a_plain_model_on_its_corpus_stroke_ends(prepared_dir, tmp_path):
-    from training.train import train
-
-    train(_cfg(prepared_dir, tmp_path / "run", "loss.hold=2.0", "steps=2", "log_every=1"))
-    rows = list(csv.DictReader((tmp_path / "run" / "log.csv").open()))
-    assert len(rows) == 2 and all(math.isfinite(float(r["hold"])) and float(r["hold"]) > 0 for r in rows)
-
-
-def test_audio_dropout_trains_a_null_audio_for_guidance(prepared_dir, tmp_path):
-    import numpy as np
-
-    from gesture_core.checkpoint import load_checkpoint
-    from gesture_core.generate import StyleSpec, generate
-    from gesture_core.models.gesture_model import GestureModel, ModelConfig
-    from training.dataset import GestureWindows, collate
-    from training.train import TrainStep, train
-
-    # the training pass drops the audio at the configured rate: at ~1 the speech makes no difference
-    torch.manual_seed(0)
-    model = GestureModel(ModelConfig.preset("tiny", dropout=0.0, audio_dropout=0.999)).train()
-    for p in model.dit.parameters():  # zero-initialised output layers would hide any difference
-        if p.detach().abs().max() == 0:
-            p.data.normal_(0, 0.02)
-    ds = GestureWindows(prepared_dir, window=model.cfg.window, seed_frames=model.cfg.seed_frames, style_min=32,
-                        style_max=32, audio_context=30, batch_size=4)
-    batch = collate([ds[i] for i in range(4)])
-    other = dict(batch, **{k: torch.randn_like(batch[k]) for k in ("mel", "energy", "raw")})
-    step = TrainStep(model, 30, ("mel", "energy", "raw"))
-    outs = []
-    for b in (batch, other):
-        torch.manual_seed(3)
-        outs.append(step(b)["x0_hat"].detach())
-    assert torch.allclose(outs[0], outs[1], atol=1e-5)
-    # a run with it saves the null audio, and the checkpoint then takes audio guidance
-    train(_cfg(prepared_dir, tmp_path / "run", "steps=3", "ckpt_every=100", "model.audio_dropout=0.5"))
-    loaded = load_checkpoint(tmp_path / "run" / "final.safetensors")
-    assert loaded.config.audio_dropout == 0.5 and loaded.model.has_null_audio
-    wave = np.sin(np.arange(16000) / 16000 * 2 * np.pi * 200).astype(np.float32) * 0.1
-    m = generate(wave, style=StyleSpec.from_label("Happy"), checkpoint=loaded, steps=2, audio_guidance=2.0)
-    assert m.n_frames == 60 and np.isfinite(m.positions).all()
-
-
 def test_resume_is_exact(prepared_dir, tmp_path):
     from training.train import train
 
@@ -292,6 +175,12 @@ def test_unknown_config_keys(tmp_path):
         from training.losses import LossWeights
 
         LossWeights.from_dict(load_config(TINY, ["loss.klx=3"])["loss"])
+    # a removed loss term is read at its off value and refused, naming it, at any other
+    assert LossWeights.from_dict({"hold": 0.0, "hold_before": 6, "beat": 1.0}) == LossWeights()
+    with pytest.raises(ConfigError, match="loss.hold = 2.0: this switch was removed"):
+        LossWeights.from_dict({"hold": 2.0})
+    with pytest.raises(ConfigError, match="ModelConfig.beat_events = True"):
+        build_model_config(load_config(TINY, ["model.beat_events=true"]))
     assert main(["--config", str(TINY), "nope=2"]) == 2
 
 
@@ -315,12 +204,31 @@ def test_model_takes_the_root_joint_of_its_corpus(prepared_dir, tmp_path):
         data_root_joint(build_model_config(cfg), cfg)
 
 
-def test_config_files_parse():
+def test_every_shipped_config_parses_and_builds_its_model():
+    """Each file in training/configs loads, its model config and loss weights build, and the model is built (on the
+    meta device: shapes only); the bundled config builds the bundled checkpoint's architecture."""
+    from gesture_core.checkpoint import DEFAULT_CHECKPOINT
+    from gesture_core.models.gesture_model import GestureModel, ModelConfig
+    from training.losses import LossWeights
     from training.train import build_model_config, load_config
 
-    for name in ("tiny_test.json", "bundled_fast.json", "paper_gpu.json"):
+    names = sorted(p.name for p in (REPO / "training" / "configs").glob("*.json"))
+    assert {"tiny_test.json", "bundled_fast.json", "paper_gpu.json"} <= set(names) and len(names) >= 5
+    built = {}
+    for name in names:
         cfg = load_config(REPO / "training" / "configs" / name)
-        build_model_config(cfg)
+        mcfg = build_model_config(cfg)
+        LossWeights.from_dict(cfg["loss"])
+        with torch.device("meta"):
+            built[name] = GestureModel(mcfg).state_dict()
+        assert built[name], name
+    bundled = json.loads(DEFAULT_CHECKPOINT.with_suffix(".json").read_text())["config"]
+    want = ModelConfig.from_checkpoint_dict(bundled)
+    got = build_model_config(load_config(REPO / "training" / "configs" / "bundled_fast.json"))
+    assert {k: v for k, v in got.to_dict().items() if k != "pose_dim"} == \
+        {k: v for k, v in want.to_dict().items() if k != "pose_dim"}
+    assert {k: v.shape for k, v in built["bundled_fast.json"].items()} == \
+        {k: v.shape for k, v in GestureModel(want).state_dict().items()}
     assert load_config(REPO / "training" / "configs" / "paper_gpu.json")["batch_size"] == 32
 
 

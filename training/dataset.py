@@ -21,8 +21,6 @@ An item (``GestureWindows[p]``) is a dict of float32 tensors:
   from the batch number) so batches stack without padding; a take shorter than L gives its whole
   length and ``collate`` crops the batch to its shortest style window (documented simplification
   instead of padding + mask, since the style encoder takes no mask).
-- ``beats`` (W,) only with ``beat_joints``: 1 at the target window's stroke ends, found once per take by
-  ``training.metrics.kinematic_beats`` on those joints' world positions (exactly the evaluation's beats).
 - ``label`` (int64) style label index, ``take`` (int64) take index, ``start`` (int64) first frame.
 """
 
@@ -97,7 +95,7 @@ class GestureWindows(Dataset):
     def __init__(self, root, split: str = "train", window: int = 120, seed_frames: int = 10,
                  style_min: int = 256, style_max: int = 512, audio_context: int = 0, stride: int | None = None,
                  seed_drop: float = 0.1, batch_size: int = 32, seed: int = 0, audio_kinds=AUDIO_KINDS, stats=None,
-                 normalize_audio: bool = True, beat_joints=None):
+                 normalize_audio: bool = True):
         self.root = Path(root)
         self.index = load_index(self.root)
         self.stats = stats if stats is not None else load_stats(self.root)
@@ -130,30 +128,6 @@ class GestureWindows(Dataset):
                 slots.append((ti, s, min(self.stride, last - s + 1)))
         self.slots = np.array(slots, dtype=np.int64)
         self._perm_cache: dict[int, np.ndarray] = {}
-        self.beats = self._take_beats(tuple(beat_joints)) if beat_joints else None
-
-    def _take_beats(self, joint_names: tuple[str, ...]) -> list[np.ndarray]:
-        """Per take, a 0/1 array over its frames with 1 at each stroke end of the given joints."""
-        from gesture_core.features import ZEGGS_ROOT_JOINT, features_to_motion
-        from gesture_core.skeleton import Skeleton
-        from training.metrics import FPS, kinematic_beats
-
-        root = self.index.get("root_joint", ZEGGS_ROOT_JOINT)  # corpora from before it was recorded: Spine2
-
-        skeleton = Skeleton.from_dict(self.index["skeleton"])
-        missing = [n for n in joint_names if n not in skeleton.names]
-        if missing:
-            raise DatasetError(self.root / "index.json", f"the skeleton has no joint {missing[0]!r} to find beats on")
-        ids = [skeleton.names.index(n) for n in joint_names]
-        out = []
-        for take in self.takes:
-            feats = np.asarray(self.motion[take["start"] : take["end"]], dtype=np.float32)
-            positions = features_to_motion(feats, skeleton, root_joint=root).world()[1]
-            frames = np.rint(kinematic_beats(positions, ids) * FPS).astype(np.int64)
-            marks = np.zeros(len(feats), np.float32)
-            marks[frames] = 1.0
-            out.append(marks)
-        return out
 
     @property
     def n_slots(self) -> int:
@@ -209,8 +183,6 @@ class GestureWindows(Dataset):
         length = min(self.style_length(p), n_take)
         st = take["start"] + int(rng.integers(0, n_take - length + 1))
         item["style"] = self._norm(self.motion[st : st + length])
-        if self.beats is not None:
-            item["beats"] = torch.from_numpy(self.beats[ti][s - take["start"] : s - take["start"] + w].copy())
         item["label"] = torch.tensor(take["label"], dtype=torch.int64)
         item["take"] = torch.tensor(ti, dtype=torch.int64)
         item["start"] = torch.tensor(s, dtype=torch.int64)

@@ -141,17 +141,17 @@ def _joint_ids(skeleton, names) -> list[int]:
 
 def evaluate(checkpoint, data, out, seconds: float = 10.0, max_clips: int | None = None, seeds: int = 3,
              sampler: str = "dpmpp", steps: int | None = None, guidance: float | None = None, fgd_steps: int = 1500,
-             log=print, audio_guidance: float | None = None, style_samples: int = 1, temperature: float = 1.0,
-             beat_guidance: float | None = None, end_t: int | None = None, retime: float | None = None,
+             log=print, style_samples: int = 1, temperature: float = 1.0,
+             end_t: int | None = None, retime: float | None = None,
              probe_takes: int = PROBE_TAKES, unseen_examples: int = UNSEEN_EXAMPLES,
              example_seconds: float = EXAMPLE_FRAMES / 60) -> dict:
     """Run the whole protocol; writes the report files into ``out`` and returns the report dict.
 
     style_samples > 1: the model row's style accuracy is the mean over that many samples per clip (seeds
     i, i + 10000, ...), since one sample per clip leaves a seed-to-seed spread of ~0.08 on 52 clips; the
-    other metrics use the first sample. temperature: the style posterior's (generate's), 0 = its mean. Guidance
-    scales left as None are the checkpoint's recommended ones (what `gesture generate` uses); the report records
-    the scales used. retime (s): the generator's retiming of stroke ends onto the speech (None = the checkpoint's);
+    other metrics use the first sample. temperature: the style posterior's (generate's), 0 = its mean. A guidance
+    scale left as None is the checkpoint's recommended one (what `gesture generate` uses); the report records
+    the scale used. retime (s): the generator's retiming of stroke ends onto the speech (None = the checkpoint's);
     with it on, rows "model, not retimed" and "shuffled audio, not retimed" show the same samples as sampled, so the
     network's own timing stays in view. probe_takes: validation takes given the silence probe; unseen_examples: style
     examples no training take resembles, each example_seconds long (0 skips either)."""
@@ -169,8 +169,7 @@ def evaluate(checkpoint, data, out, seconds: float = 10.0, max_clips: int | None
     folder, index = _load_prepared(Path(data), out)
     corpus = Corpus(folder, index)
     loaded = load_checkpoint(checkpoint)
-    scale = loaded.guidance_scales(guidance=guidance, audio_guidance=audio_guidance, beat_guidance=beat_guidance)
-    guidance, audio_guidance, beat_guidance = scale["guidance"], scale["audio_guidance"], scale["beat_guidance"]
+    guidance = loaded.guidance(guidance)
     end_t = loaded.end_t(end_t)
     retime = check_retime(loaded.retime(retime), "retime")
     hand_ids = _joint_ids(corpus.skeleton, metrics.HAND_JOINTS)
@@ -195,15 +194,14 @@ def evaluate(checkpoint, data, out, seconds: float = 10.0, max_clips: int | None
     def generated(audio, example, seed: int):
         """generate_result with the evaluation's sampling settings."""
         return generate_result(audio, StyleSpec(clip=example), loaded, seed=seed, sampler=sampler, steps=steps,
-                               guidance=guidance, audio_guidance=audio_guidance, temperature=temperature,
-                               beat_guidance=beat_guidance, end_t=end_t, retime=retime)
+                               guidance=guidance, temperature=temperature, end_t=end_t, retime=retime)
 
-    def sample_with_events(audio, example, seed: int, n_frames: int):
-        """World joint positions (n_frames, J, 3), the times (s) of the stroke ends drawn first (models with beat
-        events; none otherwise), and the positions as sampled, before retiming (None when not retimed)."""
+    def sample_both(audio, example, seed: int, n_frames: int):
+        """World joint positions (n_frames, J, 3), and the positions as sampled, before retiming (None when not
+        retimed)."""
         r = generated(audio, example, seed)
         sampled = r.sampled.world()[1][:n_frames] if r.sampled is not None else None
-        return r.motion.world()[1][:n_frames], r.beats[r.beats < n_frames] / metrics.FPS, sampled
+        return r.motion.world()[1][:n_frames], sampled
 
     def sample(audio, example, seed: int, n_frames: int) -> np.ndarray:
         """World joint positions only (the extra style samples and the diversity seeds)."""
@@ -232,7 +230,6 @@ def evaluate(checkpoint, data, out, seconds: float = 10.0, max_clips: int | None
     energies = [np.asarray(corpus.audio["energy"][t["audio_start"] + a : t["audio_start"] + b]) for t, (a, b), _ in segs]
     as_sampled = "model, not retimed" if retime > 0 else "model"  # the network's own output
     per_clip = []
-    drawn = []  # the model row's drawn stroke ends per clip (s), with beat events
     diversity_scores = []
     extra_preds: list[list[int]] = [[] for _ in range(style_samples - 1)]  # model row, samples 2..K
     for i, (t, (a, b), (c, d)) in enumerate(segs):
@@ -252,9 +249,7 @@ def evaluate(checkpoint, data, out, seconds: float = 10.0, max_clips: int | None
             rows[name]["take_label"].append(t["label"])
             rows[name]["onsets"].append(clip_onsets)
         for name, (aud, ex, ex_take) in jobs.items():
-            pos, events, sampled = sample_with_events(aud, ex, i, b - a)
-            if name == "model":
-                drawn.append(events)
+            pos, sampled = sample_both(aud, ex, i, b - a)
             for row, p in ((name, pos), (f"{name}, not retimed", sampled)):
                 if row not in rows:
                     continue
@@ -274,8 +269,7 @@ def evaluate(checkpoint, data, out, seconds: float = 10.0, max_clips: int | None
 
     valid_gt = rows["ground truth"]["positions"]
     report = {"checkpoint": str(checkpoint), "data": str(folder), "n_clips": n, "seconds_per_clip": seconds,
-              "sampler": sampler, "steps": steps, "guidance": guidance, "audio_guidance": audio_guidance,
-              "beat_guidance": beat_guidance,
+              "sampler": sampler, "steps": steps, "guidance": guidance,
               "end_t": end_t,
               "retime": retime,
               "temperature": temperature,
@@ -302,8 +296,6 @@ def evaluate(checkpoint, data, out, seconds: float = 10.0, max_clips: int | None
     report["beat_gain_over_other_audio_gt"] = _paired_gain(report["rows"], "ground truth", "ground truth, other audio")
     report["beat_gain_not_retimed"] = _paired_gain(report["rows"], as_sampled,
                                                    "shuffled audio, not retimed" if retime > 0 else "shuffled audio")
-    report["beat_events"] = _beat_events(drawn, onsets, audio_perm, rows["model"]["positions"], hand_ids) \
-        if loaded.config.beat_events else None
     report["rows"]["model"]["diversity"] = float(np.mean(diversity_scores)) if diversity_scores else None
     if extra_preds:
         target = rows["model"]["example_label"]
@@ -490,19 +482,6 @@ def _targets(report: dict) -> list[dict]:
     ]
 
 
-def _beat_events(drawn, onsets, audio_perm, positions, hand_ids) -> dict:
-    """Where a beat-event model's beats go wrong: are the drawn stroke ends on the speech's onsets (against another
-    clip's onsets, the chance level), and does the motion stop on them (alignment of its stroke ends to the drawn
-    ones)? Same score as the beat alignment."""
-    on = [metrics.beat_alignment(onsets[i], ev) for i, ev in enumerate(drawn)]
-    other = [metrics.beat_alignment(onsets[audio_perm[i]], ev) for i, ev in enumerate(drawn)]
-    follow = [metrics.beat_alignment(ev, metrics.kinematic_beats(p, hand_ids)) for ev, p in zip(drawn, positions)]
-    gain = np.subtract(on, other)
-    per_s = [len(ev) * metrics.FPS / len(p) for ev, p in zip(drawn, positions)]
-    return {"per_s": float(np.mean(per_s)), "on_onsets": float(np.mean(on)), "on_other_audio": float(np.mean(other)), "gain": {"mean": float(gain.mean()), "se": _se(gain)},
-            "motion_on_events": float(np.mean(follow)), "motion_on_events_se": _se(follow)}
-
-
 def _se(values) -> float:
     """Standard error of the mean over clips."""
     v = np.asarray(values, dtype=np.float64)
@@ -533,8 +512,7 @@ def _write(report: dict, per_clip: list, labels: list, out: Path, hand_ids: list
              f"{report['seconds_per_clip']:.0f} s, sampler {report['sampler']} ({report['steps'] or 'default'} steps"
              f"{', stopping at t = ' + str(report['end_t']) if report.get('end_t') else ''}"
              f"{', stroke ends retimed onto the speech by up to ' + str(report['retime']) + ' s' if report.get('retime') else ''}), "
-             f"guidance {report['guidance']} (style), {report['audio_guidance']} (speech), "
-             f"{report['beat_guidance']} (beats), style temperature "
+             f"guidance {report['guidance']} (style), style temperature "
              f"{report['temperature']}.", "",
              "| condition | " + " | ".join(c[1] for c in cols) + " |",
              "| --- | " + " | ".join("---" for _ in cols) + " |"]
@@ -550,7 +528,6 @@ def _write(report: dict, per_clip: list, labels: list, out: Path, hand_ids: list
               f"- Style accuracy of the model relative to ground truth: {ratio:.2f}x" if ratio is not None else
               "- Style accuracy of ground truth is 0: ratio undefined",
               *_samples_line(report["rows"]["model"]),
-              *_events_line(report.get("beat_events")),
               f"- Diversity across seeds (model, cm per joint per frame): {report['rows']['model']['diversity']}",
               f"- Beat alignment: mean over kinematic beats (stroke ends: minima of mean hand/forearm speed reached by a sudden stop, gesture_core.rhythm.kinematic_beats) of "
               f"exp(-d^2 / 2 sigma^2), sigma = {report['beat_sigma_s']} s, d = distance to the nearest audio onset "
@@ -693,15 +670,6 @@ def _samples_line(row: dict) -> list[str]:
             "metrics are from the first sample"]
 
 
-def _events_line(ev: dict | None) -> list[str]:
-    if not ev:
-        return []
-    return [f"- Drawn stroke ends (beat events, the model row): {ev['per_s']:.2f} per s; on the speech's onsets "
-            f"{ev['on_onsets']:.3f}, on another clip's {ev['on_other_audio']:.3f} (gain {ev['gain']['mean']:+.3f} +- "
-            f"{ev['gain']['se']:.3f}); the motion's stroke ends on the drawn ones {ev['motion_on_events']:.3f} +- "
-            f"{ev['motion_on_events_se']:.3f} (the events set the timing; this says whether the denoiser follows it)"]
-
-
 def _gain_line(a: str, b: str, gain: dict) -> str:
     z = gain["mean"] / gain["se"] if gain["se"] > 0 else float("nan")
     return (f"- Beat alignment, {a} minus {b} (paired over clips): {gain['mean']:+.3f} +- {gain['se']:.3f} (se), "
@@ -761,12 +729,6 @@ def main(argv=None) -> int:
     ap.add_argument("--steps", type=int, default=None)
     ap.add_argument("--guidance", type=float, default=None,
                     help="classifier-free guidance on style (default: the checkpoint's, as gesture generate's)")
-    ap.add_argument("--audio-guidance", type=float, default=None,
-                    help="classifier-free guidance on the speech (models trained with audio dropout; default: the "
-                         "checkpoint's)")
-    ap.add_argument("--beat-guidance", type=float, default=None,
-                    help="classifier-free guidance on the drawn stroke ends (models with beat events; default: the "
-                         "checkpoint's)")
     ap.add_argument("--end-t", type=int, default=None,
                     help="timestep the sampling chain stops at, keeping its clean estimate (0 = all the way; "
                          "default: the checkpoint's)")
@@ -787,9 +749,8 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     try:
         report = evaluate(args.checkpoint, args.data, args.out, args.seconds, args.max_clips, args.seeds,
-                          args.sampler, args.steps, args.guidance, args.fgd_steps, audio_guidance=args.audio_guidance,
-                          style_samples=args.style_samples, temperature=args.temperature,
-                          beat_guidance=args.beat_guidance, end_t=args.end_t, retime=args.retime,
+                          args.sampler, args.steps, args.guidance, args.fgd_steps,
+                          style_samples=args.style_samples, temperature=args.temperature, end_t=args.end_t, retime=args.retime,
                           probe_takes=args.probe_takes, unseen_examples=args.unseen_examples,
                           example_seconds=args.example_seconds)
     except GestureError as e:

@@ -22,15 +22,6 @@ t = 1000 with beta up to 0.1). Each sample's recon terms are therefore weighted 
 abar_t < ``recon_min_abar`` are left out of L_recon entirely; x0_hat is also clamped to
 +-``x0_clamp`` normalised units before forward kinematics.
 
-Hold: with ``hold`` > 0, the MAE of the mean hand/forearm speed (training.metrics.HAND_JOINTS, cm/frame, scaled
-as ``fd_pos``) over the frames from ``hold_before`` before to ``hold_after`` after each of the target's stroke
-ends: the fall into the stop and the stop itself, which the evaluation's beats are made of. The plain terms
-average over every frame and joint, and a model trained on them alone showed no stop locked to the speech's onsets
-(ground truth's hand speed dips 0.36 sd right after onsets, the model's did not; docs/experiments.md).
-
-Beat: with ModelConfig.beat_events, the beat head's binary cross-entropy per frame against the target motion's
-stroke ends (every frame, seed frames too: the head reads only the speech and style).
-
 KL: the style VAE's KL to N(0, I), summed over latent dims, averaged over the batch, weighted by
 ``kl`` * min(1, step / ``kl_warmup``) (cost annealing); with ``kl_free_bits`` the optimised KL
 floors each dim at that many nats (the logged ``kl`` is the true one). L_LD: MSE(eps_hat, eps) (eq. 7).
@@ -66,20 +57,18 @@ class LossWeights:
     # drifted to std 0.81 by step 2,000 (the denoiser gives the log-variance little gradient, and Adam turns the
     # KL's tiny one into full-size steps) while label means differ by ~0.5: the sampled style was mostly noise
     kl_free_bits: float = 0.0
-    # weight of the conditioned prior's likelihood (GestureDiT.prior_nll; ModelConfig.style_prior / speech_prior)
+    # weight of the conditioned prior's likelihood (GestureDiT.prior_nll; ModelConfig.style_prior / speech_envelope)
     prior: float = 0.1
-    # weight of the beat head's cross-entropy against the motion's stroke ends (ModelConfig.beat_events), per frame
-    beat: float = 1.0
-    # weight of the hand speed around the target's stroke ends (needs the batches' "beats"; 0 = off)
-    hold: float = 0.0
-    hold_before: int = 6  # frames before a stroke end (the kinematic beat's fall, training.metrics.kinematic_beats)
-    hold_after: int = 6   # frames after it (the stop)
     world_scale: float = 0.05  # cm -> loss units (a 20 cm world error counts like 1 std of a feature)
     recon_min_abar: float = 1e-3
     x0_clamp: float = 10.0
 
     @classmethod
     def from_dict(cls, d: dict) -> LossWeights:
+        """Build from a config's "loss" object; a removed term (REMOVED_LOSSES) is accepted only at its off value."""
+        from gesture_core.models.gesture_model import drop_removed
+
+        d = drop_removed(d, REMOVED_LOSSES, "loss")
         names = {f.name for f in fields(cls)}
         for k in d:
             if k not in names:
@@ -95,20 +84,16 @@ class LossWeights:
         return self.kl * min(1.0, step / self.kl_warmup)
 
 
+# Loss terms removed after they measured no better (docs/experiments.md), with their off value (None: any value
+# was a no-op once the term is off).
+REMOVED_LOSSES = {"hold": 0.0, "hold_before": None, "hold_after": None, "beat": None}
+
+
 def _wmae(a: torch.Tensor, b: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
     """sum(w * mean_dims |a-b|) / count(w > 0) over (sample, frame): dividing by the count, not by sum(w),
     keeps the sqrt(abar) timestep weights a real down-weighting."""
     err = (a - b).abs().flatten(2).mean(-1)  # (B, T)
     return (err * w).sum() / (w > 0).sum().clamp_min(1)
-
-
-def near_beats(beats: torch.Tensor, before: int, after: int) -> torch.Tensor:
-    """(B, T) 0/1: frames from ``before`` frames before to ``after`` frames after any 1 in ``beats`` (B, T)."""
-    b = beats.to(torch.float32)[:, None]  # (B, 1, T)
-    kernel = torch.ones(1, 1, before + after + 1, device=b.device)
-    # conv1d correlates: output t sums b[t - after .. t + before], i.e. t lies in [beat - before, beat + after]
-    near = torch.nn.functional.conv1d(torch.nn.functional.pad(b, (after, before)), kernel)
-    return (near[:, 0] > 0).float()
 
 
 class ReconLoss:
@@ -125,20 +110,14 @@ class ReconLoss:
         self.fps = fps
         self.mean = torch.as_tensor(stats.mean, dtype=torch.float32)
         self.std = torch.as_tensor(stats.std, dtype=torch.float32)
-        from training.metrics import HAND_JOINTS
-
-        names = list(skeleton.names)
-        self.hand_ids = [names.index(j) for j in HAND_JOINTS if j in names]
 
     def _world(self, feats: torch.Tensor) -> dict:
         from gesture_core.features import features_to_world_torch
 
         return features_to_world_torch(feats, self.skeleton, fps=self.fps, root_joint=self.root_joint)
 
-    def __call__(self, x0_hat: torch.Tensor, x0: torch.Tensor, frame_w: torch.Tensor,
-                 beats: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
-        """Per-term losses; x0_hat, x0 normalised (B, T, D); frame_w (B, T) weights (0 = not scored); beats (B, T)
-        1 at the target's stroke ends (for ``hold``)."""
+    def __call__(self, x0_hat: torch.Tensor, x0: torch.Tensor, frame_w: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Per-term losses; x0_hat, x0 normalised (B, T, D); frame_w (B, T) weights (0 = not scored)."""
         sl, w = self.sl, self.w
         x0_hat = x0_hat.clamp(-w.x0_clamp, w.x0_clamp)
         mean, std = self.mean.to(x0.device), self.std.to(x0.device)
@@ -158,31 +137,18 @@ class ReconLoss:
         out["pos"] = _wmae(p_hat, p, frame_w) * w.world_scale
         out["fd_pos"] = _wmae(p_hat[:, 1:] - p_hat[:, :-1], p[:, 1:] - p[:, :-1], fw) * w.world_scale * self.fps / 10.0
         out["facing"] = _wmae(world_hat["facing"], world["facing"], frame_w)
-        if w.hold > 0:
-            if beats is None:
-                raise ConfigError("loss.hold needs the batches' stroke ends ('beats'); the training loop adds them")
-            near = near_beats(beats, w.hold_before, w.hold_after)[:, 1:] * fw  # speed at t: p[t] - p[t-1]
-            out["hold"] = _wmae(_speed(p_hat, self.hand_ids), _speed(p, self.hand_ids), near) * w.world_scale * self.fps / 10.0
         return out
 
 
-def _speed(p: torch.Tensor, ids: list[int]) -> torch.Tensor:
-    """(B, T-1, 1) mean speed (cm/frame) of joints ``ids`` of world positions (B, T, J, 3); smooth at rest."""
-    d = p[:, 1:, ids] - p[:, :-1, ids]
-    return ((d * d).sum(-1) + 1e-6).sqrt().mean(-1, keepdim=True)
-
-
 def total_loss(eps_hat, eps, x0_hat, x0, alpha_bar_t, score_mask, recon: ReconLoss, mu=None, logvar=None,
-               step: int = 0, prior_nll=None, beat_logits=None, beats=None) -> tuple[torch.Tensor, dict[str, float]]:
+               step: int = 0, prior_nll=None) -> tuple[torch.Tensor, dict[str, float]]:
     """(L, float logs) for one batch.
 
     eps_hat, eps, x0_hat, x0: (B, T, D) normalised; alpha_bar_t (B,) of each sample's timestep. For an
     x0-predicting model (ModelConfig.prediction = "x0") the caller passes (x0_hat, x0) as the first pair, so
     the "noise" term is the MSE of the clean sample, and alpha_bar_t = 1;
     score_mask (B, T) 1 on frames the model generates (0 on seed frames); mu/logvar of the style VAE;
-    prior_nll the conditioned prior's likelihood term (GestureDiT.prior_nll), when the model has one;
-    beat_logits (B, T) the beat head's prediction of beats (B, T), 1 at the target's stroke ends
-    (ModelConfig.beat_events; beats are also what ``hold`` is measured around).
+    prior_nll the conditioned prior's likelihood term (GestureDiT.prior_nll), when the model has one.
     """
     w = recon.w
     m = score_mask.to(eps.dtype)
@@ -192,7 +158,7 @@ def total_loss(eps_hat, eps, x0_hat, x0, alpha_bar_t, score_mask, recon: ReconLo
     keep = (alpha_bar_t >= w.recon_min_abar).to(eps.dtype)
     frame_w = m * (alpha_bar_t.sqrt() * keep)[:, None]
     if keep.any():
-        terms = recon(x0_hat, x0, frame_w, beats)
+        terms = recon(x0_hat, x0, frame_w)
         recon_total = sum(getattr(w, k) * v for k, v in terms.items())
         recon_total = recon_total * keep.mean()  # excluded samples count as zero error, not as absent
         logs.update(terms)
@@ -210,9 +176,5 @@ def total_loss(eps_hat, eps, x0_hat, x0, alpha_bar_t, score_mask, recon: ReconLo
     if prior_nll is not None:
         logs["prior"] = prior_nll
         total = total + w.prior * prior_nll
-    if beat_logits is not None:
-        bce = torch.nn.functional.binary_cross_entropy_with_logits(beat_logits, beats.to(beat_logits.dtype))
-        logs["beat"] = bce
-        total = total + w.beat * bce
     logs["total"] = total
     return total, {k: float(v.detach()) for k, v in logs.items()}

@@ -163,20 +163,14 @@ class TrainStep(nn.Module):
 
     def forward(self, batch: dict) -> dict:
         x0 = batch["motion"]
-        beats = {"beats": batch["beats"]} if "beats" in batch else {}
         out = self.model.forward_train({"x0": x0, "audio": {k: batch[k] for k in self.kinds}, "style": batch["style"],
-                                        "seed_mask": batch["seed_mask"], **beats}, audio_context=self.c)
-        extra = {k: out[k] for k in ("prior_nll", "beat_logits") if k in out}
+                                        "seed_mask": batch["seed_mask"]}, audio_context=self.c)
+        extra = {"prior_nll": out["prior_nll"]} if "prior_nll" in out else {}
         terms = {"x0_hat": out["x0_hat"], "mu": out["mu"], "logvar": out["logvar"], **extra}
         if self.model.cfg.prediction != "eps":
-            # the DiT outputs x0: the diffusion term is MSE on x0 (eps-MSE would weight it by the SNR, up to 1e4;
-            # with the x0_skip preconditioning it is divided by c_out^2, i.e. MSE of what the DiT itself must
-            # output, as EDM does), and x0_hat is bounded at every t, so the reconstruction terms apply everywhere
-            scale = 1.0
-            if self.model.cfg.prediction == "x0_skip":
-                scale = 1.0 / self.model.preconditioning(out["t"], x0)[1]
-            return {"eps_hat": out["x0_hat"] * scale, "eps": x0 * scale, "abar": torch.ones_like(out["recon_weight"]),
-                    **terms}
+            # the DiT outputs x0: the diffusion term is MSE on x0 (eps-MSE would weight it by the SNR, up to 1e4),
+            # and x0_hat is bounded at every t, so the reconstruction terms apply everywhere
+            return {"eps_hat": out["x0_hat"], "eps": x0, "abar": torch.ones_like(out["recon_weight"]), **terms}
         return {"eps_hat": out["eps_hat"], "eps": out["eps"], "abar": out["recon_weight"], **terms}
 
 
@@ -433,7 +427,6 @@ def train(cfg: dict, resume: bool = False, command: list[str] | None = None) -> 
         load_stats,
     )
     from training.losses import LossWeights, ReconLoss, total_loss
-    from training.metrics import HAND_JOINTS as BEAT_JOINTS
 
     # --- distributed setup (torchrun sets RANK / WORLD_SIZE / LOCAL_RANK)
     world = int(os.environ.get("WORLD_SIZE", "1"))
@@ -479,8 +472,7 @@ def train(cfg: dict, resume: bool = False, command: list[str] | None = None) -> 
     ds_args = dict(window=int(mcfg.window), seed_frames=int(mcfg.seed_frames), style_min=cfg["style_min"],
                    style_max=cfg["style_max"], audio_context=cfg["audio_context"], stride=cfg["window_stride"] or None,
                    seed_drop=1.0 - float(mcfg.seed_prob), batch_size=cfg["batch_size"], seed=cfg["seed"], audio_kinds=kinds,
-                   stats=stats, normalize_audio=cfg["normalize_audio"],
-                   beat_joints=BEAT_JOINTS if mcfg.beat_events or weights.hold > 0 else None)
+                   stats=stats, normalize_audio=cfg["normalize_audio"])
     ds = GestureWindows(cfg["data"], "train", **ds_args)
     skeleton = Skeleton.from_dict(ds.index["skeleton"])
     try:
@@ -572,7 +564,7 @@ def train(cfg: dict, resume: bool = False, command: list[str] | None = None) -> 
             o = module(batch)
         o = {k: v.float() for k, v in o.items()}
         return total_loss(o["eps_hat"], o["eps"], o["x0_hat"], batch["motion"], o["abar"], 1.0 - batch["seed_mask"][..., 0],
-                          recon, o["mu"], o["logvar"], step, o.get("prior_nll"), o.get("beat_logits"), batch.get("beats"))
+                          recon, o["mu"], o["logvar"], step, o.get("prior_nll"))
 
     @torch.no_grad()
     def evaluate() -> float | None:

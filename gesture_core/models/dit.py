@@ -185,9 +185,6 @@ PRIOR_RATE = 10.0
 # With prior_rank r: the factor U (k, r) per band is bounded to +-4 per entry; initial entries ~0.01 * PRIOR_RATE
 PRIOR_FACTOR_BOUND = 4.0
 PRIOR_FACTOR_INIT = 0.01
-# Frames (odd) of the per-direction kernel that smooths the speech prior's mean: 1 s at 60 fps, the span of a
-# beat stroke from its rise to the end of its fall
-SPEECH_KERNEL = 61
 # speech_envelope: |log g| <= 2 (the prior's amplitude between 0.14 and 7.4 times its stationary value), and the
 # per-frame log g is smoothed by a Gaussian of this many frames (sd) so the envelope cannot add jitter of its own
 ENVELOPE_BOUND = 2.0
@@ -226,7 +223,6 @@ class GestureDiT(nn.Module):
         psd_frames: int = 160,
         output_floor: float = 0.0,
         style_dim: int = 0,
-        speech_prior: bool = False,
         band_prior: bool = False,
         prior_rank: int = 0,
         speech_envelope: bool = False,
@@ -257,16 +253,12 @@ class GestureDiT(nn.Module):
         self.blocks = nn.ModuleList([DiTBlock(hidden, heads, mlp_ratio, dropout) for _ in range(depth)])
         self.final_layer = FinalLayer(hidden, patch * frame_dim)
         self.frame_out = nn.Linear(frame_dim, d_in)
-        self.style_dim, self.speech_prior = style_dim, bool(speech_prior)
+        self.style_dim = style_dim
         if style_dim:  # style -> (mean, one log gain per band) per basis direction, see prior_terms()
             self.prior = nn.Linear(style_dim, latent_dim * (1 + len(PRIOR_BANDS)))
         self.prior_rank = int(prior_rank) if (style_dim and self.band_prior) else 0
         if self.prior_rank:  # style -> a low-rank correlation between each band's axes, see prior_terms()
             self.prior_factor = nn.Linear(style_dim, len(PRIOR_BANDS) * latent_dim * self.prior_rank)
-        if speech_prior:  # c_t -> a mean that moves with the speech, see prior_terms()
-            self.prior_speech = nn.Linear(cond_dim, latent_dim)
-            self.speech_kernel = nn.Conv1d(latent_dim, latent_dim, SPEECH_KERNEL, padding=SPEECH_KERNEL // 2,
-                                           groups=latent_dim, bias=False)
         self.speech_envelope = bool(speech_envelope and latent_dim)
         if self.speech_envelope:  # c_t -> how much each direction moves at each frame, see prior_envelope()
             self.prior_envelope_head = nn.Linear(cond_dim, latent_dim)
@@ -425,9 +417,7 @@ class GestureDiT(nn.Module):
         band's axes is D^1/2 (I + U U^T) D^1/2 (D the scaled spectrum), a correlation between axes that follows
         the style. Why: with mirrored training data every band's axes are symmetric and antisymmetric left/right
         combinations, and per-axis gains cannot make one hand quiet and the other busy; that takes a covariance
-        between the two kinds of axes whose sign is the example's dominant hand.
-        cond (speech_prior): a mean that moves with the per-frame condition c_t, a linear map per frame smoothed
-        over SPEECH_KERNEL frames per direction, so the beats the speech implies are in the estimate itself."""
+        between the two kinds of axes whose sign is the example's dominant hand."""
         k = self.latent_dim
         mean = torch.zeros((), device=self.basis.device)
         log_gain = torch.zeros(1, n, k, device=self.basis.device)
@@ -442,9 +432,6 @@ class GestureDiT(nn.Module):
             if self.prior_rank:
                 u = PRIOR_RATE * self.prior_factor(style).view(b, len(PRIOR_BANDS), k, self.prior_rank)
                 factor = PRIOR_FACTOR_BOUND * torch.tanh(u / PRIOR_FACTOR_BOUND)
-        if cond is not None and self.speech_prior:
-            h = self.prior_speech(cond.to(self.prior_speech.weight.dtype)).transpose(1, 2)  # (B, k, T)
-            mean = mean + PRIOR_RATE * self.speech_kernel(h).transpose(1, 2) * self.basis_scale
         return mean, log_gain, factor
 
     def prior_nll(self, x0: torch.Tensor, style: torch.Tensor | None, cond: torch.Tensor | None = None) -> torch.Tensor:
@@ -563,13 +550,6 @@ class GestureDiT(nn.Module):
         if self.speech_envelope:  # zero: the stationary prior
             nn.init.zeros_(self.prior_envelope_head.weight)
             nn.init.zeros_(self.prior_envelope_head.bias)
-        if self.speech_prior:
-            # the linear starts at zero (the marginal prior), the kernel as a normalised Gaussian (sigma 4 frames):
-            # a zero kernel behind a zero linear would give neither a gradient
-            nn.init.zeros_(self.prior_speech.weight)
-            x = torch.arange(SPEECH_KERNEL, dtype=torch.float32) - SPEECH_KERNEL // 2
-            g = torch.exp(-0.5 * (x / 4.0) ** 2)
-            self.speech_kernel.weight.data.copy_((g / g.sum()).expand_as(self.speech_kernel.weight[:, 0]).unsqueeze(1))
 
     def forward(
         self,

@@ -3,8 +3,6 @@ ModelConfig (with named size presets) that builds it.
 
 Classifier-free guidance: a learned `null_style` vector replaces the style embedding e where a drop mask is set
 (training: batch["style_drop"], else drawn with p = cfg.style_dropout); at sampling c_uncond = condition(A, None).
-With cfg.audio_dropout > 0 a learned `null_audio` frame likewise replaces every frame of the audio embedding A
-(batch["audio_drop"]), so sampling can also guide on the speech: condition(null_audio(A), e).
 Seed frames: the first `seed_frames` frames of a window may be given (values + mask channels into the DiT);
 training shows them with probability cfg.seed_prob so the model learns both the first window and continuation.
 """
@@ -20,19 +18,19 @@ import torch.nn as nn
 from gesture_core.diffusion import GaussianDiffusion, guidance
 from gesture_core.errors import ConfigError
 from gesture_core.models.audio_encoder import DualStreamAudioEncoder
-from gesture_core.models.beats import BEAT_CHANNELS, BeatHead, beat_channels, onset_features
 from gesture_core.models.dit import GestureDiT
 from gesture_core.models.fusion import CrossAttentionFusion
 from gesture_core.models.style_encoder import StyleEncoder
 
 AUDIO_INPUTS = ("raw", "mel_energy")
 STYLE_LAGS = (1, 4, 16, 64)  # frames over which ModelConfig.style_measure measures an example's motion
-PREDICTIONS = ("eps", "x0", "x0_skip", "x0_wiener")
+PREDICTIONS = ("eps", "x0", "x0_wiener")
 
 
 @dataclass
 class ModelConfig:
-    """Every size and switch of the model; to_dict()/from_dict() round-trip it through checkpoint JSON."""
+    """Every size and switch of the model; to_dict()/from_dict() round-trip it through checkpoint JSON. The defaults are
+    the bundled model (training/configs/bundled_fast.json), i.e. the 'fast' preset."""
 
     pose_dim: int = 1131  # 6 + 15 * 75 ZeroEGGS features
     # the joint that defines the features' character root (gesture_core.features.ROOT_JOINT: why Hips, not
@@ -75,27 +73,15 @@ class ModelConfig:
     # average amplitude, and the network must learn to cancel it; measured on the bundled model without it,
     # generated hands moved at 13-24 cm/s in every style, also where the example's move at 2-7 cm/s
     style_prior: bool = True
-    # True (needs x0_wiener): the prior's mean also moves with the per-frame condition c_t (speech through the
-    # fusion), GestureDiT.prior_terms, so the beats the speech implies are in the built-in estimate and the
-    # audio encoder learns from a direct regression of motion on c_t; measured without it (bundled model at
-    # 1,375 steps), beat alignment with the true audio was no higher than with another take's. Off: a full run of
-    # the bundled config with it was no better (docs/experiments.md)
-    speech_prior: bool = False
     # True (needs x0_wiener): the prior's amplitude also follows c_t in time, per latent direction (x0 = mean + g_t * y,
     # GestureDiT.prior_envelope), fitted by the prior's likelihood, so the built-in estimate can rest where the speech
     # stops and move where it speaks, instead of the stationary prior's even wandering (docs/design.md)
-    speech_envelope: bool = False
-    # True: stroke ends are a stage of their own (gesture_core.models.beats): a head predicts per-frame stroke-end
-    # probabilities from onset features of the speech and from the style, events are drawn from them, and the DiT reads
-    # the events as BEAT_CHANNELS more condition channels (trained on the motion's own stroke ends, batch["beats"]). Why: without it the denoiser
-    # never committed to a stroke at the speech's onsets (beat alignment at chance). Off: with it and beat guidance the
-    # beats rose above shuffled audio, but style and FGD fell (docs/experiments.md)
-    beat_events: bool = False
+    speech_envelope: bool = True
     # True: the style embedding also carries the example's measured motion power (GestureModel.measure_style: log
     # mean squared change of its pose coordinates over STYLE_LAGS frames), deterministic and unbounded, so an
     # example livelier or calmer than any training take moves the prior and the DiT past the learned styles
     # instead of being encoded near the nearest one
-    style_measure: bool = False
+    style_measure: bool = True
     # True (needs latent_dim): the x0_wiener prior is Gaussian with the covariance across basis directions kept per
     # frequency band (GestureDiT.fit_basis's band_prior), not independent directions: what keeps the spine, head
     # and planted feet still in the data is a correlation between directions that the independent prior drops
@@ -105,8 +91,7 @@ class ModelConfig:
     band_axes: str = "take"
     # > 0 (needs style_prior and band_prior): the style prior also reads a rank-r correlation between each band's
     # axes from e (GestureDiT.prior_terms): what one-handed gesturing needs, which per-axis gains cannot give.
-    # Bundled config: 4 (jitter -15%, style +2 of 52 clips; the hand asymmetry itself did not appear)
-    prior_rank: int = 0
+    prior_rank: int = 4
     # DiT
     hidden: int = 240
     depth: int = 4
@@ -125,24 +110,16 @@ class ModelConfig:
     window: int = 160  # W frames generated per window
     seed_frames: int = 20  # S frames overlapping the previous window
     # regularisation
-    dropout: float = 0.1
+    dropout: float = 0.0
     style_dropout: float = 0.1  # classifier-free guidance drop rate
-    # > 0: the audio embedding is replaced by a learned null frame at this rate (drawn apart from style_dropout),
-    # so generation can guide on the speech as on the style (generate's audio_guidance). Off in the bundled
-    # config: trained with 0.15 the model was as good unguided, but audio guidance 3
-    # left beat alignment at chance (+0.006 +- 0.016 over shuffled audio), sped the hands up 1.5x and cut style
-    # accuracy 0.74x -> 0.48x of ground truth
-    audio_dropout: float = 0.0
     seed_prob: float = 0.5
     # diffusion
     diffusion_steps: int = 1000
     beta_start: float = 1e-4
-    beta_end: float = 0.1
+    beta_end: float = 0.02
     schedule: str = "linear"
     # what the DiT outputs: "eps" (the paper's eq. 3-4), "x0" (the clean sample; eps is derived from it) or
-    # "x0_skip": x0 = c_skip(t) * x_t / sqrt(ab) + c_out(t) * F, the preconditioning of Karras et al. (EDM), so
-    # the details of a lightly noised pose pass straight through and the DiT only adds what the noise hides.
-    # A token of `patch` frames squeezed through `hidden` units cannot carry white noise of patch * pose_dim
+    # "x0_wiener". A token of `patch` frames squeezed through `hidden` units cannot carry white noise of patch * pose_dim
     # values, so an eps-predicting DiT with temporal patches plateaus near noise MSE 1 (measured: 0.98 after
     # 30 steps on one repeated batch); motion itself is low-dimensional and passes the bottleneck.
     # "x0_wiener" (needs latent_dim): x0 = F + W_t(x_t), W_t the linear least-squares (Wiener) estimate of x0 from
@@ -151,7 +128,6 @@ class ModelConfig:
     # noise, jitter never), so the network F only learns what a linear filter cannot, and its loss is plain
     # x0 MSE (not EDM's F-target weighting, which asked F to predict white noise at light noise levels).
     prediction: str = "x0_wiener"
-    sigma_data: float = 0.5  # typical std of normalised motion, for the "x0_skip" preconditioning
     preset_name: str = field(default="custom", compare=False)
 
     def __post_init__(self):
@@ -185,7 +161,6 @@ class ModelConfig:
             ("root_joint", isinstance(self.root_joint, str) and bool(self.root_joint), "must be a joint name"),
             ("output_floor", self.output_floor >= 0, "must be >= 0"),
             ("style_dropout", 0.0 <= self.style_dropout < 1.0, "must be in [0, 1)"),
-            ("audio_dropout", 0.0 <= self.audio_dropout < 1.0, "must be in [0, 1)"),
             ("seed_prob", 0.0 <= self.seed_prob <= 1.0, "must be in [0, 1]"),
             ("schedule", self.schedule in ("linear", "cosine"), "must be 'linear' or 'cosine'"),
             ("beta_end", 0 < self.beta_start <= self.beta_end < 1, "need 0 < beta_start <= beta_end < 1"),
@@ -194,7 +169,6 @@ class ModelConfig:
             ("prediction", self.prediction != "x0_wiener" or self.latent_dim > 0, "'x0_wiener' needs latent_dim > 0"),
             ("style_prior", not self.style_prior or (self.prediction == "x0_wiener" and self.style_to_dit),
              "needs prediction 'x0_wiener' and style_to_dit"),
-            ("speech_prior", not self.speech_prior or self.prediction == "x0_wiener", "needs prediction 'x0_wiener'"),
             ("speech_envelope", not self.speech_envelope or self.prediction == "x0_wiener",
              "needs prediction 'x0_wiener'"),
             ("band_prior", not self.band_prior or self.latent_dim > 0, "needs latent_dim > 0"),
@@ -208,35 +182,33 @@ class ModelConfig:
     @property
     def audio_kinds(self) -> tuple[str, ...]:
         """The audio features this model reads, decided here only: the time stream's ("raw", or "energy" + "mel"),
-        the AST's ("fbank", the 100 fps Kaldi fbank, for the pretrained layout; else "mel"), and "mel" for beat events.
+        the AST's ("fbank", the 100 fps Kaldi fbank, for the pretrained layout; else "mel").
         Preparation, the dataset, the training step and generation all ask this."""
         kinds = ["raw"] if self.audio_input == "raw" else ["energy", "mel"]
         kinds.append("fbank" if self.ast_pretrained else "mel")
-        if self.beat_events:
-            kinds.append("mel")
-        return tuple(dict.fromkeys(kinds))
+        return tuple(kinds)
 
     @property
     def c_dim(self) -> int:
         """Width of the per-frame condition the DiT reads (see style_to_dit)."""
-        return self.d_cond + (self.style_width if self.style_to_dit else 0) + (BEAT_CHANNELS if self.beat_events else 0)
+        return self.d_cond + (self.style_width if self.style_to_dit else 0)
 
     @property
     def style_width(self) -> int:
         """Width of the style embedding the rest of the model reads: the VAE's d_style, plus the measured powers."""
         return self.d_style + (len(STYLE_LAGS) if self.style_measure else 0)
 
-    @property
-    def base_c_dim(self) -> int:
-        """Width of the condition before the beat channels (what condition() returns)."""
-        return self.c_dim - (BEAT_CHANNELS if self.beat_events else 0)
-
     def to_dict(self) -> dict:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
 
     @classmethod
     def from_dict(cls, d: dict) -> ModelConfig:
-        """Build from a dict (e.g. checkpoint JSON); unknown keys raise ConfigError naming the key."""
+        """Build from a dict (e.g. checkpoint JSON); unknown keys raise ConfigError naming the key. A removed switch
+        (REMOVED_KEYS) is accepted at its off value and refused, naming it, at any other."""
+        d = drop_removed(d, REMOVED_KEYS, "ModelConfig")
+        if d.get("prediction") == "x0_skip":
+            raise ConfigError("ModelConfig.prediction = 'x0_skip' was removed (it measured no better than "
+                              "'x0_wiener'); this model cannot be built by this version")
         known = {f.name for f in dataclasses.fields(cls)}
         for key in d:
             if key not in known:
@@ -245,10 +217,9 @@ class ModelConfig:
 
     # Keys that checkpoints written before they existed lack, with the value that rebuilds those models.
     ADDED_KEYS = {"latent_dim": 0, "basis_fit": "joint", "output_floor": 0.0, "style_to_dit": False,
-                  "style_prior": False, "speech_prior": False, "band_prior": False,
+                  "style_prior": False, "band_prior": False,
                   "band_axes": "pooled", "root_joint": "Spine2", "prior_rank": 0,
-                  "audio_dropout": 0.0, "speech_envelope": False, "beat_events": False,
-                  "style_measure": False}
+                  "speech_envelope": False, "style_measure": False}
 
     @classmethod
     def from_checkpoint_dict(cls, d: dict) -> ModelConfig:
@@ -258,7 +229,8 @@ class ModelConfig:
 
     @classmethod
     def preset(cls, name: str, **overrides) -> ModelConfig:
-        """'paper' (DiT hidden 1024, pretrained-AST layout), 'fast' (CPU-sized, the bundled model), 'tiny' (tests)."""
+        """'paper' (DiT hidden 1024, pretrained-AST layout), 'fast' (CPU-sized, the bundled model: the class
+        defaults), 'tiny' (tests)."""
         if name not in PRESETS:
             raise ConfigError(f"unknown model preset {name!r} (expected one of {', '.join(PRESETS)})")
         for key in overrides:
@@ -275,19 +247,37 @@ PRESETS: dict[str, dict] = {
         ast_hidden=768, ast_depth=12, ast_heads=12, d_audio=256, d_style=128, style_hidden=512, style_depth=4,
         style_heads=8, d_cond=512, fusion_hidden=512, fusion_self_layers=4, fusion_cross_layers=2, fusion_heads=8,
         style_tokens=8, hidden=1024, mlp_ratio=4.0, depth=8, heads=16, patch=2, frame_dim=512, max_frames=2048, window=240,
-        seed_frames=30, prediction="eps", latent_dim=0, style_to_dit=False, style_prior=False, speech_prior=False,
-        band_prior=False,
+        seed_frames=30, prediction="eps", latent_dim=0, style_to_dit=False, style_prior=False, band_prior=False,
+        prior_rank=0, speech_envelope=False, style_measure=False, dropout=0.1, beta_end=0.1,
     ),  # fmt: skip
-    # CPU-sized: see the class defaults (the fast preset is the default configuration).
+    # CPU-sized: the class defaults, the bundled model.
     "fast": dict(),
     "tiny": dict(
         audio_channels=(8, 16, 16, 32), audio_window=9, ast_frames=16, ast_hidden=32, ast_depth=1, ast_heads=2,
         d_audio=32, d_style=16, style_hidden=32, style_depth=1, style_heads=2, d_cond=32, fusion_hidden=32,
         fusion_self_layers=1, fusion_cross_layers=1, fusion_heads=2, style_tokens=2, hidden=64, depth=2, heads=2,
-        frame_dim=32, max_frames=256, window=32, seed_frames=8, latent_dim=0, prediction="x0_skip", style_prior=False,
-        speech_prior=False, band_prior=False,
+        frame_dim=32, max_frames=256, window=32, seed_frames=8, latent_dim=0, prediction="x0", style_prior=False,
+        band_prior=False, prior_rank=0, speech_envelope=False, style_measure=False, dropout=0.1, beta_end=0.1,
     ),  # fmt: skip
 }
+
+
+# Switches that were removed after they measured no better (docs/experiments.md), with their off value: a
+# checkpoint or config that names one at that value still builds; at any other value it is refused.
+REMOVED_KEYS = {"speech_prior": False, "beat_events": False, "audio_dropout": 0.0, "sigma_data": None}
+
+
+def drop_removed(d: dict, removed: dict, owner: str) -> dict:
+    """d without the keys of `removed` (name -> off value; None: any value is a no-op), or ConfigError naming the
+    first one set to something else."""
+    out = dict(d)
+    for key, off in removed.items():
+        if key in out:
+            value = out.pop(key)
+            if off is not None and value != off:
+                raise ConfigError(f"{owner}.{key} = {value!r}: this switch was removed (it measured no better); "
+                                  f"only {off!r} (off) can be read")
+    return out
 
 
 class GestureModel(nn.Module):
@@ -307,26 +297,15 @@ class GestureModel(nn.Module):
         self.dit = GestureDiT(
             cfg.pose_dim, cfg.c_dim, cfg.hidden, cfg.depth, cfg.heads, cfg.patch, cfg.frame_dim, cfg.mlp_ratio,
             cfg.dropout, cfg.pos_embed, cfg.max_frames, cfg.latent_dim, cfg.window, cfg.output_floor,
-            cfg.style_width if cfg.style_prior else 0, cfg.speech_prior, cfg.band_prior, cfg.prior_rank, cfg.speech_envelope,
+            cfg.style_width if cfg.style_prior else 0, cfg.band_prior, cfg.prior_rank, cfg.speech_envelope,
         )  # fmt: skip
         self.null_style = nn.Parameter(torch.zeros(cfg.style_width))
-        if cfg.beat_events:
-            self.beat_head = BeatHead(d_style=cfg.style_width)
-        if cfg.audio_dropout > 0:  # only then: checkpoints without it load strictly
-            self.null_audio = nn.Parameter(torch.zeros(cfg.d_audio))
         self.diffusion = GaussianDiffusion(cfg.diffusion_steps, cfg.beta_start, cfg.beta_end, cfg.schedule)
         self.initialize_weights()
 
     def initialize_weights(self):
-        """Components initialise themselves; the null style (and null audio) start as small random vectors."""
+        """Components initialise themselves; the null style starts as a small random vector."""
         nn.init.normal_(self.null_style, std=0.02)
-        if self.has_null_audio:
-            nn.init.normal_(self.null_audio, std=0.02)
-
-    @property
-    def has_null_audio(self) -> bool:
-        """Whether the model learned a null audio frame, which guidance on the speech needs."""
-        return self.cfg.audio_dropout > 0
 
     def fit_basis(self, windows: torch.Tensor, takes: torch.Tensor | None = None) -> float:
         """Fit the DiT's pose basis and spectra on normalised training windows (n, W, P), by cfg.basis_fit;
@@ -374,15 +353,6 @@ class GestureModel(nn.Module):
             return e
         return torch.where(drop.bool().view(-1, 1), self.null_style.to(e.dtype).expand_as(e), e)
 
-    def drop_audio(self, a: torch.Tensor, drop: torch.Tensor | None) -> torch.Tensor:
-        """Replace every frame of the rows of A (B, T, Da) where drop (B,) is True (all rows if drop is None) by the
-        learned null audio frame."""
-        if not self.has_null_audio:
-            raise ConfigError("this model was trained without audio dropout (ModelConfig.audio_dropout = 0), so it "
-                              "has no null audio to guide against")
-        null = self.null_audio.to(a.dtype).expand_as(a)
-        return null if drop is None else torch.where(drop.bool().view(-1, 1, 1), null, a)
-
     def condition(self, audio_emb: torch.Tensor, style_emb: torch.Tensor | None) -> torch.Tensor:
         """A (B,T,Da), e (B,Ds) or None (= null style, unconditional for CFG) -> c (B, T, cfg.c_dim)."""
         if style_emb is None:
@@ -397,20 +367,9 @@ class GestureModel(nn.Module):
         (a style schedule can move it within a window) -> (B, style_width)."""
         return c[..., self.cfg.d_cond : self.cfg.d_cond + self.cfg.style_width].mean(1)
 
-    def beat_logits(self, audio: dict[str, torch.Tensor], style: torch.Tensor) -> torch.Tensor:
-        """Stroke-end logits (B, T) for every frame of an audio dict (its normalised 'mel', B x T x bands) in a style
-        (e (B, style_width), or per frame (B, T, style_width))."""
-        return self.beat_head(onset_features(audio["mel"]), style)
-
-    def with_beats(self, c: torch.Tensor, channels: torch.Tensor) -> torch.Tensor:
-        """The DiT's condition: c (B, T, base_c_dim) with beat channels (B, T, BEAT_CHANNELS) appended
-        (models.beats.beat_channels of the events)."""
-        return torch.cat([c, channels.to(c.dtype)], dim=-1)
-
     def prior_inputs(self, c: torch.Tensor) -> tuple[torch.Tensor | None, torch.Tensor | None]:
         """(style, cond) for GestureDiT.wiener / prior_nll: what the configured priors read from c."""
-        speech = self.cfg.speech_prior or self.cfg.speech_envelope
-        return (self.style_of(c) if self.cfg.style_prior else None), (c if speech else None)
+        return (self.style_of(c) if self.cfg.style_prior else None), (c if self.cfg.speech_envelope else None)
 
     def denoise(self, x_t, t, c, seed=None, seed_mask=None, latent: bool = False) -> torch.Tensor:
         """eps_theta(x_t (B,T,P), t (B,), c (B,T,Dc), seed (B,T,P), seed_mask (B,T,1)) -> eps_hat (B,T,P)."""
@@ -422,23 +381,10 @@ class GestureModel(nn.Module):
         out = self.dit(x_t, t, c, seed, seed_mask, latent=latent)
         if self.cfg.prediction == "eps":
             return out, self.diffusion.predict_x0(x_t, t, out)
-        if self.cfg.prediction == "x0_skip":
-            c_skip, c_out, scale = self.preconditioning(t, x_t)
-            out = c_skip * x_t * scale + c_out * out
-        elif self.cfg.prediction == "x0_wiener":
+        if self.cfg.prediction == "x0_wiener":
             ab = self.diffusion.alphas_cumprod.to(x_t.device)[t.long()]
             out = out + self.dit.wiener(x_t, ab, *self.prior_inputs(c), latent=latent)
         return self.diffusion.predict_eps(x_t, t, out), out
-
-    def preconditioning(self, t, like) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """(c_skip, c_out, 1/sqrt(ab)) per sample, shaped to broadcast over `like` (B, T, P)."""
-        ab = self.diffusion.alphas_cumprod.to(like.device)[t.long()].to(like.dtype)
-        sigma2 = (1 - ab) / ab  # x_t / sqrt(ab) = x0 + sigma * eps
-        sd2 = self.cfg.sigma_data**2
-        c_skip = sd2 / (sigma2 + sd2)
-        c_out = (sigma2 * sd2 / (sigma2 + sd2)).sqrt()
-        shape = (-1,) + (1,) * (like.dim() - 1)
-        return c_skip.reshape(shape), c_out.reshape(shape), ab.rsqrt().reshape(shape)
 
     # -- training -----------------------------------------------------------------------------------------------
     def default_seed_mask(self, batch: int, n_frames: int, device, generator=None) -> torch.Tensor:
@@ -451,17 +397,14 @@ class GestureModel(nn.Module):
         """One diffusion training pass (the training loop's, training.train.TrainStep, and the tests').
 
         batch: 'x0' (B,T,P) normalised motion, 'audio' dict of (B, T + 2 audio_context, .) features (context frames
-        either side are encoded, then cut off), 'style' (B,Ts,P); optional 't' (B,), 'noise' (B,T,P), 'style_drop' and
-        'audio_drop' (B,) bool (else drawn at the configured rates in training mode), 'seed_mask' (B,T,1) (seed
-        values are x0's); with cfg.beat_events 'beats' (B,T), 1 at the target motion's stroke ends. Random draws in
-        this order: t, noise, style sample, style drop, audio drop, seed mask.
+        either side are encoded, then cut off), 'style' (B,Ts,P); optional 't' (B,), 'noise' (B,T,P), 'style_drop' (B,)
+        bool (else drawn at the configured rate in training mode), 'seed_mask' (B,T,1) (seed values are x0's).
+        Random draws in this order: t, noise, style sample, style drop, seed mask.
 
         Returns eps_hat, eps, x_t, t, x0_hat, x0, mu, logvar, style_drop, seed_mask, c (the condition),
         recon_weight (B,) = ab_t (losses on an eps-model's x0_hat should be weighted by it: x0_hat is
         (x_t - sqrt(1-ab) eps_hat)/sqrt(ab), and sqrt(ab_t) reaches ~1e-11 at t = 999 with the paper's schedule) and,
-        for a model with a conditioned prior, prior_nll (GestureDiT.prior_nll of x0); with beat_events beat_logits
-        (B,T) (the head's prediction from the speech and the style example, which the DiT does not see: it reads the
-        true beats) and beats.
+        for a model with a conditioned prior, prior_nll (GestureDiT.prior_nll of x0).
         """
         x0 = batch["x0"]
         b, n_frames, _ = x0.shape
@@ -477,21 +420,7 @@ class GestureModel(nn.Module):
         drop = batch.get("style_drop")
         if drop is None and self.training and self.cfg.style_dropout > 0:
             drop = torch.rand(b, device=x0.device) < self.cfg.style_dropout
-        audio_drop = batch.get("audio_drop")
-        if audio_drop is None and self.training and self.cfg.audio_dropout > 0:
-            audio_drop = torch.rand(b, device=x0.device) < self.cfg.audio_dropout
-        if audio_drop is not None:
-            a = self.drop_audio(a, audio_drop)
         c = self.condition(a, self.drop_style(e, drop))
-        beat_logits = None  # with beat_events: the head's prediction; the DiT reads the true beats
-        if self.cfg.beat_events:
-            if "beats" not in batch:
-                raise ConfigError("this model has beat_events: its training batches need 'beats' (B, T), the stroke "
-                                  "ends of the target motion (training.dataset.GestureWindows with beat_joints)")
-            # the style example's embedding (detached, and never the dropped null style): the head predicts the
-            # target's stroke ends from its speech and its style, and its loss shapes nothing but itself
-            beat_logits = self.beat_logits(batch["audio"], e.detach())[:, audio_context : audio_context + n_frames]
-            c = self.with_beats(c, beat_channels(batch["beats"].to(c.dtype)))
         seed_mask = batch.get("seed_mask")
         if seed_mask is None:
             seed_mask = self.default_seed_mask(b, n_frames, x0.device)
@@ -510,8 +439,6 @@ class GestureModel(nn.Module):
             "c": c,
             "recon_weight": self.diffusion.recon_weight(t),
         }
-        if beat_logits is not None:
-            out["beat_logits"], out["beats"] = beat_logits, batch["beats"]
         if self.has_prior:
             out["prior_nll"] = self.dit.prior_nll(x0, *self.prior_inputs(c))
         return out
@@ -519,7 +446,7 @@ class GestureModel(nn.Module):
     @property
     def has_prior(self) -> bool:
         """Whether the x0_wiener prior is conditioned (and so has a likelihood term to train)."""
-        return self.cfg.style_prior or self.cfg.speech_prior or self.cfg.speech_envelope
+        return self.cfg.style_prior or self.cfg.speech_envelope
 
     # -- sampling -----------------------------------------------------------------------------------------------
     def make_model_fn(self, c, c_uncond=None, guidance_scale: float = 1.0, seed=None, seed_mask=None):

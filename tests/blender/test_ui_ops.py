@@ -368,13 +368,6 @@ def short(): s.style_use_range, s.style_frame_start, s.style_frame_end = True, 1
 case("range_too_short", short, lambda: setattr(s, "style_use_range", False))
 def nock(): os.environ["SPEECH_GESTURES_CHECKPOINT"] = PARAMS["ckpt"] + ".nothere.safetensors"
 case("missing_checkpoint", nock, lambda: os.environ.__setitem__("SPEECH_GESTURES_CHECKPOINT", PARAMS["ckpt"]))
-def own_scale(name, value):  # the user's scale instead of the model's
-    s.use_model_guidance = value == 1.0
-    setattr(s, name, value)
-case("audio_guidance_without_null_audio", lambda: own_scale("audio_guidance", 2.0),
-     lambda: own_scale("audio_guidance", 1.0))
-case("beat_guidance_without_beat_events", lambda: own_scale("beat_guidance", 2.0),
-     lambda: own_scale("beat_guidance", 1.0))
 def label(): s.style_source = "LABEL"
 case("label_ok_check", label, lambda: setattr(s, "style_source", "ACTION"))
 
@@ -404,13 +397,13 @@ cases["subpanels"] = {p.bl_idname: [getattr(p, "bl_parent_id", None), sorted(get
                       for p in panels.classes}
 cases["no_tooltip"] = [p.identifier for p in properties.GESTURE_PG_settings.bl_rna.properties
                        if p.identifier not in ("rna_type", "name") and not p.description.strip()]
-s.beat_guidance, s.end_t, s.retime = 2.0, 30, 0.2
+s.guidance, s.end_t, s.retime = 2.0, 30, 0.2
 own = {}
 for use in (True, False):
     s.use_model_guidance = use
     kw = properties.keywords(s)
-    own[str(use)] = {"drawn": draw(), "keywords": kw["beat_guidance"], "end_t": kw["end_t"], "retime": kw["retime"]}
-s.use_model_guidance, s.beat_guidance, s.end_t, s.retime = True, 1.0, 0, 0.0
+    own[str(use)] = {"drawn": draw(), "keywords": kw["guidance"], "end_t": kw["end_t"], "retime": kw["retime"]}
+s.use_model_guidance, s.guidance, s.end_t, s.retime = True, 1.0, 0, 0.0
 cases["panel"] = own
 emit(cases)
 """
@@ -429,8 +422,6 @@ emit(cases)
         "range_outside": "outside",
         "range_too_short": "need at least 60",
         "missing_checkpoint": "nothere",
-        "audio_guidance_without_null_audio": "trained with audio dropout",
-        "beat_guidance_without_beat_events": "needs a model with beat events",
     }
     panel = out.pop("panel")
     # Blender's conventions: the sampling and guidance settings in sub-panels, collapsed; a tooltip on every field
@@ -443,7 +434,7 @@ emit(cases)
     assert on["keywords"] is None and off["keywords"] == 2.0  # None: generation takes the model's scale
     assert on["end_t"] is None and off["end_t"] == 30  # ... and its chain end
     assert on["retime"] is None and off["retime"] == pytest.approx(0.2)  # ... and its retiming
-    for name in ("guidance", "audio_guidance", "beat_guidance", "end_t", "retime"):  # greyed while the model's are used
+    for name in ("guidance", "end_t", "retime"):  # greyed while the model's are used
         assert on["drawn"][name][1] is False and off["drawn"][name][1] is True, name
     assert on["drawn"]["seed"][1] is True and on["drawn"]["steps"][1] is True
     assert set(out) == set(want) | {"label_ok_check"}
@@ -487,10 +478,10 @@ emit({"kind": sub.kind, "diff": float(np.abs(a.result[0].rotations - motions[0].
 def test_backend_constants_match_gesture_core():
     """backend repeats gesture_core values so the panel works without torch; they must agree."""
     from blender_addon import backend  # no bpy needed
-    from gesture_core.checkpoint import DEFAULT_CHECKPOINT, GUIDANCE_KEYS
+    from gesture_core.checkpoint import DEFAULT_CHECKPOINT
     from gesture_core.generate import MIN_STYLE_FRAMES, SAMPLERS
 
-    assert backend.default_checkpoint() == DEFAULT_CHECKPOINT and backend.GUIDANCE_KEYS == GUIDANCE_KEYS
+    assert backend.default_checkpoint() == DEFAULT_CHECKPOINT
     assert backend.STYLE_MIN_FRAMES == MIN_STYLE_FRAMES and backend.SAMPLERS == SAMPLERS
 
 
@@ -507,16 +498,16 @@ def test_the_panel_reads_labels_and_guidance_from_the_checkpoint_json(tmp_path):
     ckpt, *_ = make_tiny(tmp_path / "m.safetensors")
     sidecar = ckpt.with_suffix(".json")
     assert backend.checkpoint_labels(ckpt) == zeggs_labels()[:3]
-    assert backend.checkpoint_guidance(ckpt) == dict.fromkeys(backend.GUIDANCE_KEYS, 1.0)
+    assert backend.checkpoint_guidance(ckpt) == 1.0
     meta = json.loads(sidecar.read_text())
     sidecar.write_text(json.dumps({**meta, "labels": ["Calm"], "sampling": {"guidance": 2.0}}))
     st = sidecar.stat()
     os.utime(sidecar, ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))  # a later save, even on a coarse clock
     assert backend.checkpoint_labels(ckpt) == ["Calm"]
-    assert backend.checkpoint_guidance(ckpt)["guidance"] == 2.0
+    assert backend.checkpoint_guidance(ckpt) == 2.0
     sidecar.write_text("{broken")
     os.utime(sidecar, ns=(st.st_atime_ns, st.st_mtime_ns + 2 * 10**9))
-    assert backend.checkpoint_labels(ckpt) == [] and backend.checkpoint_guidance(ckpt)["guidance"] == 1.0
+    assert backend.checkpoint_labels(ckpt) == [] and backend.checkpoint_guidance(ckpt) == 1.0
     assert backend.checkpoint_labels(tmp_path / "absent.safetensors") == []
 
 
@@ -528,55 +519,15 @@ def test_job_files_round_trip(tmp_path):
 
     job = backend.Job(audio_path="a.wav", style=backend.StyleSource(motion=gesture_motion(70), name="take"),
                       blend=backend.StyleSource(label="calm", name="calm"), seeds=[4, 5], audio_offset=0.25,
-                      audio_duration=1.5, steps=7, guidance=2.0, audio_guidance=2.5, beat_guidance=1.5, end_t=40,
+                      audio_duration=1.5, steps=7, guidance=2.0, end_t=40,
                       retime=0.2, checkpoint="c.safetensors")  # fmt: skip
     back = backend.job_from_file(backend.job_to_files(job, tmp_path))
     assert back.seeds == [4, 5] and back.audio_offset == 0.25 and back.audio_duration == 1.5 and back.steps == 7
-    assert back.guidance == 2.0 and back.audio_guidance == 2.5 and back.beat_guidance == 1.5 and back.end_t == 40
+    assert back.guidance == 2.0 and back.end_t == 40
     assert back.retime == 0.2
     assert back.blend.label == "calm" and back.style.name == "take"
     assert np.array_equal(back.style.motion.rotations, job.style.motion.rotations)
     assert back.style.motion.skeleton.names == job.style.motion.skeleton.names
-
-
-def test_jobs_guide_on_beats_as_the_cli_does(tmp_path):
-    """The add-on's jobs (panel and batch) carry beat guidance to generation exactly as `gesture generate` does,
-    and refuse it, before any work, for a checkpoint without beat events."""
-    import soundfile as sf
-    from test_checkpoint import make_tiny
-    from test_cli import _frequent_beats
-    from test_generate import gesture_motion, speech_like
-
-    from blender_addon import backend
-    from gesture_core.errors import ConfigError
-    from gesture_core.generate import StyleSpec, generate
-
-    ckpt, *_ = make_tiny(tmp_path / "beats.safetensors", edit=_frequent_beats, beat_events=True)
-    plain, *_ = make_tiny(tmp_path / "plain.safetensors")
-    sf.write(tmp_path / "s.wav", speech_like(1.2), 16000)
-    style = gesture_motion(90)
-    job = backend.Job(audio_path=str(tmp_path / "s.wav"), style=backend.StyleSource(motion=style, name="take"),
-                      seeds=[3], steps=3, beat_guidance=3.0, checkpoint=str(ckpt))  # fmt: skip
-    got = backend.run_job(job)[0]
-    want = generate(str(tmp_path / "s.wav"), StyleSpec(clip=style), checkpoint=str(ckpt), seed=3, steps=3,
-                    beat_guidance=3.0)  # fmt: skip
-    np.testing.assert_allclose(got.rotations, want.rotations, atol=1e-6)
-    unguided = generate(str(tmp_path / "s.wav"), StyleSpec(clip=style), checkpoint=str(ckpt), seed=3, steps=3)
-    assert np.abs(got.rotations - unguided.rotations).max() > 1e-4
-    backend.check_beat_guidance(ckpt, 3.0)
-    backend.check_beat_guidance(plain, 1.0)
-    backend.check_beat_guidance(plain, None)  # the model's own scale
-    with pytest.raises(ConfigError, match="beat events"):
-        backend.check_beat_guidance(plain, 2.0)
-    # a job that leaves the scale to the model (the panel's Model's Guidance, batch without the flag) gets the
-    # checkpoint's recommended one; the panel reads it from the JSON without torch
-    rec, *_ = make_tiny(tmp_path / "rec.safetensors", edit=_frequent_beats, sampling={"beat_guidance": 3.0},
-                        beat_events=True)
-    job.checkpoint, job.beat_guidance = str(rec), None
-    np.testing.assert_allclose(backend.run_job(job)[0].rotations, want.rotations, atol=1e-6)
-    assert backend.checkpoint_guidance(rec) == {"guidance": 1.0, "audio_guidance": 1.0, "beat_guidance": 3.0}
-    assert backend.checkpoint_guidance(plain) == dict.fromkeys(backend.GUIDANCE_KEYS, 1.0)
-    assert backend.checkpoint_guidance(tmp_path / "absent.safetensors") == dict.fromkeys(backend.GUIDANCE_KEYS, 1.0)
 
 
 # setting: (the checkpoint's recommendation, a value it refuses and the message, the panel's text of the model's)
@@ -623,4 +574,4 @@ def test_jobs_end_the_chain_and_retime_as_asked_or_as_the_model_recommends(tmp_p
     assert read(ckpt) == value and read(plain) == 0 and read(tmp_path / "absent.safetensors") == 0
     shown = _guidance_text(backend.checkpoint_guidance(ckpt), backend.checkpoint_end_t(ckpt), backend.checkpoint_retime(ckpt))
     assert shown == text
-    assert _guidance_text({"guidance": 1.5, "audio_guidance": 1.0, "beat_guidance": 1.0}, 0, 0.0) == "style 1.5"
+    assert _guidance_text(1.5, 0, 0.0) == "style 1.5" and _guidance_text(1.0, 0, 0.0) == "off"
