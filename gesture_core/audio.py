@@ -344,6 +344,34 @@ def _features(wave16: np.ndarray, n_frames: int, fps: float, duration: float) ->
     )
 
 
+def silence(kind: str, dim: int) -> np.ndarray:
+    """The (dim,) feature values of silence for a kind: what frames past the ends of a clip or take read."""
+    import math
+
+    if kind == "mel":
+        return np.full(dim, math.log(MEL_FLOOR), np.float32)
+    if kind == "energy":
+        return np.full(dim, math.log(ENERGY_FLOOR), np.float32)
+    if kind == "mel_energy":
+        return np.array([math.log(ENERGY_FLOOR)] + [math.log(MEL_FLOOR)] * (dim - 1), np.float32)
+    if kind == "mfcc":
+        return mfcc_from_log_mel(np.full((1, N_MELS), math.log(MEL_FLOOR), np.float32))[0]
+    return np.zeros(dim, np.float32)
+
+
+def window_features(wave: np.ndarray, a: int, b: int, kinds, fps: float = FPS) -> dict[str, np.ndarray]:
+    """{kind: (b - a, dim)} features of frames a..b-1 of a 16 kHz waveform (frames outside it hear silence), computed
+    for those frames only, so a long clip is never analysed at once; "fbank" is fbank_window's."""
+    centres = np.floor(np.arange(a, b, dtype=np.float64) * (SAMPLE_RATE / fps) + 0.5).astype(np.int64)
+    mel = log_mel_frames(wave, centres)
+    feats = AudioFeatures(mel=mel, energy=log_rms_frames(wave, centres), mfcc=mfcc_from_log_mel(mel),
+                          raw=raw_frames(wave, centres))
+    out = {k: feats.as_array(k) for k in kinds if k != "fbank"}
+    if "fbank" in kinds:
+        out["fbank"] = fbank_window(wave, a, b)
+    return out
+
+
 def compute_features(wave, sr: int = SAMPLE_RATE, fps: float = FPS, n_frames: int | None = None) -> AudioFeatures:
     """Features of a waveform (any rate; resampled to 16 kHz first).
 

@@ -42,7 +42,7 @@ import torch
 
 from . import audio as audio_mod
 from . import rhythm
-from .diffusion import check_end_t
+from .diffusion import SAMPLERS, check_end_t
 from .diffusion import guidance as guide
 from .errors import Cancelled, ConfigError, SkeletonError
 from .motion import Motion
@@ -53,7 +53,6 @@ MIN_STYLE_FRAMES = 60  # one second: shorter examples carry too little of a styl
 MAX_STYLE_SECONDS = 60  # longer examples are cut: a minute shows a style, and memory stays bounded at any frame rate
 AUDIO_CONTEXT = 30  # frames of audio context either side of a window (0.5 s)
 SCHEDULE_ANCHOR = 8  # frames between exactly fused style embeddings inside a schedule transition
-SAMPLERS = ("ddpm", "ddim", "dpmpp")
 # Frames consecutive windows share (0.67 s). Measured on the bundled model (6 clips of 8 s, 20-frame blocks): with
 # 20 shared frames the fastest block of head motion was 2.7 cm/s (median 1.6; ground truth 1.7 and 1.3), with 40
 # 2.0 (1.5), with 80 no better (2.1); 40 costs 1.17x the windows of 20.
@@ -273,42 +272,19 @@ class _AudioSource:
                     continue
                 arr = self.features.as_array(k)
                 lo, hi = max(a, 0), min(b, arr.shape[0])
-                silent = self._silence(k, arr.shape[1])
+                silent = audio_mod.silence(k, arr.shape[1])
                 win = np.broadcast_to(silent, (b - a, arr.shape[1])).copy()
                 if hi > lo:
                     win[lo - a : hi - a] = arr[lo:hi]
                 out[k] = win
             return out
-        centres = np.floor(np.arange(a, b, dtype=np.float64) * (audio_mod.SAMPLE_RATE / FPS) + 0.5).astype(np.int64)
-        mel = audio_mod.log_mel_frames(self.wave, centres)
-        feats = audio_mod.AudioFeatures(
-            mel=mel,
-            energy=audio_mod.log_rms_frames(self.wave, centres),
-            mfcc=audio_mod.mfcc_from_log_mel(mel),
-            raw=audio_mod.raw_frames(self.wave, centres),
-        )
-        out = {k: feats.as_array(k) for k in self.kinds if k != "fbank"}
-        if "fbank" in self.kinds:
-            out["fbank"] = audio_mod.fbank_window(self.wave, a, b)
-        return out
+        return audio_mod.window_features(self.wave, a, b, self.kinds, FPS)
 
     def log_mel(self) -> np.ndarray:
         """(F, n_mels) log-mel of the whole clip at 60 fps: what the speech's onsets are found in (rhythm)."""
         if self.features is not None:
             return np.asarray(self.features.mel)
         return audio_mod.log_mel_frames(self.wave, audio_mod.frame_centres(self.n_frames))
-
-    @staticmethod
-    def _silence(kind: str, dim: int) -> np.ndarray:
-        if kind == "mel":
-            return np.full(dim, math.log(audio_mod.MEL_FLOOR), np.float32)
-        if kind == "energy":
-            return np.full(dim, math.log(audio_mod.ENERGY_FLOOR), np.float32)
-        if kind == "mel_energy":
-            return np.array([math.log(audio_mod.ENERGY_FLOOR)] + [math.log(audio_mod.MEL_FLOOR)] * (dim - 1), np.float32)
-        if kind == "mfcc":
-            return audio_mod.mfcc_from_log_mel(np.full((1, audio_mod.N_MELS), math.log(audio_mod.MEL_FLOOR), np.float32))[0]
-        return np.zeros(dim, np.float32)
 
 
 # ----------------------------------------------------------------------------------------- generation

@@ -452,3 +452,18 @@ def test_fbank_window_is_the_whole_clip_fbank_cut_on_its_grid():
     before = A.fbank_window(wave, -60, 0)  # a second before the clip: silence, except the frames that reach into it
     np.testing.assert_allclose(before[:-2], np.broadcast_to(silent, before[:-2].shape))
     assert not np.allclose(before[-1], silent)
+
+
+def test_window_features_past_the_end_hear_the_silence_that_padding_uses():
+    """Frames whose analysis window lies wholly past the waveform read exactly silence(kind), the value the dataset
+    and generation pad with, and frames inside it match the whole clip's features."""
+    from gesture_core.audio import compute_features, silence, window_features
+
+    wave = (0.2 * np.sin(2 * np.pi * 220 * np.arange(16000) / 16000)).astype(np.float32)
+    full = compute_features(wave)
+    out = window_features(wave, full.n_frames - 20, full.n_frames + 20, ("mel", "energy"))
+    for kind in ("mel", "energy"):
+        arr = out[kind]
+        assert arr.shape[0] == 40
+        np.testing.assert_allclose(arr[:15], full.as_array(kind)[-20:-5], atol=1e-4)
+        np.testing.assert_array_equal(arr[-10:], np.broadcast_to(silence(kind, arr.shape[1]), (10, arr.shape[1])))

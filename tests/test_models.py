@@ -13,7 +13,8 @@ from gesture_core.models import (
     TimeDomainStream,
     kl_divergence,
 )
-from gesture_core.models.dit import DiTBlock, blocked
+from gesture_core.models.dit import DiTBlock
+from gesture_core.models.layers import blocked
 from gesture_core.models.style_encoder import StyleEncoder
 
 
@@ -425,7 +426,7 @@ def test_block_basis_keeps_frame_rate_noise_out_of_the_rotations():
 def test_output_filter_removes_frequencies_the_data_never_hold():
     """output_floor: the network's output keeps the frequencies the fitted spectra hold and loses the others,
     so even an untrained or wrong network cannot add frame-rate jitter to x0_hat."""
-    from gesture_core.models.dit import dct_matrix
+    from gesture_core.models.prior import dct_matrix
 
     torch.manual_seed(0)
     outs = {}
@@ -502,7 +503,7 @@ def test_style_prior_gives_the_wiener_estimate_each_styles_posture_and_energy():
     """style_prior: the built-in estimate uses a prior conditioned on style. Zero-initialised it is the marginal
     filter; once it reads a style as 'still, hands raised', heavy noise maps to that posture instead of to
     motion of the average amplitude, and training reaches the prior through the loss."""
-    from gesture_core.models.dit import PRIOR_RATE
+    from gesture_core.models.prior import PRIOR_RATE
 
     torch.manual_seed(0)
     cfg = ModelConfig.preset("tiny", prediction="x0_wiener", latent_dim=8, beta_end=0.02, style_prior=True)
@@ -644,14 +645,15 @@ def test_band_prior_keeps_the_correlation_between_directions():
     """band_prior: the Wiener estimate is the least-squares one for a prior with the directions' covariance kept per
     band; it denoises held-out data better than the independent-directions prior, and it does not put slow motion
     into the fast-only feature; the fitted rotations travel in the state dict."""
-    from gesture_core.models.dit import GestureDiT, dct_matrix
+    from gesture_core.models.dit import GestureDiT
+    from gesture_core.models.prior import dct_matrix
 
     w = 64
     x = _two_speed_windows(600, w, seed=0)
     dits = {}
     for band in (False, True):
         torch.manual_seed(0)
-        dits[band] = GestureDiT(3, 4, hidden=16, depth=1, heads=2, patch=4, frame_dim=8, latent_dim=2, psd_frames=w,
+        dits[band] = GestureDiT(pose_dim=3, cond_dim=4, hidden=16, depth=1, heads=2, patch=4, frame_dim=8, latent_dim=2, psd_frames=w,
                                 band_prior=band).eval()
         dits[band].fit_basis(x[:500])
     test, ab = x[500:], torch.full((100,), 0.3)
@@ -664,7 +666,7 @@ def test_band_prior_keeps_the_correlation_between_directions():
     assert leak[True] < 0.3 * leak[False] and leak[True] < 3 * truth + 1e-3, (leak, truth)
     state = dits[True].state_dict()
     assert "band_rot" in state and "band_rot" not in dits[False].state_dict()
-    again = GestureDiT(3, 4, hidden=16, depth=1, heads=2, patch=4, frame_dim=8, latent_dim=2, psd_frames=w,
+    again = GestureDiT(pose_dim=3, cond_dim=4, hidden=16, depth=1, heads=2, patch=4, frame_dim=8, latent_dim=2, psd_frames=w,
                        band_prior=True).eval()
     again.load_state_dict(state)
     assert torch.equal(again.wiener(x_t, ab), dits[True].wiener(x_t, ab))
@@ -686,14 +688,15 @@ def test_band_axes_around_each_take_keep_the_posture_apart_from_the_arms():
     """band_axes 'take': the lowest band's axes are fitted on the spread around each take's mean, so a prior that
     holds the take's mean (as the style prior does) and a variance per axis keeps the posture as steady as the
     data do; with pooled axes the arms' spread leaks into the posture."""
-    from gesture_core.models.dit import GestureDiT, dct_matrix
+    from gesture_core.models.dit import GestureDiT
+    from gesture_core.models.prior import dct_matrix
 
     w = 16
     x, takes = _posture_takes(80, 10, w, seed=0)
     x_test, takes_test = _posture_takes(40, 10, w, seed=1)
     drift = {}
     for kind in ("take", "pooled"):
-        dit = GestureDiT(2, 4, hidden=16, depth=1, heads=2, patch=4, frame_dim=8, latent_dim=2, psd_frames=w,
+        dit = GestureDiT(pose_dim=2, cond_dim=4, hidden=16, depth=1, heads=2, patch=4, frame_dim=8, latent_dim=2, psd_frames=w,
                          band_prior=True).eval()
         dit.fit_basis(x, takes=takes if kind == "take" else None)
         axes = dit.band_rot[0]  # (k, k) columns: the axes of the DC coefficient
@@ -711,7 +714,7 @@ def _factored_dit(k, w, rank, style_dim=3, seed=0):
     from gesture_core.models.dit import GestureDiT
 
     torch.manual_seed(seed)
-    return GestureDiT(k, 4, hidden=16, depth=1, heads=2, patch=4, frame_dim=8, latent_dim=k, psd_frames=w,
+    return GestureDiT(pose_dim=k, cond_dim=4, hidden=16, depth=1, heads=2, patch=4, frame_dim=8, latent_dim=k, psd_frames=w,
                       style_dim=style_dim, band_prior=True, prior_rank=rank).eval()
 
 

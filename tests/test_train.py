@@ -267,8 +267,8 @@ def test_ddp_two_cpu_ranks_stay_in_sync(prepared_dir, tmp_path):
 def test_pose_basis_band_axes_are_fitted_around_each_take(prepared_dir):
     """band_axes 'take': fit_pose_basis gives the fit each window's take, so on the lowest band's axes the windows'
     spread around their take's mean is uncorrelated between axes; with 'pooled' it is not."""
-    from gesture_core.models.dit import dct_matrix
     from gesture_core.models.gesture_model import GestureModel, ModelConfig
+    from gesture_core.models.prior import dct_matrix
     from training.dataset import GestureWindows
     from training.train import fit_pose_basis
 

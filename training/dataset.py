@@ -78,17 +78,6 @@ def load_audio_stats(root) -> dict:
         return {k: FeatureStats(z[f"{k}.mean"], z[f"{k}.std"]) for k in kinds}
 
 
-def silence(kind: str, dim: int) -> np.ndarray:
-    """Feature values of silence, used past the ends of a take (as generation does past the ends of a clip)."""
-    import math
-
-    if kind == "mel":
-        return np.full(dim, math.log(gaudio.MEL_FLOOR), np.float32)
-    if kind == "energy":
-        return np.full(dim, math.log(gaudio.ENERGY_FLOOR), np.float32)
-    return np.zeros(dim, np.float32)
-
-
 class GestureWindows(Dataset):
     """Windows of one split of a prepared corpus; see the module docstring for the item layout."""
 
@@ -114,7 +103,7 @@ class GestureWindows(Dataset):
         self.audio = {k: np.load(self.root / f"{k}.npy", mmap_mode="r") for k in self.audio_kinds if k != "fbank"}
         self.wave = np.load(self.root / "wave.npy", mmap_mode="r") if "fbank" in self.audio_kinds else None
         self.audio_stats = load_audio_stats(self.root) if normalize_audio else {}
-        self._silence = {k: silence(k, a.shape[1]) for k, a in self.audio.items()}
+        self._silence = {k: gaudio.silence(k, a.shape[1]) for k, a in self.audio.items()}
         self.mean = np.asarray(self.stats.mean, dtype=np.float32)
         self.std = np.asarray(self.stats.std, dtype=np.float32)
         self.takes = [t for t in self.index["takes"] if t["split"] == split and t["end"] - t["start"] >= self.window]

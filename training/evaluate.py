@@ -31,6 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
+from gesture_core.diffusion import SAMPLERS
 from gesture_core.errors import ConfigError, GestureError
 from training import metrics
 
@@ -725,7 +726,7 @@ def main(argv=None) -> int:
     ap.add_argument("--seconds", type=float, default=10.0, help="length of each test segment")
     ap.add_argument("--max-clips", type=int, default=None)
     ap.add_argument("--seeds", type=int, default=3, help="samples per clip for the diversity score")
-    ap.add_argument("--sampler", default="dpmpp", choices=("ddpm", "ddim", "dpmpp"))
+    ap.add_argument("--sampler", default="dpmpp", choices=SAMPLERS)
     ap.add_argument("--steps", type=int, default=None)
     ap.add_argument("--guidance", type=float, default=None,
                     help="classifier-free guidance on style (default: the checkpoint's, as gesture generate's)")

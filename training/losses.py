@@ -57,7 +57,7 @@ class LossWeights:
     # drifted to std 0.81 by step 2,000 (the denoiser gives the log-variance little gradient, and Adam turns the
     # KL's tiny one into full-size steps) while label means differ by ~0.5: the sampled style was mostly noise
     kl_free_bits: float = 0.0
-    # weight of the conditioned prior's likelihood (GestureDiT.prior_nll; ModelConfig.style_prior / speech_envelope)
+    # weight of the conditioned prior's likelihood (SpectralPrior.prior_nll; ModelConfig.style_prior / speech_envelope)
     prior: float = 0.1
     world_scale: float = 0.05  # cm -> loss units (a 20 cm world error counts like 1 std of a feature)
     recon_min_abar: float = 1e-3
@@ -148,7 +148,7 @@ def total_loss(eps_hat, eps, x0_hat, x0, alpha_bar_t, score_mask, recon: ReconLo
     x0-predicting model (ModelConfig.prediction = "x0") the caller passes (x0_hat, x0) as the first pair, so
     the "noise" term is the MSE of the clean sample, and alpha_bar_t = 1;
     score_mask (B, T) 1 on frames the model generates (0 on seed frames); mu/logvar of the style VAE;
-    prior_nll the conditioned prior's likelihood term (GestureDiT.prior_nll), when the model has one.
+    prior_nll the conditioned prior's likelihood term (SpectralPrior.prior_nll), when the model has one.
     """
     w = recon.w
     m = score_mask.to(eps.dtype)

@@ -27,7 +27,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from gesture_core.errors import CheckpointError
-from gesture_core.models.dit import TransformerBlock
+from gesture_core.models.layers import TransformerBlock
 
 HF_PREFIX = "audio_spectrogram_transformer."
 

@@ -15,7 +15,7 @@ from __future__ import annotations
 import torch
 import torch.nn as nn
 
-from gesture_core.models.dit import Attention, Mlp, TransformerBlock, blocked, sincos_1d
+from gesture_core.models.layers import Attention, Mlp, TransformerBlock, blocked, sincos_1d
 
 
 class CrossLayer(nn.Module):

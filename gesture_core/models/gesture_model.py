@@ -68,13 +68,13 @@ class ModelConfig:
     # means hold 39% of the pose variance, and generated clips had one style's speed and height whatever the example
     style_to_dit: bool = True
     # True (needs x0_wiener and style_to_dit): the Wiener estimate uses a Gaussian prior conditioned on style, a
-    # mean posture and per-band spectrum gains read linearly from e (GestureDiT.prior_terms), instead of the one
+    # mean posture and per-band spectrum gains read linearly from e (SpectralPrior.prior_terms), instead of the one
     # spectrum fitted over every style. Why: with the marginal spectrum the filter turns noise into motion of the
     # average amplitude, and the network must learn to cancel it; measured on the bundled model without it,
     # generated hands moved at 13-24 cm/s in every style, also where the example's move at 2-7 cm/s
     style_prior: bool = True
     # True (needs x0_wiener): the prior's amplitude also follows c_t in time, per latent direction (x0 = mean + g_t * y,
-    # GestureDiT.prior_envelope), fitted by the prior's likelihood, so the built-in estimate can rest where the speech
+    # SpectralPrior.prior_envelope), fitted by the prior's likelihood, so the built-in estimate can rest where the speech
     # stops and move where it speaks, instead of the stationary prior's even wandering (docs/design.md)
     speech_envelope: bool = True
     # True: the style embedding also carries the example's measured motion power (GestureModel.measure_style: log
@@ -83,14 +83,14 @@ class ModelConfig:
     # instead of being encoded near the nearest one
     style_measure: bool = True
     # True (needs latent_dim): the x0_wiener prior is Gaussian with the covariance across basis directions kept per
-    # frequency band (GestureDiT.fit_basis's band_prior), not independent directions: what keeps the spine, head
+    # frequency band (SpectralPrior.fit_basis's band_prior), not independent directions: what keeps the spine, head
     # and planted feet still in the data is a correlation between directions that the independent prior drops
     band_prior: bool = True
     # with band_prior: "take" fits each band's axes on the coefficients around their take's mean (the variation the
-    # style prior leaves), "pooled" around zero over all windows (GestureDiT.fit_basis's takes)
+    # style prior leaves), "pooled" around zero over all windows (SpectralPrior.fit_basis's takes)
     band_axes: str = "take"
     # > 0 (needs style_prior and band_prior): the style prior also reads a rank-r correlation between each band's
-    # axes from e (GestureDiT.prior_terms): what one-handed gesturing needs, which per-axis gains cannot give.
+    # axes from e (SpectralPrior.prior_terms): what one-handed gesturing needs, which per-axis gains cannot give.
     prior_rank: int = 4
     # DiT
     hidden: int = 240
@@ -100,9 +100,9 @@ class ModelConfig:
     patch: int = 4  # frames per token
     frame_dim: int = 96  # per-frame bottleneck before patchify / after unpatchify
     latent_dim: int = 160  # > 0: the DiT works on this many principal coordinates of the pose (GestureDiT)
-    basis_fit: str = "block"  # "block": each basis direction within one feature group (GestureDiT.fit_basis); "joint"
+    basis_fit: str = "block"  # "block": each basis direction within one feature group (SpectralPrior.fit_basis); "joint"
     # > 0: the DiT's output is kept out of DCT frequencies whose fitted power is far below this (normalised
-    # units; 1e-4 = the noise variance at t = 0), see GestureDiT.output_filter; 0 = off
+    # units; 1e-4 = the noise variance at t = 0), see SpectralPrior.output_filter; 0 = off
     output_floor: float = 1e-4
     pos_embed: str = "sin"  # "sin" (any length) or "learned" (up to max_frames)
     max_frames: int = 1024
@@ -295,9 +295,11 @@ class GestureModel(nn.Module):
             cfg.fusion_cross_layers, cfg.fusion_heads, cfg.style_tokens, cfg.window, cfg.dropout,
         )  # fmt: skip
         self.dit = GestureDiT(
-            cfg.pose_dim, cfg.c_dim, cfg.hidden, cfg.depth, cfg.heads, cfg.patch, cfg.frame_dim, cfg.mlp_ratio,
-            cfg.dropout, cfg.pos_embed, cfg.max_frames, cfg.latent_dim, cfg.window, cfg.output_floor,
-            cfg.style_width if cfg.style_prior else 0, cfg.band_prior, cfg.prior_rank, cfg.speech_envelope,
+            pose_dim=cfg.pose_dim, cond_dim=cfg.c_dim, hidden=cfg.hidden, depth=cfg.depth, heads=cfg.heads,
+            patch=cfg.patch, frame_dim=cfg.frame_dim, mlp_ratio=cfg.mlp_ratio, dropout=cfg.dropout,
+            pos_embed=cfg.pos_embed, max_frames=cfg.max_frames, latent_dim=cfg.latent_dim, psd_frames=cfg.window,
+            output_floor=cfg.output_floor, style_dim=cfg.style_width if cfg.style_prior else 0,
+            band_prior=cfg.band_prior, prior_rank=cfg.prior_rank, speech_envelope=cfg.speech_envelope,
         )  # fmt: skip
         self.null_style = nn.Parameter(torch.zeros(cfg.style_width))
         self.diffusion = GaussianDiffusion(cfg.diffusion_steps, cfg.beta_start, cfg.beta_end, cfg.schedule)
@@ -368,7 +370,7 @@ class GestureModel(nn.Module):
         return c[..., self.cfg.d_cond : self.cfg.d_cond + self.cfg.style_width].mean(1)
 
     def prior_inputs(self, c: torch.Tensor) -> tuple[torch.Tensor | None, torch.Tensor | None]:
-        """(style, cond) for GestureDiT.wiener / prior_nll: what the configured priors read from c."""
+        """(style, cond) for SpectralPrior.wiener / prior_nll: what the configured priors read from c."""
         return (self.style_of(c) if self.cfg.style_prior else None), (c if self.cfg.speech_envelope else None)
 
     def denoise(self, x_t, t, c, seed=None, seed_mask=None, latent: bool = False) -> torch.Tensor:
@@ -404,7 +406,7 @@ class GestureModel(nn.Module):
         Returns eps_hat, eps, x_t, t, x0_hat, x0, mu, logvar, style_drop, seed_mask, c (the condition),
         recon_weight (B,) = ab_t (losses on an eps-model's x0_hat should be weighted by it: x0_hat is
         (x_t - sqrt(1-ab) eps_hat)/sqrt(ab), and sqrt(ab_t) reaches ~1e-11 at t = 999 with the paper's schedule) and,
-        for a model with a conditioned prior, prior_nll (GestureDiT.prior_nll of x0).
+        for a model with a conditioned prior, prior_nll (SpectralPrior.prior_nll of x0).
         """
         x0 = batch["x0"]
         b, n_frames, _ = x0.shape

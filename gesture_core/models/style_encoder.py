@@ -10,7 +10,7 @@ from __future__ import annotations
 import torch
 import torch.nn as nn
 
-from gesture_core.models.dit import TransformerBlock, blocked, sincos_1d
+from gesture_core.models.layers import TransformerBlock, blocked, sincos_1d
 
 INIT_LOGVAR = -4.0  # posterior std e^-2 = 0.14 at initialisation
 
