@@ -132,10 +132,19 @@ def test_seed_determinism_and_difference(tiny, style_clip):
     assert np.abs(a.features - c.features).mean() > 1e-2
 
 
-@pytest.mark.parametrize("sampler,steps", [("ddpm", 6), ("ddim", 5), ("dpmpp", 4)])
-def test_samplers_run(tiny, sampler, steps):
-    r = _gen(tiny, speech_like(0.5), StyleSpec(label=tiny.labels[0]), sampler=sampler, steps=steps)
-    assert r.motion.n_frames == 30 and np.isfinite(r.features).all()
+def test_every_sampler_is_seeded_and_the_ode_samplers_agree(tiny):
+    """Each sampler gives the same motion for the same seed; DDIM (eta 0) and DPM-Solver++ solve the same probability
+    flow ODE from the same initial noise, so with enough steps they land far closer to each other than to a sample
+    from another seed."""
+    wave, style = speech_like(0.5), StyleSpec(label=tiny.labels[0])
+    runs = {}
+    for sampler, steps in (("ddpm", 6), ("ddim", 40), ("dpmpp", 40)):
+        a = _gen(tiny, wave, style, sampler=sampler, steps=steps, seed=5).features
+        np.testing.assert_array_equal(a, _gen(tiny, wave, style, sampler=sampler, steps=steps, seed=5).features)
+        runs[sampler] = a
+    other = _gen(tiny, wave, style, sampler="dpmpp", steps=40, seed=6).features
+    gap, spread = np.abs(runs["ddim"] - runs["dpmpp"]).mean(), np.abs(other - runs["dpmpp"]).mean()
+    assert gap < 0.2 * spread, (gap, spread)
 
 
 def test_bad_sampler_and_steps(tiny):
@@ -272,9 +281,18 @@ def test_style_example_is_read_with_the_models_root_joint(tmp_path):
         assert torch.allclose(got, want[root], atol=1e-5), root
 
 
-def test_style_clip_at_other_frame_rate_is_resampled(tiny):
-    m30 = gesture_motion(60)
-    m30 = Motion(m30.skeleton, 30, m30.positions, m30.rotations)
+def test_style_clip_at_other_frame_rate_is_resampled_to_the_same_motion(tiny):
+    """A 30 fps example of a 1.5 Hz swing is read as 60 fps with the swing still at 1.5 Hz (the 60 fps original,
+    within the interpolation error), and generation accepts it."""
+    from gesture_core.generate import load_style_motion
+
+    m60 = gesture_motion(241)
+    m30 = Motion(m60.skeleton, 30, m60.positions[::2], m60.rotations[::2])
+    got = load_style_motion(m30, skeleton=m60.skeleton)
+    assert got.fps == 60 and got.n_frames == 241
+    assert np.abs(got.rotations - m60.rotations).max() < 0.02
+    slow = Motion(m60.skeleton, 60, m30.positions, m30.rotations)  # the same frames read at the wrong rate
+    assert np.abs(load_style_motion(slow, skeleton=m60.skeleton).rotations[:121] - m60.rotations[:121]).max() > 0.1
     r = _gen(tiny, speech_like(0.5), StyleSpec(clip=m30), temperature=0.0)
     assert np.isfinite(r.features).all()
 
