@@ -469,3 +469,26 @@ def write_bvh_pieces(pieces, path, skeleton, n_frames: int, fps: float, channels
     if written != n_frames:
         raise ValueError(f"write_bvh_pieces: {written} frames written, {n_frames} announced")
     return written
+
+
+def splice_bvh(kept_path, part: Motion, start: int, path) -> None:
+    """Write the BVH at kept_path to `path` with its frames start..start + part.n_frames - 1 replaced by `part`'s,
+    every other line copied as it was (the kept frames stay the same text, not a re-rounded copy). `part` must be on
+    the kept file's skeleton, joint for joint; ValueError otherwise."""
+    kept = read_bvh(kept_path)
+    if kept.skeleton.names != part.skeleton.names:
+        raise ValueError("splice_bvh: the new frames are not on the kept take's skeleton, joint for joint")
+    with open(os.fspath(kept_path), encoding="utf-8", newline="") as f:
+        lines = f.read().splitlines(keepends=True)
+    at = next(i for i, ln in enumerate(lines) if ln.strip().lower().startswith("frame time"))
+    rows = [ln for ln in lines[at + 1 :] if ln.strip()]
+    if len(rows) != kept.n_frames or not 0 <= start <= start + part.n_frames <= len(rows):
+        raise ValueError(f"splice_bvh: frames {start}..{start + part.n_frames} do not lie in the take's {len(rows)}")
+    newline = "\r\n" if lines[at].endswith("\r\n") else "\n"
+    new = [r + newline for r in _rows(part, _checked_channels(kept.skeleton, None)).splitlines()]
+    rows[start : start + part.n_frames] = new
+    if rows and not rows[-1].endswith(("\n", "\r")):
+        rows[-1] += newline
+    with open(os.fspath(path), "w", encoding="utf-8", newline="") as f:
+        f.write("".join(lines[: at + 1]) + "".join(rows))
+

@@ -80,6 +80,8 @@ class Job:
     retime: float | None = None  # None: the checkpoint's (0, off, where it names none)
     temperature: float = 1.0
     first_pose: str | None = None
+    keep: str | None = None  # a take to keep, regenerating only frames regenerate[0]..regenerate[1]-1 of it
+    regenerate: tuple[int, int] | None = None
     csv: str = ""  # the batch CSV the row comes from
 
     @property
@@ -121,6 +123,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "warp; 0 = off, at most 0.5; default: the model's, see gesture info)")
     g.add_argument("--temperature", type=float, default=1.0, help="style posterior temperature (0 = mean)")
     g.add_argument("--first-pose", help="BVH whose first frame is the starting pose")
+    g.add_argument("--keep", metavar="TAKE.bvh", help="a generated take to keep: only the --regenerate frames are made "
+                   "anew (another --seed or style), every other frame is written exactly as it was")
+    g.add_argument("--regenerate", nargs=2, metavar=("START", "END"),
+                   help="frames START..END-1 of the --keep take (60 fps) to regenerate; the speech is the take's own")
     g.add_argument("--device", default="cpu", help="cpu | cuda")
     g.add_argument("--quiet", action="store_true", help="no progress bar")
     i = sub.add_parser("info", help="describe a checkpoint")
@@ -195,8 +201,9 @@ def _is_bvh_ref(value: str) -> bool:
 class Prepared:
     """A job whose every input has been read and checked; generation can no longer fail on bad input."""
 
-    def __init__(self, job: Job, out: Path, wave, style, steps: int, first_pose):
+    def __init__(self, job: Job, out: Path, wave, style, steps: int, first_pose, keep=None):
         self.job, self.out, self.wave, self.style, self.steps, self.first_pose = job, out, wave, style, steps, first_pose
+        self.keep = keep  # (take Motion, start, end) when only part of a take is regenerated
 
 
 def prepare(job: Job, loaded) -> Prepared:
@@ -219,7 +226,7 @@ def prepare(job: Job, loaded) -> Prepared:
     out = _check_out(job.out)
     blend_file = job.blend if job.blend is not None and _is_bvh_ref(job.blend) else None
     _check_not_an_input(out, {"audio": job.audio, "style example": job.style, "blend style": blend_file,
-                              "first pose": job.first_pose, "checkpoint": loaded.path,
+                              "first pose": job.first_pose, "kept take": job.keep, "checkpoint": loaded.path,
                               "checkpoint JSON": json_path_for(loaded.path) if loaded.path else None})
     check_seed(job.seed, "--seed")
     check_temperature(job.temperature, "--temperature")
@@ -263,7 +270,24 @@ def prepare(job: Job, loaded) -> Prepared:
         if not Path(job.first_pose).exists():
             raise UsageError(f"{job.first_pose}: first-pose BVH does not exist")
         first = _to_zeggs(read_bvh(job.first_pose), job.first_pose, loaded.skeleton)
-    return Prepared(job, out, wave, spec, steps, first)
+    keep = None
+    if (job.keep is None) != (job.regenerate is None):
+        raise UsageError("--keep TAKE.bvh and --regenerate START END go together")
+    if job.keep is not None:
+        from .regenerate import check_range
+
+        if first is not None:
+            raise UsageError("--first-pose cannot be given with --keep: the take's own frames start it")
+        if not Path(job.keep).exists():
+            raise UsageError(f"{job.keep}: the take to keep does not exist")
+        take = _to_zeggs(read_bvh(job.keep), job.keep, loaded.skeleton)
+        start, end = check_range(*job.regenerate, take.n_frames, job.keep)
+        heard = audio_mod.n_frames_for(len(wave), audio_mod.SAMPLE_RATE)
+        if heard < end:
+            raise UsageError(f"{job.audio}: the speech is {heard} frames long, shorter than the range to regenerate of "
+                             f"{job.keep} (to frame {end}); give the take's own speech")
+        keep = (take, start, end)
+    return Prepared(job, out, wave, spec, steps, first, keep)
 
 
 # ------------------------------------------------------------------------------------------- running
@@ -345,6 +369,23 @@ def run_job(p: Prepared, loaded, device, quiet: bool) -> None:
                     temperature=j.temperature, first_pose=p.first_pose, progress=progress, device=device)
     n_frames = n_frames_for(len(p.wave), SAMPLE_RATE)
     try:
+        if p.keep is not None:
+            from .bvh import read_bvh, splice_bvh
+            from .features import motion_to_features
+            from .generate import GenerationResult
+            from .motion import Motion
+            from .regenerate import regenerate_range
+
+            take, start, end = p.keep
+            sampling.pop("first_pose")
+            motion = regenerate_range(take, p.wave, p.style, start, end, loaded, j.seed, **sampling)
+            if p.out.suffix.lower() == ".bvh" and take.skeleton.names == read_bvh(j.keep).skeleton.names:
+                part = Motion(motion.skeleton, motion.fps, motion.positions[start:end], motion.rotations[start:end])
+                write_atomically(p.out, lambda tmp: splice_bvh(j.keep, part, start, tmp))  # kept lines unchanged
+            else:
+                write_output(GenerationResult(motion=motion, features=motion_to_features(motion, loaded.config.root_joint)),
+                             p.out)
+            return
         seg = long_take.SEGMENT_S
         if p.out.suffix.lower() == ".bvh" and long_take.n_segments(n_frames, seg) > 1:  # written as it is made
             pieces = long_take.generate_segments(p.wave, p.style, loaded, j.seed, segment_s=seg, **sampling)
@@ -446,6 +487,8 @@ def cmd_generate(args) -> int:
     from .generate import resolve_checkpoint, resolve_device
 
     if args.csv:
+        if args.keep or args.regenerate:
+            raise UsageError("--keep and --regenerate mend one take; they do not combine with --csv")
         if args.out or args.audio or args.style or args.label:
             raise UsageError("--csv takes its jobs from the file; do not combine it with --audio/--style/--label/--out")
         jobs = read_jobs(args.csv, args.out_dir)
@@ -475,6 +518,8 @@ def cmd_generate(args) -> int:
                 retime=args.retime,
                 temperature=args.temperature,
                 first_pose=args.first_pose,
+                keep=args.keep,
+                regenerate=tuple(_int(v, "--regenerate") for v in args.regenerate) if args.regenerate else None,
             )
         ]
         _check_out(args.out)

@@ -296,6 +296,25 @@ def integrate_root(f: np.ndarray, n_joints: int, fps: float = 60, start_position
     return start + np.cumsum(step, axis=0), yaw
 
 
+def land_root(f: np.ndarray, n_joints: int, fps: float, start_position, start_yaw: float, end_position,
+              end_yaw: float, root_joint: str = ROOT_JOINT) -> np.ndarray:
+    """f with a constant yaw rate and ground velocity added so that integrating it from the start ends at the given
+    position and yaw at its last frame: a mended stretch of a take rejoins the frames after it."""
+    sl = feature_slices(n_joints)
+    f = np.array(f, dtype=np.float64)
+    m = len(f) - 1
+    if m < 1:
+        return f
+    _, yaw = integrate_root(f, n_joints, fps, start_position, start_yaw, root_joint)
+    f[1:, sl["root_angvel"].start + 1] += (end_yaw - yaw[-1]) * fps / m
+    root, yaw = integrate_root(f, n_joints, fps, start_position, start_yaw, root_joint)
+    err = (np.asarray(end_position, np.float64).reshape(3) - root[-1]) * _GROUND
+    q = _yaw_quat(yaw)
+    q_step = q[_previous(len(f))] if root_joint == ZEGGS_ROOT_JOINT else q
+    f[1:, sl["root_vel"]] += quat_rotate(quat_conj(q_step[1:]), np.broadcast_to(err * fps / m, (m, 3)))
+    return f
+
+
 def features_to_motion(
     feats,
     skeleton: Skeleton,
