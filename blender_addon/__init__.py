@@ -20,7 +20,7 @@ bl_info = {
     "category": "Animation",
 }
 
-_CLASS_MODULES = ("preferences", "properties", "operators", "panels", "retarget_ui")
+_CLASS_MODULES = ("preferences", "properties", "operators", "panels", "retarget_ui", "regenerate")
 _registered: list = []
 _hooked: list = []
 

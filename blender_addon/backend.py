@@ -85,6 +85,8 @@ class Job:
     device: str = "cpu"
     audio_name: str = ""  # what the takes are named after (the strip or file name)
     temp_dir: str | None = None  # removed by `cleanup` (holds e.g. an unpacked sound)
+    keep: object | None = None  # a take (Motion, 60 fps) to mend: only frames regenerate[0]..regenerate[1]-1 change
+    regenerate: tuple[int, int] | None = None  # with keep: the take's 60 fps frames to make anew, end exclusive
 
     def cleanup(self) -> None:
         if self.temp_dir and os.path.isdir(self.temp_dir):
@@ -161,6 +163,8 @@ def run_job(job: Job, progress=None, cancel=None) -> list:
     device = resolve_device(job.device)
     loaded = resolve_checkpoint(job.checkpoint, device)
     wave, spec, steps, first = check_job(job, loaded)
+    if job.keep is not None:
+        return [regenerate_job(job, loaded, wave, spec, steps, progress, cancel, device)]
     n = len(job.seeds)
     motions = []
     for k, seed in enumerate(job.seeds):
@@ -189,6 +193,21 @@ def run_job(job: Job, progress=None, cancel=None) -> list:
         )
         motions.append(result.motion)
     return motions
+
+
+def regenerate_job(job: Job, loaded, wave, spec, steps, progress=None, cancel=None, device=None):
+    """The job's kept take with frames regenerate[0]..regenerate[1]-1 made anew with its first seed, as
+    `gesture generate --keep --regenerate` makes them; the take is put on the model's skeleton first."""
+    from gesture_core.motion import Motion
+    from gesture_core.regenerate import regenerate_range
+
+    if job.regenerate is None or job.first_pose:
+        raise ConfigError("a take to mend needs the frames to regenerate, and no first pose")
+    take = Motion.from_root(loaded.skeleton, job.keep.fps, job.keep.root_positions, job.keep.rotations)
+    start, end = job.regenerate
+    return regenerate_range(take, wave, spec, int(start), int(end), loaded, seed=int(job.seeds[0]), retime=job.retime,
+                            device=device, sampler=job.sampler, steps=steps, guidance=job.guidance, end_t=job.end_t,
+                            temperature=job.temperature, progress=progress, cancel=cancel)  # fmt: skip
 
 
 # ------------------------------------------------------------------------------------ serialising jobs
@@ -253,6 +272,9 @@ def job_to_files(job: Job, folder) -> Path:
     }  # fmt: skip
     d["style"] = style(job.style, "style")
     d["blend"] = style(job.blend, "blend")
+    d["regenerate"] = list(job.regenerate) if job.regenerate is not None else None
+    if job.keep is not None:
+        arrays.update(_motion_arrays("keep_", job.keep))
     d["motions_npz"] = None
     if arrays:
         np.savez(folder / "job_motions.npz", **arrays)
@@ -273,8 +295,12 @@ def job_from_file(path) -> Job:
         rng = tuple(s["frame_range"]) if s.get("frame_range") else None
         return StyleSource(bvh=s.get("bvh"), motion=motion, label=s.get("label"), frame_range=rng, name=s["name"])
 
-    kw = {k: v for k, v in d.items() if k not in ("style", "blend", "motions_npz")}
-    return Job(style=style(d["style"]), blend=style(d["blend"]), **kw)
+    kw = {k: v for k, v in d.items() if k not in ("style", "blend", "motions_npz", "regenerate")}
+    job = Job(style=style(d["style"]), blend=style(d["blend"]), **kw)
+    if d.get("regenerate") is not None:
+        job.regenerate = tuple(d["regenerate"])
+        job.keep = _motion_from(arrs, "keep_")
+    return job
 
 
 # ------------------------------------------------------------------------------------- checkpoints

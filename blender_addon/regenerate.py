@@ -1,0 +1,421 @@
+"""Regenerate Range: part of the armature's current take made anew (the panel's seed and style), every other key kept.
+
+Frames. A take is keyed from its speech's start frame `origin` (the sound strip's first audible frame, or the audio
+file's Start Frame), one key per scene frame k sampling the 60 fps motion at k / scene_fps s (keying.resample after
+operators.fit_to_scene_frames). It is read back the same way (reading.action_to_motion from origin), so the take's
+60 fps frame f lies at scene frame origin + f * scene_fps / 60. A scene range a..b (inclusive) becomes the motion
+frames floor((a - origin) r) .. ceil((b - origin) r) (r = 60 / scene_fps): every key in a..b is sampled from
+regenerated frames only.
+
+Keys. Only the keys at frames a..b of the take's channels (each bone's rotation_quaternion, the Hips location) are
+replaced, by keys on every scene frame of the range; every other key, handles included, stays bit for bit.
+
+As with Generate: `prepare_regenerate` reads and checks everything on the main thread (changing nothing),
+backend.Runner runs the job (backend.regenerate_job) off it, `apply_regenerated` edits the keys in one main-thread
+call; the operator only glues them, and its one FINISHED makes the edit one undo step.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import bpy
+import numpy as np
+
+from gesture_core.errors import ConfigError, GestureError, SkeletonError
+
+from . import backend, compat, keying, operators
+
+MOTION_FPS = 60.0
+_EPS = 1e-3  # frames: a key this close to the range's ends counts as inside it
+
+
+@dataclass
+class RegenPrepared:
+    """A checked regeneration job plus where its result goes (names, not Blender pointers)."""
+
+    prepared: operators.Prepared  # the job as Generate would run it, with keep and regenerate set
+    action: str
+    origin: int  # scene frame of the take's 60 fps frame 0 (its speech's start)
+    take_end: int  # the take's last keyed scene frame
+    frame_start: int  # the scene range to regenerate, inclusive
+    frame_end: int
+    range_source: str
+
+    @property
+    def job(self) -> backend.Job:
+        return self.prepared.job
+
+
+# ----------------------------------------------------------------------------------------- the range
+
+
+def scene_range(scene) -> tuple[int, int, str]:
+    """(first, last, where from): the preview range when it is on, else the two selected markers, else the two
+    markers when there are exactly two; ConfigError saying how to set one otherwise."""
+    if scene.use_preview_range:
+        return int(scene.frame_preview_start), int(scene.frame_preview_end), "the preview range"
+    markers = list(scene.timeline_markers)
+    chosen = [m for m in markers if m.select]
+    pair = chosen if len(chosen) == 2 else markers if len(markers) == 2 else None
+    if pair is None:
+        raise ConfigError("no range to regenerate: turn on the timeline's preview range (clock button beside the "
+                          f"frame range) or select two timeline markers (the scene has {len(markers)}, "
+                          f"{len(chosen)} selected)")  # fmt: skip
+    a, b = sorted(int(m.frame) for m in pair)
+    return a, b, f"markers {pair[0].name!r} and {pair[1].name!r}"
+
+
+def motion_frames(a: int, b: int, origin: int, scene_fps: float, n_frames: int) -> tuple[int, int]:
+    """The take's 60 fps frames [start, end) behind scene frames a..b (see the module docstring); ConfigError, in
+    scene frames, when gesture_core.regenerate.check_range refuses them."""
+    from gesture_core.regenerate import check_range
+
+    r = MOTION_FPS / scene_fps
+    start = int(math.floor((a - origin) * r + 1e-9))
+    end = min(n_frames, int(math.ceil((b - origin) * r - 1e-9)) + 1)
+    try:
+        return check_range(start, end, n_frames)
+    except ConfigError:
+        raise ConfigError(f"the range to regenerate, frames {a}-{b}, covers {max(0, end - start)} of the take's "
+                          "60 fps frames: it needs at least 2") from None  # fmt: skip
+
+
+# ------------------------------------------------------------------------------------------ the take
+
+
+def take_channels(conv) -> list[tuple[str, int, str]]:
+    """(data_path, index, group) of every channel a take keys: as keying.pose_channels writes them."""
+    rot = [(keying.ROT_PATH.format(n), i, n) for n in conv.names for i in range(4)]
+    return rot + [(keying.LOC_PATH.format(keying.ROOT), i, keying.ROOT) for i in range(3)]
+
+
+def _take_action(ob):
+    """(action, slot) of the armature's current take, or ConfigError saying there is none."""
+    action, slot = compat.current_action(ob)
+    if action is None:
+        raise ConfigError(f"armature {ob.name!r} has no take to regenerate: generate one first, or make the take "
+                          "its active action")  # fmt: skip
+    return action, slot
+
+
+def _usable_armature(context, name: str | None):
+    """The ZeroEGGS armature whose take is mended (retargeted rigs cannot be read back to the model's frames yet)."""
+    from .armature import is_zeggs_armature
+
+    ob = operators.resolve_armature(context, name)
+    if not is_zeggs_armature(ob):
+        raise SkeletonError(f"armature {ob.name!r} is not the ZeroEGGS rig: Regenerate Range reads a take back from "
+                            "the 75 ZeroEGGS bones only (regenerate a retargeted take by generating it anew)")
+    return ob
+
+
+def _take_span(ob, action, slot, conv) -> tuple[float, float]:
+    """First and last keyed frame over the take's channels; ConfigError when the action keys none of them."""
+    from .reading import action_frame_range
+
+    want = {(p, i) for p, i, _ in take_channels(conv)}
+    fcs = [fc for fc in compat.action_fcurves(action, slot, ob) if (fc.data_path, fc.array_index) in want]
+    lo, hi = action_frame_range(action, fcs)
+    if not math.isfinite(lo):
+        raise ConfigError(f"action {action.name!r} on {ob.name!r} is not a take: it keys no bone rotation of the "
+                          "ZeroEGGS rig")  # fmt: skip
+    return lo, hi
+
+
+# --------------------------------------------------------------------------------------------- prepare
+
+
+def prepare_regenerate(context, *, frame_range=None, **kw) -> RegenPrepared:
+    """Read and check everything (changing nothing): the armature's take, the range (scene frames a..b inclusive;
+    None: `scene_range`), and the job as prepare_job builds it from the same keywords (audio, style, sampling)."""
+    from .armature import rig_conversion
+    from .reading import action_to_motion
+
+    scene = context.scene
+    ob = _usable_armature(context, kw.get("armature"))
+    action, slot = _take_action(ob)
+    conv = rig_conversion(ob)
+    lo, hi = _take_span(ob, action, slot, conv)
+    a, b, source = (int(frame_range[0]), int(frame_range[1]), "the given range") if frame_range else scene_range(scene)
+    prepared = operators.prepare_job(context, **{**kw, "armature": ob.name, "takes": 1, "push_to_nla": False})
+    try:
+        origin = prepared.frame_start
+        last = int(round(hi))
+        if prepared.n_frames is not None:  # a sound strip: the take ends with it
+            last = min(last, origin + prepared.n_frames - 1)
+        if lo > origin + _EPS:
+            raise ConfigError(f"take {action.name!r} starts at frame {lo:g}, after its speech (frame {origin}): "
+                              "regenerate a take made from this speech")  # fmt: skip
+        if not origin <= a <= b <= last:
+            raise ConfigError(f"the range to regenerate, frames {a}-{b} ({source}), lies outside take "
+                              f"{action.name!r} (frames {origin}-{last})")  # fmt: skip
+        take = action_to_motion(ob, action, origin, last, scene, slot)
+        prepared.job.regenerate = motion_frames(a, b, origin, compat.scene_fps(scene), take.n_frames)
+        prepared.job.keep = take
+    except GestureError:
+        prepared.job.cleanup()
+        raise
+    return RegenPrepared(prepared, action.name, origin, last, a, b, source)
+
+
+# ----------------------------------------------------------------------------------------------- apply
+
+
+_NEW_KEY = {"interpolation": "LINEAR", "handle_left_type": "AUTO_CLAMPED", "handle_right_type": "AUTO_CLAMPED",
+            "type": "KEYFRAME", "easing": "AUTO"}  # fmt: skip
+_FLOATS = ("back", "amplitude", "period")
+_FLAGS = ("select_control_point", "select_left_handle", "select_right_handle")
+_PAIRS = ("co", "handle_left", "handle_right")
+
+
+def _enum_value(name: str, item: str) -> int:
+    return bpy.types.Keyframe.bl_rna.properties[name].enum_items[item].value
+
+
+def _read_keys(kps) -> dict:
+    """Every stored attribute of an F-curve's keys, as arrays in key order."""
+    n = len(kps)
+    out = {}
+    for name in _PAIRS:
+        arr = np.empty(2 * n, np.float32)
+        kps.foreach_get(name, arr)
+        out[name] = arr.reshape(n, 2)
+    for name, dtype in [(k, np.int32) for k in _NEW_KEY] + [(k, np.float32) for k in _FLOATS] + [(k, bool) for k in _FLAGS]:
+        arr = np.empty(n, dtype)
+        kps.foreach_get(name, arr)
+        out[name] = arr
+    return out
+
+
+def _new_keys(frames: np.ndarray, values: np.ndarray) -> dict:
+    """Attributes of the keys a take is made of (linear, auto-clamped handles that update() computes)."""
+    m = len(frames)
+    co = np.stack([frames, values], axis=1).astype(np.float32)
+    out = {"co": co, "handle_left": co.copy(), "handle_right": co.copy()}
+    out.update({k: np.full(m, _enum_value(k, v), np.int32) for k, v in _NEW_KEY.items()})
+    out.update({k: np.zeros(m, np.float32) for k in _FLOATS})
+    out.update({k: np.zeros(m, bool) for k in _FLAGS})
+    return out
+
+
+def replace_keys(fc, frames: np.ndarray, values: np.ndarray) -> None:
+    """Replace the keys of `fc` at frames[0]..frames[-1] by one key per frame; the other keys keep every attribute,
+    handles too (update() would recompute the auto handles next to the range: they are put back)."""
+    kps = fc.keyframe_points
+    old = _read_keys(kps)
+    x = old["co"][:, 0]
+    keep = (x < frames[0] - _EPS) | (x > frames[-1] + _EPS)
+    new = _new_keys(frames, values)
+    merged = {k: np.concatenate([old[k][keep], new[k]]) for k in old}
+    order = np.argsort(merged["co"][:, 0], kind="stable")
+    merged = {k: v[order] for k, v in merged.items()}
+    kept = ~np.r_[np.zeros(int(keep.sum()), bool), np.ones(len(frames), bool)][order]
+    total = len(order)
+    while len(kps) > total:
+        kps.remove(kps[len(kps) - 1], fast=True)
+    if len(kps) < total:
+        kps.add(total - len(kps))
+    for k, v in merged.items():
+        kps.foreach_set(k, v.ravel())
+    fc.update()
+    for k in ("handle_left", "handle_right"):
+        now = np.empty(2 * total, np.float32)
+        kps.foreach_get(k, now)
+        now = now.reshape(total, 2)
+        now[kept] = merged[k][kept]
+        kps.foreach_set(k, now.ravel())
+
+
+def _align_signs(basis: np.ndarray, curves: dict, conv, ref_frame: float) -> np.ndarray:
+    """Each bone's new quaternions in the hemisphere of the kept key at ref_frame, so the join interpolates short."""
+    out = basis.copy()
+    for j, name in enumerate(conv.names):
+        fcs = [curves.get((keying.ROT_PATH.format(name), i)) for i in range(4)]
+        if any(fc is None for fc in fcs):
+            continue
+        ref = np.array([fc.evaluate(ref_frame) for fc in fcs])
+        if float(ref @ out[0, j]) < 0:
+            out[:, j] = -out[:, j]
+    return out
+
+
+def apply_regenerated(context, rp: RegenPrepared, motion) -> int:
+    """Key the regenerated take's frames rp.frame_start..rp.frame_end onto the take; returns the keys written.
+    Everything that can fail is checked before the first key changes."""
+    from .armature import rig_conversion
+
+    ob = bpy.data.objects.get(rp.prepared.armature)
+    if ob is None:
+        raise SkeletonError(f"armature {rp.prepared.armature!r} was removed while regenerating")
+    action, slot = compat.current_action(ob)
+    if action is None or action.name != rp.action:
+        raise GestureError(f"the take {rp.action!r} is no longer {ob.name!r}'s active action; nothing was changed")
+    scene = bpy.data.scenes.get(rp.prepared.scene) or context.scene
+    conv = rig_conversion(ob)
+    fps = compat.scene_fps(scene)
+    r, p = keying.resample(motion.rotations, motion.root_positions, motion.fps, fps, rp.take_end - rp.origin + 1)
+    k0, k1 = rp.frame_start - rp.origin, rp.frame_end - rp.origin + 1
+    basis, loc = conv.to_pose(r[k0:k1], p[k0:k1])
+    curves = {(fc.data_path, fc.array_index): fc for fc in compat.action_fcurves(action, slot, ob)}
+    ref = rp.frame_start - 1 if rp.frame_start > rp.origin else rp.frame_end + 1
+    basis = _align_signs(basis, curves, conv, ref)
+    frames = np.arange(rp.frame_start, rp.frame_end + 1, dtype=np.float64)
+    bag = None
+    for path, index, group, values in keying.pose_channels(conv, basis, loc):
+        fc = curves.get((path, index))
+        if fc is None:  # a channel the take lost: made again
+            bag = bag or compat.ensure_channelbag(action, slot)
+            fc = compat.new_fcurve(bag, path, index, group)
+        replace_keys(fc, frames, values)
+    return len(frames) * len(take_channels(conv))
+
+
+# -------------------------------------------------------------------------------------------- all three
+
+
+def regenerate(context, report, **kw) -> set:
+    """prepare + run (in this thread) + apply; problems go to report({'ERROR'}, ...). For scripts and tests."""
+    from . import preferences
+
+    try:
+        rp = prepare_regenerate(context, **kw)
+    except GestureError as e:
+        report({"ERROR"}, operators._line(e))
+        return {"CANCELLED"}
+    try:
+        runner = backend.Runner(rp.job, preferences.backend_choice(context)).run_here()
+    except GestureError as e:
+        report({"ERROR"}, operators._line(e))
+        return {"CANCELLED"}
+    finally:
+        rp.job.cleanup()
+    return finish(context, report, rp, runner)
+
+
+def finish(context, report, rp: RegenPrepared, runner: backend.Runner) -> set:
+    """Turn a finished runner into the key edit (done) or one report (failed / cancelled)."""
+    if runner.state == "cancelled":
+        report({"WARNING"}, "Regeneration cancelled; nothing was changed")
+        return {"CANCELLED"}
+    if runner.state != "done":
+        report({"ERROR"}, runner.error or f"regeneration ended in state {runner.state!r}")
+        return {"CANCELLED"}
+    try:
+        apply_regenerated(context, rp, runner.result[0])
+    except GestureError as e:
+        report({"ERROR"}, operators._line(e))
+        return {"CANCELLED"}
+    report({"INFO"}, f"Regenerated frames {rp.frame_start}-{rp.frame_end} of {rp.action!r} on "
+                     f"{rp.prepared.armature!r} (seed {rp.job.seeds[0]}, style {rp.prepared.style_name})")
+    return {"FINISHED"}
+
+
+# ----------------------------------------------------------------------------------------------- the UI
+
+
+class GESTURE_OT_regenerate_range(bpy.types.Operator):
+    """Regenerate only a frame range of the armature's current take (the preview range, else two timeline
+    markers) with the panel's seed and style; every key outside the range stays as it is"""
+
+    bl_idname = "gesture.regenerate_range"
+    bl_label = "Regenerate Range"
+    bl_options = {"REGISTER", "UNDO"}
+
+    _timer = None
+
+    @classmethod
+    def poll(cls, context):
+        return not operators.is_busy() and getattr(context.scene, "gesture_settings", None) is not None
+
+    def _keywords(self, context) -> dict:
+        from . import properties
+
+        return properties.keywords(context.scene.gesture_settings)
+
+    def execute(self, context):
+        return regenerate(context, self.report, **self._keywords(context))
+
+    def invoke(self, context, event):
+        from . import preferences
+
+        if context.window is None:
+            return self.execute(context)
+        try:
+            rp = prepare_regenerate(context, **self._keywords(context))
+        except GestureError as e:
+            self.report({"ERROR"}, operators._line(e))
+            return {"CANCELLED"}
+        try:
+            runner = backend.Runner(rp.job, preferences.backend_choice(context)).start()
+        except GestureError as e:
+            rp.job.cleanup()
+            self.report({"ERROR"}, operators._line(e))
+            return {"CANCELLED"}
+        operators._Active.runner, operators._Active.prepared = runner, rp
+        wm = context.window_manager
+        wm.progress_begin(0, 100)
+        self._timer = wm.event_timer_add(0.1, window=context.window)
+        wm.modal_handler_add(self)
+        return {"RUNNING_MODAL"}
+
+    def modal(self, context, event):
+        runner, rp = operators._Active.runner, operators._Active.prepared
+        if runner is None:
+            return self._end(context, {"CANCELLED"})
+        if event.type == "ESC" and runner.busy:
+            runner.cancel()
+        if event.type != "TIMER":
+            return {"PASS_THROUGH"}
+        context.window_manager.progress_update(int(100 * runner.fraction))
+        operators._redraw_ui(context)
+        if runner.busy:
+            return {"PASS_THROUGH"}
+        rp.job.cleanup()
+        return self._end(context, finish(context, self.report, rp, runner))  # FINISHED: the one undo step
+
+    def _end(self, context, result):
+        wm = context.window_manager
+        if self._timer is not None:
+            wm.event_timer_remove(self._timer)
+            self._timer = None
+        wm.progress_end()
+        operators._Active.runner = operators._Active.prepared = None
+        operators._redraw_ui(context)
+        return result
+
+
+class GESTURE_PT_regenerate(bpy.types.Panel):
+    """Which frames of which take Regenerate Range would replace, and its button."""
+
+    bl_space_type = "VIEW_3D"
+    bl_region_type = "UI"
+    bl_category = "Gesture"
+    bl_parent_id = "GESTURE_PT_main"
+    bl_label = "Regenerate Range"
+    bl_idname = "GESTURE_PT_regenerate"
+
+    def draw(self, context):
+        from . import panels
+
+        layout = self.layout
+        s = getattr(context.scene, "gesture_settings", None)
+        if s is None:
+            return
+        try:
+            a, b, source = scene_range(context.scene)
+            layout.label(text=f"Frames {a}-{b} ({source})", icon="PREVIEW_RANGE")
+        except ConfigError as e:
+            panels._wrapped(layout, str(e), "INFO")
+        try:
+            ob = operators.resolve_armature(context, s.armature.name if s.armature else None)
+            action, _ = compat.current_action(ob)
+        except GestureError:
+            action = None
+        layout.label(text=f"Take: {action.name}" if action else "Take: (none)", icon="ACTION")
+        layout.label(text="With the Seed and Style above", icon="INFO")
+        layout.operator(GESTURE_OT_regenerate_range.bl_idname, icon="FILE_REFRESH")
+
+
+classes = (GESTURE_OT_regenerate_range, GESTURE_PT_regenerate)

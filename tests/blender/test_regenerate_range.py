@@ -1,0 +1,275 @@
+"""Regenerate Range in headless Blender: only the range's keys on the take's channels change, the joins stay
+continuous, one undo step restores the take, and bad input is one report with the scene unchanged."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from .runner import audio_mode, run_blender
+from .test_ui_ops import SETUP, assets  # noqa: F401  (the fixture)
+
+pytestmark = pytest.mark.blender
+
+TESTS = Path(__file__).resolve().parents[1]
+if str(TESTS) not in sys.path:
+    sys.path.insert(0, str(TESTS))
+
+HELPERS = """
+from blender_addon import regenerate
+ARM = armature.OWN_RIG_NAME
+ATTRS = ("co", "handle_left", "handle_right", "handle_left_type", "handle_right_type", "interpolation", "type",
+         "easing", "back", "amplitude", "period")
+
+def dump_action(action, owner=None):
+    out = {}
+    for fc in compat.action_fcurves(action, ob=owner):
+        kp, d = fc.keyframe_points, {}
+        for name in ATTRS:
+            pair = name in ("co", "handle_left", "handle_right")
+            a = np.empty(len(kp) * (2 if pair else 1), np.float32 if pair or name in ("back", "amplitude", "period") else np.int32)
+            kp.foreach_get(name, a)
+            d[name] = a.reshape(len(kp), -1)
+        out[(fc.data_path, fc.array_index)] = d
+    return out
+
+def dump_all():
+    ob = bpy.data.objects.get(ARM)
+    return {a.name: dump_action(a, ob) for a in bpy.data.actions}
+
+def same(x, y):
+    return x.keys() == y.keys() and all(x[k].keys() == y[k].keys() and all(x[k][n].tobytes() == y[k][n].tobytes()
+                                        for n in ATTRS) for k in x)
+
+def same_all(x, y):
+    return x.keys() == y.keys() and all(same(x[a], y[a]) for a in x)
+
+def outside(d, a, b):
+    # each curve's keys outside frames a..b, every attribute
+    out = {}
+    for k, v in d.items():
+        x = v["co"][:, 0]
+        m = (x < a - 1e-3) | (x > b + 1e-3)
+        out[k] = {n: v[n][m] for n in ATTRS}
+    return out
+
+def hand_steps(keys, conv, origin, last, fps):
+    # per scene frame: the larger of the two hands' world moves (cm) from the previous frame
+    n = last - origin + 1
+    basis = np.empty((n, 75, 4)); loc = np.empty((n, 3))
+    for j, name in enumerate(conv.names):
+        for i in range(4):
+            co = keys[(keying.ROT_PATH.format(name), i)]
+            basis[:, j, i] = np.interp(np.arange(origin, last + 1), co[:, 0], co[:, 1])
+    for i in range(3):
+        co = keys[(keying.LOC_PATH.format("Hips"), i)]
+        loc[:, i] = np.interp(np.arange(origin, last + 1), co[:, 0], co[:, 1])
+    _, wp = conv.pose_to_motion(basis, loc, fps).world()
+    hands = [conv.names.index("LeftHand"), conv.names.index("RightHand")]
+    return np.linalg.norm(np.diff(wp[:, hands], axis=0), axis=-1).max(axis=1)
+
+class Reports(list):
+    def __call__(self, kind, text):
+        self.append([sorted(kind), text])
+"""
+
+
+def test_regenerate_range_replaces_only_the_range(assets, tmp_path):  # noqa: F811
+    """Generate a take at 30 fps, key a hand pose by hand (outside the range) and two other channels (inside it),
+    regenerate frames 30-49 through the operator: every key outside 30-49 is bit for bit as before, as are the
+    other channels inside it; the take's keys inside are new, one per frame; the joins move the hands no more than
+    the take's own 90th-percentile frame; one undo brings every key back."""
+    body = SETUP + HELPERS + """
+ob, style_ob, strip = build(fps=30, strip_at=10, audio=PARAMS["audio"])
+res, err = run_op()
+assert res == ["FINISHED"], err
+act = ob.animation_data.action
+take_name = act.name
+origin = strip.frame_final_start if strip is not None else 10
+# by hand: a LeftHand pose at frame 20 (a take channel, outside the range), Head scale and a custom property inside it
+pb = ob.pose.bones["LeftHand"]
+pb.rotation_quaternion = (0.8, 0.2, 0.4, 0.4)
+ob.keyframe_insert('pose.bones["LeftHand"].rotation_quaternion', frame=20)
+ob.pose.bones["Head"].scale = (1.2, 1.0, 1.0)
+ob.keyframe_insert('pose.bones["Head"].scale', frame=35)
+ob["mood"] = 1.0
+ob.keyframe_insert('["mood"]', frame=40)
+conv = armature.rig_conversion(ob)
+last = int(max(fc.range()[1] for fc in compat.action_fcurves(act, ob=ob) if fc.data_path.endswith("rotation_quaternion")))
+before = dump_all()
+steps0 = hand_steps(keys_of(act, ob), conv, origin, last, 30.0)
+scene.use_preview_range, scene.frame_preview_start, scene.frame_preview_end = True, 30, 49
+rp = regenerate.prepare_regenerate(ctx, **properties.keywords(scene.gesture_settings))
+mapping = [list(rp.job.regenerate), rp.origin, rp.take_end, rp.job.keep.n_frames, rp.range_source]
+rp.job.cleanup()
+scene.gesture_settings.seed = 5
+bpy.ops.ed.undo_push(message="before regenerating")
+try:
+    # undo=True: pushes the operator's undo step as a click does (scripted calls skip it by default)
+    res, err = sorted(bpy.ops.gesture.regenerate_range("EXEC_DEFAULT", True)), None
+except RuntimeError as e:
+    res, err = ["CANCELLED"], str(e)
+ob = bpy.data.objects[ARM]
+act = bpy.data.actions[take_name]
+after = dump_all()
+take_after = after[take_name]
+other = [k for k in before[take_name] if not (k[0].endswith("rotation_quaternion") or k[0].endswith(".location"))]
+inside_frames = sorted({tuple(v["co"][(v["co"][:, 0] >= 30) & (v["co"][:, 0] <= 49), 0]) for k, v in take_after.items()
+                        if k not in other})
+changed = max(float(np.abs(take_after[k]["co"][20:40, 1] - before[take_name][k]["co"][20:40, 1]).max())
+              for k in before[take_name] if k not in other)
+rot_keys = [k for k in before[take_name] if k[0].endswith("rotation_quaternion") and k not in other]
+def moved(i):  # the largest change of a rotation key at scene frame origin + i
+    return max(float(abs(take_after[k]["co"][i, 1] - before[take_name][k]["co"][i, 1])) for k in rot_keys)
+borders = [moved(30 - origin), moved(49 - origin), max(moved(i) for i in range(35 - origin, 45 - origin))]
+steps1 = hand_steps(keys_of(act, ob), conv, origin, last, 30.0)
+joins = [float(steps1[30 - origin - 1]), float(steps1[49 - origin])]  # 29 -> 30 and 49 -> 50
+quat_dots = [float(min(np.sum(np.stack([take_after[(keying.ROT_PATH.format(n), i)]["co"][:, 1] for i in range(4)], -1)[[19, 20, 39, 40]]
+                       * np.stack([take_after[(keying.ROT_PATH.format(n), i)]["co"][:, 1] for i in range(4)], -1)[[20, 21, 40, 41]], -1)))
+             for n in conv.names]
+result = {"res": res, "err": err, "mapping": mapping,
+          "outside_same": same(outside(before[take_name], 30, 49), outside(take_after, 30, 49)),
+          "others_same": all(same({k: before[take_name][k]}, {k: take_after[k]}) for k in other) and len(other) == 4,
+          "other_actions_same": all(same(before[n], after[n]) for n in before if n != take_name),
+          "inside_frames": [[float(x) for x in f] for f in inside_frames], "changed": changed,
+          "hand_key_kept": float(take_after[('pose.bones["LeftHand"].rotation_quaternion', 0)]["co"][20 - origin, 1]),
+          "joins": joins, "borders": borders, "p90": float(np.percentile(steps0, 90)), "median": float(np.median(steps0)),
+          "min_quat_dot": min(quat_dots), "n_actions": [len(before), len(after)], "active": ob.animation_data.action.name}
+bpy.ops.ed.undo()
+result["undo_restores"] = same(dump_all()[take_name], before[take_name]) and len(bpy.data.actions) == len(before)
+emit(result)
+"""
+    out = run_blender(body, tmp_path, audio=audio_mode(), **assets)
+    print({k: out[k] for k in ("joins", "p90", "median", "borders", "mapping")})
+    assert out["res"] == ["FINISHED"], out["err"]
+    origin = out["mapping"][1]
+    # scene frames 30..49 at 30 fps: the take's 60 fps frames 2 (30 - origin) .. 2 (49 - origin), end exclusive + 1
+    assert out["mapping"][0] == [2 * (30 - origin), 2 * (49 - origin) + 1] and out["mapping"][4] == "the preview range"
+    assert out["mapping"][3] == 2 * (out["mapping"][2] - origin + 1)
+    assert out["outside_same"] and out["others_same"] and out["other_actions_same"]
+    assert out["inside_frames"] == [list(map(float, range(30, 50)))]
+    assert out["changed"] > 1e-3
+    assert out["hand_key_kept"] == pytest.approx(0.8, abs=1e-6)
+    assert max(out["joins"]) <= out["p90"], out
+    # the range's first and last keys are blended almost wholly from the take (so the mapping is not off by a frame)
+    assert max(out["borders"][:2]) < 0.2 * out["borders"][2], out["borders"]
+    assert out["min_quat_dot"] > 0  # no sign flip across the joins
+    assert out["n_actions"][0] == out["n_actions"][1] and out["active"].startswith("speech_style_s0")
+    assert out["undo_restores"]
+
+
+def test_bad_input_is_one_report_and_changes_nothing(assets, tmp_path):  # noqa: F811
+    body = SETUP + HELPERS + """
+ob, style_ob, strip = build(fps=30, strip_at=10, audio=PARAMS["audio"])
+res, err = run_op()
+assert res == ["FINISHED"], err
+take = ob.animation_data.action
+kw = properties.keywords(scene.gesture_settings)
+cases = {}
+def case(name, setup, undo, **extra):
+    setup()
+    before = [dump_all(), snapshot()]
+    rep = Reports()
+    res = sorted(regenerate.regenerate(ctx, rep, **{**kw, **extra}))
+    cases[name] = [res, rep, same_all(before[0], dump_all()) and before[1] == snapshot()]
+    undo()
+nothing = lambda: None
+def preview(a, b):
+    def f():
+        scene.use_preview_range, scene.frame_preview_start, scene.frame_preview_end = True, a, b
+    return f
+def off():
+    scene.use_preview_range = False
+case("no_range", nothing, nothing)
+m1 = scene.timeline_markers.new("A", frame=30)
+case("one_marker", nothing, nothing)
+case("outside_take", preview(50, 90), off)
+case("before_take", preview(2, 20), off)
+case("too_short", preview(40, 40), off)
+def no_take():
+    ob.animation_data.action = None
+def put_back():
+    compat.assign_action(ob, take, compat.action_slot_for(take, ob))
+case("no_take", no_take, put_back)
+def not_a_take():
+    user = bpy.data.actions["UserAction"]
+    compat.assign_action(ob, user, compat.action_slot_for(user, ob))
+case("not_a_take", lambda: (preview(30, 49)(), not_a_take()), lambda: (off(), put_back()))
+def small():
+    global small_ob
+    data = bpy.data.armatures.new("Small")
+    small_ob = bpy.data.objects.new("Small", data)
+    scene.collection.objects.link(small_ob)
+    ctx.view_layer.objects.active = small_ob
+    bpy.ops.object.mode_set(mode="EDIT")
+    for n in ("Hips", "Spine"):
+        b = data.edit_bones.new(n); b.tail = (0, 1, 0)
+    bpy.ops.object.mode_set(mode="OBJECT")
+    preview(30, 49)()
+def unsmall():
+    bpy.data.objects.remove(small_ob); ctx.view_layer.objects.active = ob; off()
+case("unusable_armature", small, unsmall)
+# the operator itself: the same single report, through bpy.ops
+before = [dump_all(), snapshot()]
+try:
+    bpy.ops.gesture.regenerate_range()
+    op = None
+except RuntimeError as e:
+    op = " ".join(str(e).split())
+cases["operator"] = [op, same_all(before[0], dump_all()) and before[1] == snapshot()]
+# where the range comes from: two selected markers of three, else exactly two markers
+m2, m3 = scene.timeline_markers.new("B", frame=44), scene.timeline_markers.new("C", frame=60)
+for m in (m1, m2, m3):
+    m.select = m is not m2
+sources = [regenerate.scene_range(scene)]
+scene.timeline_markers.remove(m2)
+for m in (m1, m3):
+    m.select = False
+sources.append(regenerate.scene_range(scene))
+scene.use_preview_range, scene.frame_preview_start, scene.frame_preview_end = True, 31, 35
+sources.append(regenerate.scene_range(scene))
+cases["sources"] = [list(s) for s in sources]
+emit(cases)
+"""
+    out = run_blender(body, tmp_path, audio=audio_mode(), **assets)
+    assert out.pop("sources") == [[30, 60, "markers 'A' and 'C'"], [30, 60, "markers 'A' and 'C'"],
+                                  [31, 35, "the preview range"]]
+    op, op_unchanged = out.pop("operator")
+    assert op and "no range to regenerate" in op and op_unchanged
+    want = {"no_range": "no range to regenerate", "one_marker": "the scene has 1", "outside_take": "lies outside take",
+            "before_take": "lies outside take", "too_short": "at least 2", "no_take": "has no take",
+            "not_a_take": "is not a take", "unusable_armature": "Small"}
+    assert set(out) == set(want)
+    for name, needle in want.items():
+        res, reports, unchanged = out[name]
+        assert res == ["CANCELLED"] and len(reports) == 1 and reports[0][0] == ["ERROR"], (name, reports)
+        assert needle in reports[0][1], (name, reports)
+        assert unchanged, name
+
+
+def test_regenerate_jobs_round_trip_for_the_worker(tmp_path):
+    """A regeneration job written for the subprocess worker reads back to the same job and the same motion; the
+    frames outside the range are the kept take's, bit for bit."""
+    import soundfile as sf
+    from test_checkpoint import make_tiny
+    from test_generate import gesture_motion, speech_like
+
+    from blender_addon import backend
+    from gesture_core.generate import StyleSpec, generate_result
+
+    ckpt, *_ = make_tiny(tmp_path / "tiny.safetensors")
+    sf.write(tmp_path / "s.wav", speech_like(2.0), 16000)
+    style = gesture_motion(90)
+    take = generate_result(speech_like(2.0), StyleSpec(clip=style), str(ckpt), seed=0, steps=2).motion
+    job = backend.Job(audio_path=str(tmp_path / "s.wav"), style=backend.StyleSource(motion=style, name="take"),
+                      seeds=[3], steps=2, checkpoint=str(ckpt), keep=take, regenerate=(40, 80))
+    back = backend.job_from_file(backend.job_to_files(job, tmp_path))
+    assert back.regenerate == (40, 80) and np.array_equal(back.keep.rotations, take.rotations)
+    a, b = backend.run_job(job)[0], backend.run_job(back)[0]
+    np.testing.assert_array_equal(a.rotations, b.rotations)
+    out = np.r_[0:40, 80 : take.n_frames]
+    np.testing.assert_array_equal(a.rotations[out], take.rotations[out])
+    assert np.abs(a.rotations[50:70] - take.rotations[50:70]).max() > 1e-3
