@@ -228,16 +228,27 @@ def replace_keys(fc, frames: np.ndarray, values: np.ndarray) -> None:
         kps.foreach_set(k, now.ravel())
 
 
-def _align_signs(basis: np.ndarray, curves: dict, conv, ref_frame: float) -> np.ndarray:
-    """Each bone's new quaternions in the hemisphere of the kept key at ref_frame, so the join interpolates short."""
+def _kept_quat(curves: dict, name: str, frame: float):
+    """A bone's quaternion as its kept keys give it at `frame` (None when a channel is missing)."""
+    fcs = [curves.get((keying.ROT_PATH.format(name), i)) for i in range(4)]
+    return None if any(fc is None for fc in fcs) else np.array([fc.evaluate(frame) for fc in fcs])
+
+
+def _align_signs(basis: np.ndarray, curves: dict, conv, before: float | None, after: float | None) -> np.ndarray:
+    """Each bone's new quaternions in the hemisphere of the kept key before the range (else after it), so the joins
+    interpolate the short way; where the key after the range then lies in the other hemisphere, the keys past the
+    range's largest step are flipped, so the one long way round falls where the motion turns most anyway."""
     out = basis.copy()
     for j, name in enumerate(conv.names):
-        fcs = [curves.get((keying.ROT_PATH.format(name), i)) for i in range(4)]
-        if any(fc is None for fc in fcs):
-            continue
-        ref = np.array([fc.evaluate(ref_frame) for fc in fcs])
-        if float(ref @ out[0, j]) < 0:
-            out[:, j] = -out[:, j]
+        q = out[:, j]  # continuous: to_pose unrolls it
+        a = _kept_quat(curves, name, before) if before is not None else None
+        b = _kept_quat(curves, name, after) if after is not None else None
+        ref, at = (a, 0) if a is not None else (b, -1)
+        if ref is not None and float(ref @ q[at]) < 0:
+            q *= -1.0
+        if a is not None and b is not None and float(b @ q[-1]) < 0 and len(q) > 1:
+            k = int(np.argmin(np.abs(np.sum(q[1:] * q[:-1], axis=-1)))) + 1
+            q[k:] *= -1.0
     return out
 
 
@@ -259,8 +270,9 @@ def apply_regenerated(context, rp: RegenPrepared, motion) -> int:
     k0, k1 = rp.frame_start - rp.origin, rp.frame_end - rp.origin + 1
     basis, loc = conv.to_pose(r[k0:k1], p[k0:k1])
     curves = {(fc.data_path, fc.array_index): fc for fc in compat.action_fcurves(action, slot, ob)}
-    ref = rp.frame_start - 1 if rp.frame_start > rp.origin else rp.frame_end + 1
-    basis = _align_signs(basis, curves, conv, ref)
+    before = rp.frame_start - 1 if rp.frame_start > rp.origin else None
+    after = rp.frame_end + 1 if rp.frame_end < rp.take_end else None
+    basis = _align_signs(basis, curves, conv, before, after)
     frames = np.arange(rp.frame_start, rp.frame_end + 1, dtype=np.float64)
     bag = None
     for path, index, group, values in keying.pose_channels(conv, basis, loc):

@@ -77,13 +77,14 @@ class Reports(list):
 """
 
 
-def test_regenerate_range_replaces_only_the_range(assets, tmp_path):  # noqa: F811
-    """Generate a take at 30 fps, key a hand pose by hand (outside the range) and two other channels (inside it),
+@pytest.mark.parametrize("fps", [30, 24])
+def test_regenerate_range_replaces_only_the_range(assets, tmp_path, fps):  # noqa: F811
+    """Generate a take at 30 (24) fps, key a hand pose by hand (outside the range) and two other channels (inside it),
     regenerate frames 30-49 through the operator: every key outside 30-49 is bit for bit as before, as are the
     other channels inside it; the take's keys inside are new, one per frame; the joins move the hands no more than
     the take's own 90th-percentile frame; one undo brings every key back."""
     body = SETUP + HELPERS + """
-ob, style_ob, strip = build(fps=30, strip_at=10, audio=PARAMS["audio"])
+ob, style_ob, strip = build(fps=PARAMS["fps"], strip_at=10, audio=PARAMS["audio"])
 res, err = run_op()
 assert res == ["FINISHED"], err
 act = ob.animation_data.action
@@ -100,7 +101,7 @@ ob.keyframe_insert('["mood"]', frame=40)
 conv = armature.rig_conversion(ob)
 last = int(max(fc.range()[1] for fc in compat.action_fcurves(act, ob=ob) if fc.data_path.endswith("rotation_quaternion")))
 before = dump_all()
-steps0 = hand_steps(keys_of(act, ob), conv, origin, last, 30.0)
+steps0 = hand_steps(keys_of(act, ob), conv, origin, last, float(PARAMS["fps"]))
 scene.use_preview_range, scene.frame_preview_start, scene.frame_preview_end = True, 30, 49
 rp = regenerate.prepare_regenerate(ctx, **properties.keywords(scene.gesture_settings))
 mapping = [list(rp.job.regenerate), rp.origin, rp.take_end, rp.job.keep.n_frames, rp.range_source]
@@ -122,10 +123,13 @@ inside_frames = sorted({tuple(v["co"][(v["co"][:, 0] >= 30) & (v["co"][:, 0] <= 
 changed = max(float(np.abs(take_after[k]["co"][20:40, 1] - before[take_name][k]["co"][20:40, 1]).max())
               for k in before[take_name] if k not in other)
 rot_keys = [k for k in before[take_name] if k[0].endswith("rotation_quaternion") and k not in other]
-def moved(i):  # the largest change of a rotation key at scene frame origin + i
-    return max(float(abs(take_after[k]["co"][i, 1] - before[take_name][k]["co"][i, 1])) for k in rot_keys)
+def quats(d, name, i):
+    q = np.array([d[(keying.ROT_PATH.format(name), c)]["co"][i, 1] for c in range(4)], np.float64)
+    return q / np.linalg.norm(q)
+def moved(i):  # the largest turn (1 - |cos| of the half angle) of a bone's key at scene frame origin + i
+    return max(1.0 - abs(float(quats(take_after, n, i) @ quats(before[take_name], n, i))) for n in conv.names)
 borders = [moved(30 - origin), moved(49 - origin), max(moved(i) for i in range(35 - origin, 45 - origin))]
-steps1 = hand_steps(keys_of(act, ob), conv, origin, last, 30.0)
+steps1 = hand_steps(keys_of(act, ob), conv, origin, last, float(PARAMS["fps"]))
 joins = [float(steps1[30 - origin - 1]), float(steps1[49 - origin])]  # 29 -> 30 and 49 -> 50
 quat_dots = [float(min(np.sum(np.stack([take_after[(keying.ROT_PATH.format(n), i)]["co"][:, 1] for i in range(4)], -1)[[19, 20, 39, 40]]
                        * np.stack([take_after[(keying.ROT_PATH.format(n), i)]["co"][:, 1] for i in range(4)], -1)[[20, 21, 40, 41]], -1)))
@@ -142,13 +146,14 @@ bpy.ops.ed.undo()
 result["undo_restores"] = same(dump_all()[take_name], before[take_name]) and len(bpy.data.actions) == len(before)
 emit(result)
 """
-    out = run_blender(body, tmp_path, audio=audio_mode(), **assets)
+    out = run_blender(body, tmp_path, audio=audio_mode(), fps=fps, **assets)
     print({k: out[k] for k in ("joins", "p90", "median", "borders", "mapping")})
     assert out["res"] == ["FINISHED"], out["err"]
     origin = out["mapping"][1]
-    # scene frames 30..49 at 30 fps: the take's 60 fps frames 2 (30 - origin) .. 2 (49 - origin), end exclusive + 1
-    assert out["mapping"][0] == [2 * (30 - origin), 2 * (49 - origin) + 1] and out["mapping"][4] == "the preview range"
-    assert out["mapping"][3] == 2 * (out["mapping"][2] - origin + 1)
+    # scene frames 30..49: the take's 60 fps frames floor((30 - origin) r) .. ceil((49 - origin) r), r = 60 / fps
+    r = 60 / fps
+    assert out["mapping"][0] == [int(np.floor((30 - origin) * r)), int(np.ceil((49 - origin) * r)) + 1]
+    assert out["mapping"][3] == round((out["mapping"][2] - origin + 1) * r) and out["mapping"][4] == "the preview range"
     assert out["outside_same"] and out["others_same"] and out["other_actions_same"]
     assert out["inside_frames"] == [list(map(float, range(30, 50)))]
     assert out["changed"] > 1e-3
@@ -220,6 +225,39 @@ try:
 except RuntimeError as e:
     op = " ".join(str(e).split())
 cases["operator"] = [op, same_all(before[0], dump_all()) and before[1] == snapshot()]
+# cancelled while running: a warning, nothing changed
+preview(30, 49)()
+rp = regenerate.prepare_regenerate(ctx, **kw)
+runner = backend.Runner(rp.job, backend.choose_backend())
+runner.cancel()
+runner.run_here()
+rp.job.cleanup()
+before = [dump_all(), snapshot()]
+rep = Reports()
+cases["cancelled"] = [sorted(regenerate.finish(ctx, rep, rp, runner)), rep,
+                      same_all(before[0], dump_all()) and before[1] == snapshot()]
+off()
+# the sub-panel, drawn into a layout that records what it is given (headless Blender draws no UI)
+import types
+class Recorder:
+    def __init__(self, log):
+        self.log = log
+    def label(self, text="", icon="NONE"):
+        self.log.append(text)
+    def column(self, **k):
+        return self
+    def operator(self, idname, **k):
+        self.log.append(idname)
+def draw():
+    log = []
+    regenerate.GESTURE_PT_regenerate.draw(types.SimpleNamespace(layout=Recorder(log)), ctx)
+    return log
+drawn = [draw()]
+preview(30, 49)()
+drawn.append(draw())
+off()
+cases["panel"] = drawn
+cases["tooltips"] = [bool(bpy.ops.gesture.regenerate_range.get_rna_type().description.strip())]
 # where the range comes from: two selected markers of three, else exactly two markers
 m2, m3 = scene.timeline_markers.new("B", frame=44), scene.timeline_markers.new("C", frame=60)
 for m in (m1, m2, m3):
@@ -237,6 +275,12 @@ emit(cases)
     out = run_blender(body, tmp_path, audio=audio_mode(), **assets)
     assert out.pop("sources") == [[30, 60, "markers 'A' and 'C'"], [30, 60, "markers 'A' and 'C'"],
                                   [31, 35, "the preview range"]]
+    no_range, with_range = out.pop("panel")
+    assert "gesture.regenerate_range" in no_range and any("no range to regenerate" in t for t in no_range)
+    assert "Frames 30-49 (the preview range)" in with_range and any(t.startswith("Take: speech_style_s0") for t in with_range)
+    assert out.pop("tooltips") == [True]
+    res, reports, unchanged = out.pop("cancelled")
+    assert res == ["CANCELLED"] and reports == [[["WARNING"], "Regeneration cancelled; nothing was changed"]] and unchanged
     op, op_unchanged = out.pop("operator")
     assert op and "no range to regenerate" in op and op_unchanged
     want = {"no_range": "no range to regenerate", "one_marker": "the scene has 1", "outside_take": "lies outside take",
@@ -273,3 +317,25 @@ def test_regenerate_jobs_round_trip_for_the_worker(tmp_path):
     out = np.r_[0:40, 80 : take.n_frames]
     np.testing.assert_array_equal(a.rotations[out], take.rotations[out])
     assert np.abs(a.rotations[50:70] - take.rotations[50:70]).max() > 1e-3
+
+
+@pytest.mark.slow
+def test_the_subprocess_worker_regenerates_as_in_process(tmp_path):
+    """The worker process (another interpreter, JSON job + .npz) mends the take exactly as run_job here does."""
+    import soundfile as sf
+    from test_checkpoint import make_tiny
+    from test_generate import gesture_motion, speech_like
+
+    from blender_addon import backend
+    from gesture_core.generate import StyleSpec, generate_result
+
+    ckpt, *_ = make_tiny(tmp_path / "tiny.safetensors")
+    sf.write(tmp_path / "s.wav", speech_like(2.0), 16000)
+    style = gesture_motion(90)
+    take = generate_result(speech_like(2.0), StyleSpec(clip=style), str(ckpt), seed=0, steps=2).motion
+    job = backend.Job(audio_path=str(tmp_path / "s.wav"), style=backend.StyleSource(motion=style, name="take"),
+                      seeds=[3], steps=2, checkpoint=str(ckpt), keep=take, regenerate=(30, 90))
+    seen = []
+    sub = backend.run_subprocess(job, sys.executable, lambda d, t: seen.append((d, t)))[0]
+    here = backend.run_job(job)[0]
+    assert np.abs(sub.rotations - here.rotations).max() < 1e-5 and seen and seen[-1][0] == seen[-1][1]
