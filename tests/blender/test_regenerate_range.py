@@ -217,6 +217,22 @@ def small():
 def unsmall():
     bpy.data.objects.remove(small_ob); ctx.view_layer.objects.active = ob; off()
 case("unusable_armature", small, unsmall)
+def humanoid():  # a Mixamo-named rig: Generate retargets onto it, but its take cannot be read back
+    global small_ob
+    import retarget_rigs
+    data = bpy.data.armatures.new("Mixamo")
+    small_ob = bpy.data.objects.new("Mixamo", data)
+    scene.collection.objects.link(small_ob)
+    ctx.view_layer.objects.active = small_ob
+    bpy.ops.object.mode_set(mode="EDIT")
+    ebs = {}
+    for n, parent, head, tail, roll in retarget_rigs.mixamo_layout():
+        eb = ebs[n] = data.edit_bones.new(n)
+        eb.head, eb.tail, eb.roll = head.tolist(), tail.tolist(), roll
+        eb.parent = ebs[parent] if parent else None
+    bpy.ops.object.mode_set(mode="OBJECT")
+    preview(30, 49)()
+case("retargeted_armature", humanoid, unsmall)
 # the operator itself: the same single report, through bpy.ops
 before = [dump_all(), snapshot()]
 try:
@@ -285,7 +301,8 @@ emit(cases)
     assert op and "no range to regenerate" in op and op_unchanged
     want = {"no_range": "no range to regenerate", "one_marker": "the scene has 1", "outside_take": "lies outside take",
             "before_take": "lies outside take", "too_short": "at least 2", "no_take": "has no take",
-            "not_a_take": "is not a take", "unusable_armature": "Small"}
+            "not_a_take": "is not a take", "unusable_armature": "Small",
+            "retargeted_armature": "'Mixamo' is not the ZeroEGGS rig"}
     assert set(out) == set(want)
     for name, needle in want.items():
         res, reports, unchanged = out[name]
