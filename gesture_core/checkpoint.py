@@ -6,6 +6,7 @@ an untrusted source cannot run code. Every inconsistency is a CheckpointError na
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
@@ -263,6 +264,24 @@ def read_checkpoint_json(path) -> dict:
     return meta
 
 
+_INIT_FUNCTIONS = ("uniform_", "normal_", "trunc_normal_", "constant_", "ones_", "zeros_", "xavier_uniform_",
+                   "xavier_normal_", "kaiming_uniform_", "kaiming_normal_", "orthogonal_")
+
+
+@contextlib.contextmanager
+def _initialisation_skipped():
+    """torch.nn.init's functions as no-ops while a model whose every weight is then loaded is built: random init is
+    wasted there, and on the meta device it would import torch._dynamo (seconds of every process's first load)."""
+    saved = {name: getattr(torch.nn.init, name) for name in _INIT_FUNCTIONS}
+    try:
+        for name in _INIT_FUNCTIONS:
+            setattr(torch.nn.init, name, lambda tensor, *args, **kwargs: tensor)
+        yield
+    finally:
+        for name, fn in saved.items():
+            setattr(torch.nn.init, name, fn)
+
+
 def load_checkpoint(path=None, device="cpu") -> LoadedModel:
     """Load a checkpoint (default: the bundled model) onto device, in eval mode."""
     from safetensors import SafetensorError
@@ -295,7 +314,7 @@ def load_checkpoint(path=None, device="cpu") -> LoadedModel:
     except ConfigError as e:
         raise CheckpointError(jp, f"bad sampling defaults: {e}") from None
 
-    with torch.device("meta"):  # shapes only: a config asking for a huge model allocates nothing before the check
+    with torch.device("meta"), _initialisation_skipped():  # shapes only: a huge config allocates nothing here
         expected = GestureModel(config).state_dict()
     got = {k[len(_MODEL) :]: v for k, v in tensors.items() if k.startswith(_MODEL)}
     missing = sorted(set(expected) - set(got))
@@ -310,7 +329,8 @@ def load_checkpoint(path=None, device="cpu") -> LoadedModel:
     bad = next((k for k, v in tensors.items() if v.is_floating_point() and not torch.isfinite(v).all()), None)
     if bad is not None:
         raise CheckpointError(path, f"tensor {bad!r} holds NaN or infinite values")
-    model = GestureModel(config)
+    with _initialisation_skipped():
+        model = GestureModel(config)
     model.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in got.items()}, strict=True)
     model.eval()
 

@@ -25,16 +25,17 @@ SAMPLERS = ("ddpm", "ddim", "dpmpp")
 
 
 def make_betas(steps: int, schedule: str = "linear", beta_start: float = 1e-4, beta_end: float = 0.1) -> torch.Tensor:
-    """Variance schedule (float64, (steps,)): 'linear' as the paper (1e-4 -> 0.1) or Nichol & Dhariwal 'cosine'."""
+    """Variance schedule (float64, (steps,), on the CPU even under a meta-device context: checkpoint loading builds
+    models there): 'linear' as the paper (1e-4 -> 0.1) or Nichol & Dhariwal 'cosine'."""
     if steps < 1:
         raise ConfigError(f"diffusion steps must be >= 1, got {steps}")
     if schedule == "linear":
         if not 0 < beta_start <= beta_end < 1:
             raise ConfigError(f"linear schedule needs 0 < beta_start <= beta_end < 1, got {beta_start}, {beta_end}")
-        return torch.linspace(beta_start, beta_end, steps, dtype=torch.float64)
+        return torch.linspace(beta_start, beta_end, steps, dtype=torch.float64, device="cpu")
     if schedule == "cosine":
         s = 0.008
-        u = torch.arange(steps + 1, dtype=torch.float64) / steps
+        u = torch.arange(steps + 1, dtype=torch.float64, device="cpu") / steps
         f = torch.cos((u + s) / (1 + s) * math.pi / 2) ** 2
         return (1 - f[1:] / f[:-1]).clamp(max=0.999)
     raise ConfigError(f"unknown diffusion schedule {schedule!r} (expected 'linear' or 'cosine')")

@@ -331,3 +331,22 @@ def test_broken_checkpoints_are_refused_at_load_naming_the_file(tmp_path, capsys
     assert main(["info", "--checkpoint", str(path)]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and needle.split()[0] in err
+
+
+def test_loading_builds_the_model_without_random_init_or_torch_dynamo(tmp_path):
+    """A load builds the model twice (shapes on the meta device, then the real one) without initialising weights it
+    then replaces: in a fresh process torch._dynamo stays unimported (importing it cost seconds of every CLI run),
+    the loaded weights are the saved ones, and torch.nn.init works as before afterwards."""
+    import subprocess
+    import sys
+
+    path, model, *_ = make_tiny(tmp_path / "m.safetensors")
+    code = ("import sys, torch\nfrom gesture_core.checkpoint import load_checkpoint\n"
+            f"m = load_checkpoint({str(path)!r})\n"
+            "w = torch.empty(3, 3)\ntorch.nn.init.ones_(w)\n"
+            "print('torch._dynamo' in sys.modules, bool((w == 1).all()))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
+    assert out == ["False", "True"]
+    loaded = load_checkpoint(path)
+    for k, v in model.state_dict().items():
+        torch.testing.assert_close(loaded.model.state_dict()[k], v.float() if v.is_floating_point() else v)

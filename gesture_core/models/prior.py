@@ -70,7 +70,9 @@ class SpectralPrior(nn.Module):
             # variance of each direction's DCT-II coefficients over windows of psd_frames frames (k, psd_frames)
             self.register_buffer("basis_psd", torch.ones(latent_dim, psd_frames))
             if band_prior:  # per band of PRIOR_BANDS, the principal axes of the coefficients across directions
-                self.register_buffer("band_rot", torch.eye(latent_dim).repeat(len(PRIOR_BANDS), 1, 1))
+                rot = torch.zeros(len(PRIOR_BANDS), latent_dim, latent_dim)
+                rot.diagonal(dim1=-2, dim2=-1).fill_(1.0)  # identity per band (torch.eye is slow on the meta device)
+                self.register_buffer("band_rot", rot)
         self.band_prior = bool(band_prior and latent_dim)
         self.style_dim = style_dim
         if style_dim:  # style -> (mean, one log gain per band) per basis direction, see prior_terms()
