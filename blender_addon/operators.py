@@ -276,7 +276,7 @@ def fit_to_scene_frames(motion, n_scene: int, scene_fps: float):
 
 def apply_result(context, prepared: Prepared, motions) -> list:
     """Key every take as a new action on the armature, all or nothing; returns the keying.KeyResults."""
-    from . import compat, retarget_rig, rigify_rig
+    from . import compat, retarget_rig, rigify_rig, take_source
     from .armature import is_zeggs_armature, rig_conversion
     from .keying import key_motion, take_action_name
 
@@ -307,7 +307,7 @@ def apply_result(context, prepared: Prepared, motions) -> list:
         "fake": {a.name: a.use_fake_user for a in bpy.data.actions},
         "modes": {pb.name: pb.rotation_mode for pb in ob.pose.bones},
     }
-    made = []
+    made, sources = [], []
     try:
         for motion, seed in zip(motions, prepared.seeds):
             name = take_action_name(prepared.audio_name, prepared.style_name, seed)
@@ -319,7 +319,12 @@ def apply_result(context, prepared: Prepared, motions) -> list:
             else:
                 made.append(retarget_rig.key_retargeted(ob, motion, name, prepared.frame_start, scene,
                                                         prepared.push_to_nla, bmap, prepared.root_motion))  # fmt: skip
+            if rigify is not None or bmap is not None:  # kept so Regenerate Range can read the take back
+                sources.append(take_source.store(made[-1].action, motion, prepared.frame_start, scene, bmap,
+                                                 prepared.root_motion))  # fmt: skip
     except Exception:
+        for a in sources:
+            bpy.data.actions.remove(a)
         _roll_back(ob, before, made)
         raise
     return made

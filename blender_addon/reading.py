@@ -62,7 +62,9 @@ def _sample(curves: dict[int, object], size: int, default, times: np.ndarray) ->
 
 
 def _bone_rotation(pb, chans: dict, times: np.ndarray) -> np.ndarray:
-    """(T, 4) basis rotation of one bone at `times` from its curves (pose value where unkeyed)."""
+    """(T, 4) basis rotation of one bone at `times` from its curves (pose value where unkeyed; pb None: rest)."""
+    if pb is None:
+        return rot.quat_normalize(_sample(chans.get("rotation_quaternion", {}), 4, (1.0, 0.0, 0.0, 0.0), times))
     if "rotation_quaternion" in chans or (
         pb.rotation_mode == "QUATERNION" and not chans.keys() & {"rotation_euler", "rotation_axis_angle"}
     ):
@@ -111,33 +113,37 @@ def action_to_motion(
     conv = rig_conversion(ob)
     if action is None:
         raise SkeletonError("no style action given")
-    fcurves = compat.action_fcurves(action, slot, ob)
+    return curves_to_motion(conv, compat.action_fcurves(action, slot, ob), ob.pose.bones, frame_start, frame_end,
+                            scene, action.name, fps)  # fmt: skip
+
+
+def curves_to_motion(conv, fcurves, pose_bones, frame_start, frame_end, scene, name: str, fps: float = MOTION_FPS):
+    """action_to_motion on F-curves keyed for the rig `conv` describes; pose_bones (None: the rest pose) give the
+    values and rotation modes of unkeyed channels. Shared with take_source, whose actions play on no object."""
     curves = _bone_curves(fcurves)
     used = [n for n in conv.names if n in curves]
     if not fcurves or not used:
         raise SkeletonError(
-            f"action {action.name!r} animates none of the 75 ZeroEGGS bones"
-            + ("" if fcurves else " (it has no F-curves)")
+            f"action {name!r} animates none of the 75 ZeroEGGS bones" + ("" if fcurves else " (it has no F-curves)")
         )
-    lo, hi = action_frame_range(action, fcurves)
+    lo, hi = action_frame_range(None, fcurves)
     a = lo if frame_start is None else float(frame_start)
     b = hi if frame_end is None else float(frame_end)
     if b < a:
-        raise ConfigError(f"style range {a:g}-{b:g} of action {action.name!r} ends before it starts")
+        raise ConfigError(f"style range {a:g}-{b:g} of action {name!r} ends before it starts")
     if a < lo - 1e-3 or b > hi + 1e-3:
-        raise ConfigError(
-            f"style range {a:g}-{b:g} lies outside the keys of action {action.name!r} (frames {lo:g}-{hi:g})"
-        )
+        raise ConfigError(f"style range {a:g}-{b:g} lies outside the keys of action {name!r} (frames {lo:g}-{hi:g})")
     scene_rate = compat.scene_fps(scene)
     n = max(1, int(round((b - a + 1.0) / scene_rate * fps)))
     times = np.minimum(a + np.arange(n) * (scene_rate / fps), b)
 
     basis = np.empty((n, len(conv.names), 4))
-    for j, name in enumerate(conv.names):
-        basis[:, j] = _bone_rotation(ob.pose.bones[name], curves.get(name, {}), times)
+    for j, bone in enumerate(conv.names):
+        pb = pose_bones[bone] if pose_bones is not None else None
+        basis[:, j] = _bone_rotation(pb, curves.get(bone, {}), times)
     root = curves.get("Hips", {}).get("location", {})
-    loc = _sample(root, 3, tuple(ob.pose.bones["Hips"].location), times)
-    return conv.pose_to_motion(basis, loc, fps)
+    rest = tuple(pose_bones["Hips"].location) if pose_bones is not None else (0.0, 0.0, 0.0)
+    return conv.pose_to_motion(basis, _sample(root, 3, rest, times), fps)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -42,6 +42,8 @@ class RegenPrepared:
     frame_start: int  # the scene range to regenerate, inclusive
     frame_end: int
     range_source: str
+    source: str | None = None  # a retargeted take: its source action (take_source), read and mended with it
+    retarget: dict | None = None  # ... and how Generate retargeted it
 
     @property
     def job(self) -> backend.Job:
@@ -100,28 +102,42 @@ def _take_action(ob):
     return action, slot
 
 
-def _usable_armature(context, name: str | None):
-    """The ZeroEGGS armature whose take is mended (retargeted rigs cannot be read back to the model's frames yet)."""
+def _take_source(ob, action):
+    """(source action, retarget settings) of a take on a retargeted rig, (None, None) for one on the ZeroEGGS rig;
+    ConfigError (nothing changed) for a retargeted take without a stored source."""
+    from . import take_source
     from .armature import is_zeggs_armature
 
-    ob = operators.resolve_armature(context, name)
-    if not is_zeggs_armature(ob):
-        raise SkeletonError(f"armature {ob.name!r} is not the ZeroEGGS rig: Regenerate Range reads a take back from "
-                            "the 75 ZeroEGGS bones only (regenerate a retargeted take by generating it anew)")
-    return ob
+    if take_source.SOURCE_PROP not in action and is_zeggs_armature(ob):
+        return None, None
+    return take_source.source_of(action, ob.name)
 
 
-def _take_span(ob, action, slot, conv) -> tuple[float, float]:
+def _take_span(fcurves, conv, action_name: str, ob_name: str) -> tuple[float, float]:
     """First and last keyed frame over the take's channels; ConfigError when the action keys none of them."""
     from .reading import action_frame_range
 
     want = {(p, i) for p, i, _ in take_channels(conv)}
-    fcs = [fc for fc in compat.action_fcurves(action, slot, ob) if (fc.data_path, fc.array_index) in want]
-    lo, hi = action_frame_range(action, fcs)
+    lo, hi = action_frame_range(None, [fc for fc in fcurves if (fc.data_path, fc.array_index) in want])
     if not math.isfinite(lo):
-        raise ConfigError(f"action {action.name!r} on {ob.name!r} is not a take: it keys no bone rotation of the "
+        raise ConfigError(f"action {action_name!r} on {ob_name!r} is not a take: it keys no bone rotation of the "
                           "ZeroEGGS rig")  # fmt: skip
     return lo, hi
+
+
+def _retarget_check(ob, settings: dict) -> None:
+    """Raise (SkeletonError) before anything changes when the rig can no longer be retargeted as Generate did."""
+    from gesture_core.retarget import Retargeter
+
+    from . import retarget_rig, rigify_rig, take_source
+
+    bmap = take_source.bone_map(settings)
+    if bmap is None:
+        if not rigify_rig.is_generated_rigify(ob):
+            raise SkeletonError(f"armature {ob.name!r} is no longer a generated Rigify rig, as when its take was made")
+        rigify_rig.bone_map(ob)
+    else:
+        Retargeter(retarget_rig.target_rest(ob), bmap)
 
 
 # --------------------------------------------------------------------------------------------- prepare
@@ -130,15 +146,21 @@ def _take_span(ob, action, slot, conv) -> tuple[float, float]:
 def prepare_regenerate(context, *, frame_range=None, **kw) -> RegenPrepared:
     """Read and check everything (changing nothing): the armature's take, the range (scene frames a..b inclusive;
     None: `scene_range`), and the job as prepare_job builds it from the same keywords (audio, style, sampling)."""
+    from . import take_source
     from .armature import rig_conversion
     from .reading import action_to_motion
 
     scene = context.scene
-    ob = _usable_armature(context, kw.get("armature"))
+    ob = operators.resolve_armature(context, kw.get("armature"))
     action, slot = _take_action(ob)
-    conv = rig_conversion(ob)
-    lo, hi = _take_span(ob, action, slot, conv)
-    a, b, source = (int(frame_range[0]), int(frame_range[1]), "the given range") if frame_range else scene_range(scene)
+    source, settings = _take_source(ob, action)
+    if source is None:
+        conv, fcurves = rig_conversion(ob), compat.action_fcurves(action, slot, ob)
+    else:
+        _retarget_check(ob, settings)
+        conv, fcurves = take_source.conversion(), compat.action_fcurves(source)
+    lo, hi = _take_span(fcurves, conv, (source or action).name, ob.name)
+    a, b, where = (int(frame_range[0]), int(frame_range[1]), "the given range") if frame_range else scene_range(scene)
     prepared = operators.prepare_job(context, **{**kw, "armature": ob.name, "takes": 1, "push_to_nla": False})
     try:
         origin = prepared.frame_start
@@ -149,15 +171,18 @@ def prepare_regenerate(context, *, frame_range=None, **kw) -> RegenPrepared:
             raise ConfigError(f"take {action.name!r} starts at frame {lo:g}, after its speech (frame {origin}): "
                               "regenerate a take made from this speech")  # fmt: skip
         if not origin <= a <= b <= last:
-            raise ConfigError(f"the range to regenerate, frames {a}-{b} ({source}), lies outside take "
+            raise ConfigError(f"the range to regenerate, frames {a}-{b} ({where}), lies outside take "
                               f"{action.name!r} (frames {origin}-{last})")  # fmt: skip
-        take = action_to_motion(ob, action, origin, last, scene, slot)
+        if source is None:
+            take = action_to_motion(ob, action, origin, last, scene, slot)
+        else:
+            take = take_source.read(source, origin, last, scene)
         prepared.job.regenerate = motion_frames(a, b, origin, compat.scene_fps(scene), take.n_frames)
         prepared.job.keep = take
     except GestureError:
         prepared.job.cleanup()
         raise
-    return RegenPrepared(prepared, action.name, origin, last, a, b, source)
+    return RegenPrepared(prepared, action.name, origin, last, a, b, where, source and source.name, settings)
 
 
 # ----------------------------------------------------------------------------------------------- apply
@@ -228,33 +253,100 @@ def replace_keys(fc, frames: np.ndarray, values: np.ndarray) -> None:
         kps.foreach_set(k, now.ravel())
 
 
-def _kept_quat(curves: dict, name: str, frame: float):
+def _kept_quat(fcs: list, frame: float):
     """A bone's quaternion as its kept keys give it at `frame` (None when a channel is missing)."""
-    fcs = [curves.get((keying.ROT_PATH.format(name), i)) for i in range(4)]
     return None if any(fc is None for fc in fcs) else np.array([fc.evaluate(frame) for fc in fcs])
 
 
-def _align_signs(basis: np.ndarray, curves: dict, conv, before: float | None, after: float | None) -> np.ndarray:
-    """Each bone's new quaternions in the hemisphere of the kept key before the range (else after it), so the joins
+def _align_quats(q: np.ndarray, fcs: list, before: float | None, after: float | None) -> np.ndarray:
+    """One bone's new quaternions in the hemisphere of the kept key before the range (else after it), so the joins
     interpolate the short way; where the key after the range then lies in the other hemisphere, the keys past the
     range's largest step are flipped, so the one long way round falls where the motion turns most anyway."""
-    out = basis.copy()
-    for j, name in enumerate(conv.names):
-        q = out[:, j]  # continuous: to_pose unrolls it
-        a = _kept_quat(curves, name, before) if before is not None else None
-        b = _kept_quat(curves, name, after) if after is not None else None
-        ref, at = (a, 0) if a is not None else (b, -1)
-        if ref is not None and float(ref @ q[at]) < 0:
-            q *= -1.0
-        if a is not None and b is not None and float(b @ q[-1]) < 0 and len(q) > 1:
-            k = int(np.argmin(np.abs(np.sum(q[1:] * q[:-1], axis=-1)))) + 1
-            q[k:] *= -1.0
+    q = np.array(q, dtype=np.float64)  # continuous: to_pose / the retargeter unroll it
+    a = _kept_quat(fcs, before) if before is not None else None
+    b = _kept_quat(fcs, after) if after is not None else None
+    ref, at = (a, 0) if a is not None else (b, -1)
+    if ref is not None and float(ref @ q[at]) < 0:
+        q *= -1.0
+    if a is not None and b is not None and float(b @ q[-1]) < 0 and len(q) > 1:
+        k = int(np.argmin(np.abs(np.sum(q[1:] * q[:-1], axis=-1)))) + 1
+        q[k:] *= -1.0
+    return q
+
+
+def _align_signs(channels: list, curves: dict, before: float | None, after: float | None) -> list:
+    """The channels with each bone's four rotation_quaternion channels aligned by `_align_quats`."""
+    out = list(channels)
+    quats: dict[str, dict[int, int]] = {}
+    for k, (path, index, _, _) in enumerate(channels):
+        if path.endswith(".rotation_quaternion"):
+            quats.setdefault(path, {})[index] = k
+    for path, ix in quats.items():
+        if sorted(ix) != [0, 1, 2, 3]:
+            continue
+        q = np.stack([channels[ix[i]][3] for i in range(4)], axis=-1)
+        q = _align_quats(q, [curves.get((path, i)) for i in range(4)], before, after)
+        for i in range(4):
+            out[ix[i]] = (*channels[ix[i]][:3], q[:, i])
     return out
 
 
+@dataclass
+class _Edit:
+    """The range's new keys for one action: its channels, aligned and ready to write."""
+
+    action: object
+    slot: object
+    curves: dict
+    channels: list
+
+
+def _edit(action, slot, ob, channels: list, rp: RegenPrepared) -> _Edit:
+    """Plan (without changing anything) the range's keys of `channels` on (action, slot)."""
+    curves = {(fc.data_path, fc.array_index): fc for fc in compat.action_fcurves(action, slot, ob)}
+    before = rp.frame_start - 1 if rp.frame_start > rp.origin else None
+    after = rp.frame_end + 1 if rp.frame_end < rp.take_end else None
+    return _Edit(action, slot, curves, _align_signs(channels, curves, before, after))
+
+
+def _write(edit: _Edit, frames: np.ndarray) -> int:
+    """Replace the range's keys of every planned channel (a channel the action lost is made again)."""
+    bag = None
+    for path, index, group, values in edit.channels:
+        fc = edit.curves.get((path, index))
+        if fc is None:
+            bag = bag or compat.ensure_channelbag(edit.action, edit.slot)
+            fc = compat.new_fcurve(bag, path, index, group)
+        replace_keys(fc, frames, values)
+    return len(frames) * len(edit.channels)
+
+
+def _target_channels(ob, rp: RegenPrepared, motion, r, p, scene) -> list:
+    """The range's channels on a retargeted rig, as Generate keyed the take: the whole take retargeted (the root's
+    reference is its first frame) and cut to the range, or a generated Rigify rig's FK controls baked at it."""
+    from gesture_core.motion import Motion
+    from gesture_core.retarget import Retargeter
+
+    from . import retarget_rig, rigify_rig, take_source
+
+    _retarget_check(ob, rp.retarget)
+    root_motion = bool(rp.retarget.get("root_motion", True))
+    bmap = take_source.bone_map(rp.retarget)
+    if bmap is None:
+        frames = np.arange(rp.frame_start, rp.frame_end + 1)
+        order, _, basis, loc = rigify_rig.bake(ob, motion, rp.origin, scene, root_motion, frames)
+        return rigify_rig.fk_channels(order, basis, loc)
+    rt = Retargeter(retarget_rig.target_rest(ob), bmap, motion.skeleton)
+    basis, loc = rt.pose(Motion.from_root(motion.skeleton, compat.scene_fps(scene), p, r), root_motion)
+    k0, k1 = rp.frame_start - rp.origin, rp.frame_end - rp.origin + 1
+    return retarget_rig.retarget_channels(rt, basis[k0:k1], loc[k0:k1])
+
+
 def apply_regenerated(context, rp: RegenPrepared, motion) -> int:
-    """Key the regenerated take's frames rp.frame_start..rp.frame_end onto the take; returns the keys written.
-    Everything that can fail is checked before the first key changes."""
+    """Key the regenerated take's frames rp.frame_start..rp.frame_end onto the take (and, for a retargeted take, onto
+    its source action too); returns the keys written. Everything that can fail is checked before the first key
+    changes."""
+    from . import take_source
     from .armature import rig_conversion
 
     ob = bpy.data.objects.get(rp.prepared.armature)
@@ -263,25 +355,22 @@ def apply_regenerated(context, rp: RegenPrepared, motion) -> int:
     action, slot = compat.current_action(ob)
     if action is None or action.name != rp.action:
         raise GestureError(f"the take {rp.action!r} is no longer {ob.name!r}'s active action; nothing was changed")
+    source = bpy.data.actions.get(rp.source) if rp.source else None
+    if rp.source and source is None:
+        raise GestureError(f"the take's source action {rp.source!r} was removed while regenerating; nothing was changed")
     scene = bpy.data.scenes.get(rp.prepared.scene) or context.scene
-    conv = rig_conversion(ob)
-    fps = compat.scene_fps(scene)
-    r, p = keying.resample(motion.rotations, motion.root_positions, motion.fps, fps, rp.take_end - rp.origin + 1)
+    conv = take_source.conversion() if source is not None else rig_conversion(ob)
+    r, p = keying.resample(motion.rotations, motion.root_positions, motion.fps, compat.scene_fps(scene),
+                           rp.take_end - rp.origin + 1)  # fmt: skip
     k0, k1 = rp.frame_start - rp.origin, rp.frame_end - rp.origin + 1
-    basis, loc = conv.to_pose(r[k0:k1], p[k0:k1])
-    curves = {(fc.data_path, fc.array_index): fc for fc in compat.action_fcurves(action, slot, ob)}
-    before = rp.frame_start - 1 if rp.frame_start > rp.origin else None
-    after = rp.frame_end + 1 if rp.frame_end < rp.take_end else None
-    basis = _align_signs(basis, curves, conv, before, after)
+    zeggs = keying.pose_channels(conv, *conv.to_pose(r[k0:k1], p[k0:k1]))
+    if source is None:
+        edits = [_edit(action, slot, ob, zeggs, rp)]
+    else:  # everything planned (the Rigify bake included) before either action changes
+        target = _target_channels(ob, rp, motion, r, p, scene)
+        edits = [_edit(source, None, None, zeggs, rp), _edit(action, slot, ob, target, rp)]
     frames = np.arange(rp.frame_start, rp.frame_end + 1, dtype=np.float64)
-    bag = None
-    for path, index, group, values in keying.pose_channels(conv, basis, loc):
-        fc = curves.get((path, index))
-        if fc is None:  # a channel the take lost: made again
-            bag = bag or compat.ensure_channelbag(action, slot)
-            fc = compat.new_fcurve(bag, path, index, group)
-        replace_keys(fc, frames, values)
-    return len(frames) * len(take_channels(conv))
+    return sum(_write(e, frames) for e in edits)
 
 
 # -------------------------------------------------------------------------------------------- all three

@@ -131,15 +131,14 @@ def bone_map(ob):
     return bm.check_detected(bm.detect_bone_map(org_names, org_parents), ob.name), org_names, org_parents
 
 
-def key_rigify(ob, motion: Motion, action_name: str, start_frame: int, scene=None, push_to_nla: bool = False,
-               root_motion: bool = True) -> KeyResult:  # fmt: skip
-    """Key ZeroEGGS `motion` onto the FK controls of generated Rigify rig `ob` as a new action."""
+def bake(ob, motion: Motion, start_frame: int, scene, root_motion: bool = True, frames=None):
+    """(controls, frames, basis (F, C, 4), location (F, C, 3)) of the FK controls following `motion` keyed from
+    `start_frame`, at the given scene frames (default: every frame of the take); the scene is left as it was."""
     import bpy
 
     from . import retarget_rig
 
     context = bpy.context
-    scene = scene or context.scene
     bmap, org_names, org_parents = bone_map(ob)
     pins = drivers(ob, list(bmap.bones))
     if not pins:
@@ -149,7 +148,7 @@ def key_rigify(ob, motion: Motion, action_name: str, start_frame: int, scene=Non
     helper = _helper(ob, org_names, org_parents, pins, context)
     made = []
     try:
-        res = retarget_rig.key_retargeted(helper, motion, action_name + "_helper", start_frame, scene, False,
+        res = retarget_rig.key_retargeted(helper, motion, "gesture_rigify_helper", start_frame, scene, False,
                                           bmap, root_motion)  # fmt: skip
         made.append(res.action)
         switches = {n: ob.pose.bones[n]["IK_FK"] for n in SWITCHES}
@@ -165,7 +164,8 @@ def key_rigify(ob, motion: Motion, action_name: str, start_frame: int, scene=Non
             k = pb.constraints.new("COPY_TRANSFORMS")
             k.target, k.subtarget, k.name = helper, PIN + c, "gesture_pin"
             cons.append((pb, k))
-        frames = np.arange(res.frame_start, res.frame_end + 1)
+        if frames is None:
+            frames = np.arange(res.frame_start, res.frame_end + 1)
         order = [c for c in (b.name for b in ob.data.bones) if c in pins]  # parents before children
         rest_m = {c: np.array(ob.data.bones[c].matrix_local) for c in order}
         par_rest = {c: np.array(ob.data.bones[c].parent.matrix_local) if ob.data.bones[c].parent else None
@@ -201,7 +201,11 @@ def key_rigify(ob, motion: Motion, action_name: str, start_frame: int, scene=Non
         bpy.data.objects.remove(helper)
         bpy.data.armatures.remove(data)
         scene.frame_set(frame_before)
-    basis = rot.quat_unroll(basis, axis=0)
+    return order, np.asarray(frames), rot.quat_unroll(basis, axis=0), loc
+
+
+def fk_channels(order, basis, loc) -> list:
+    """(data_path, index, group, values) of the baked controls, plus the limbs' IK/FK switches held at FK."""
     chans = []
     for j, c in enumerate(order):
         for i in range(4):
@@ -209,7 +213,18 @@ def key_rigify(ob, motion: Motion, action_name: str, start_frame: int, scene=Non
         for i in range(3):
             chans.append((LOC_PATH.format(c), i, c, loc[:, j, i]))
     for n in SWITCHES:
-        chans.append((f'pose.bones["{n}"]["IK_FK"]', 0, n, np.ones(len(frames))))
+        chans.append((f'pose.bones["{n}"]["IK_FK"]', 0, n, np.ones(len(basis))))
+    return chans
+
+
+def key_rigify(ob, motion: Motion, action_name: str, start_frame: int, scene=None, push_to_nla: bool = False,
+               root_motion: bool = True) -> KeyResult:  # fmt: skip
+    """Key ZeroEGGS `motion` onto the FK controls of generated Rigify rig `ob` as a new action."""
+    import bpy
+
+    scene = scene or bpy.context.scene
+    order, frames, basis, loc = bake(ob, motion, start_frame, scene, root_motion)
+    chans = fk_channels(order, basis, loc)
     action, slot = compat.new_action(action_name, slot_name=ob.name)
     write_channels(compat.ensure_channelbag(action, slot), frames.astype(np.float64), chans)
     current, _ = compat.current_action(ob)

@@ -217,7 +217,7 @@ def small():
 def unsmall():
     bpy.data.objects.remove(small_ob); ctx.view_layer.objects.active = ob; off()
 case("unusable_armature", small, unsmall)
-def humanoid():  # a Mixamo-named rig: Generate retargets onto it, but its take cannot be read back
+def humanoid():  # a Mixamo-named rig with a take keyed by hand: no source motion to read back
     global small_ob
     import retarget_rigs
     data = bpy.data.armatures.new("Mixamo")
@@ -231,6 +231,9 @@ def humanoid():  # a Mixamo-named rig: Generate retargets onto it, but its take 
         eb.head, eb.tail, eb.roll = head.tolist(), tail.tolist(), roll
         eb.parent = ebs[parent] if parent else None
     bpy.ops.object.mode_set(mode="OBJECT")
+    small_ob.pose.bones["mixamorig:LeftArm"].rotation_mode = "QUATERNION"
+    for f in (10, 70):
+        small_ob.keyframe_insert('pose.bones["mixamorig:LeftArm"].rotation_quaternion', frame=f)
     preview(30, 49)()
 case("retargeted_armature", humanoid, unsmall)
 # the operator itself: the same single report, through bpy.ops
@@ -302,13 +305,123 @@ emit(cases)
     want = {"no_range": "no range to regenerate", "one_marker": "the scene has 1", "outside_take": "lies outside take",
             "before_take": "lies outside take", "too_short": "at least 2", "no_take": "has no take",
             "not_a_take": "is not a take", "unusable_armature": "Small",
-            "retargeted_armature": "'Mixamo' is not the ZeroEGGS rig"}
+            "retargeted_armature": "on 'Mixamo' has no stored ZeroEGGS source motion"}
     assert set(out) == set(want)
     for name, needle in want.items():
         res, reports, unchanged = out[name]
         assert res == ["CANCELLED"] and len(reports) == 1 and reports[0][0] == ["ERROR"], (name, reports)
         assert needle in reports[0][1], (name, reports)
         assert unchanged, name
+
+
+RETARGETED = """
+from blender_addon import take_source
+HAND = {"mixamo": "mixamorig:LeftHand", "metarig": "hand.L", "rigify": "hand_fk.L"}
+
+def source_motion(name, origin, last):
+    # the source action read back, resampled to the scene's frames (for measuring against the rig's keys)
+    from gesture_core.motion import Motion
+    m = take_source.read(bpy.data.actions[name], origin, last, scene)
+    r, p = keying.resample(m.rotations, m.root_positions, m.fps, float(scene.render.fps), last - origin + 1)
+    return Motion.from_root(m.skeleton, float(scene.render.fps), p, r)
+
+ob0, style_ob, strip = build(fps=30, strip_at=10, audio=PARAMS["audio"])
+kind = PARAMS["rig"]
+if kind == "mixamo":
+    tgt = mixamo()
+else:
+    tgt = metarig()
+    if kind == "rigify":
+        bpy.ops.pose.rigify_generate()
+        tgt = bpy.data.objects["rig"]
+        POINTS["rigify"] = {k: (tuple("ORG-" + x for x in v) if k == "axes" else "ORG-" + v)
+                            for k, v in POINTS["metarig"].items()}
+ctx.view_layer.objects.active = tgt
+ARM = tgt.name
+bpy.ops.ed.undo_push(message="before generating")
+res, err = sorted(bpy.ops.gesture.generate("EXEC_DEFAULT", True)), None
+assert res == ["FINISHED"], res
+tgt = bpy.data.objects[ARM]
+take_name = tgt.animation_data.action.name
+src_name = tgt.animation_data.action[take_source.SOURCE_PROP]
+origin = strip.frame_final_start if strip is not None else 10
+last = int(max(fc.range()[1] for fc in compat.action_fcurves(bpy.data.actions[src_name])))
+pb = tgt.pose.bones[HAND[kind]]
+pb.rotation_quaternion = (0.8, 0.2, 0.4, 0.4)  # by hand, outside the range
+tgt.keyframe_insert(f'pose.bones["{HAND[kind]}"].rotation_quaternion', frame=20)
+before = dump_all()
+scene.use_preview_range, scene.frame_preview_start, scene.frame_preview_end = True, 30, 49
+scene.gesture_settings.seed = 5
+bpy.ops.ed.undo_push(message="before regenerating")
+try:
+    res, err = sorted(bpy.ops.gesture.regenerate_range("EXEC_DEFAULT", True)), None
+except RuntimeError as e:
+    res, err = ["CANCELLED"], str(e)
+tgt = bpy.data.objects[ARM]
+after = dump_all()
+def inside_change(name):
+    return max(float(np.abs(after[name][k]["co"][:, 1] - before[name][k]["co"][:, 1]).max()) for k in before[name]
+               if len(after[name][k]["co"]) == len(before[name][k]["co"]))
+def inside_frames(name):
+    return sorted({tuple(v["co"][(v["co"][:, 0] >= 30) & (v["co"][:, 0] <= 49), 0]) for v in after[name].values()})
+frames = np.arange(30 - origin, 50 - origin)
+err_now = measure(tgt, kind, source_motion(src_name, origin, last), origin, frames)
+src = bpy.data.actions[src_name]
+result = {"res": res, "err": err, "source": [src_name, src.use_fake_user, len(before), len(after)],
+          "outside_same": same(outside(before[take_name], 30, 49), outside(after[take_name], 30, 49)),
+          "source_outside_same": same(outside(before[src_name], 30, 49), outside(after[src_name], 30, 49)),
+          "other_actions_same": all(same(before[n], after[n]) for n in before if n not in (take_name, src_name)),
+          "changed": [inside_change(take_name), inside_change(src_name)],
+          "inside_frames": [[[float(x) for x in f] for f in inside_frames(n)] for n in (take_name, src_name)],
+          "hand_key_kept": float(after[take_name][(f'pose.bones["{HAND[kind]}"].rotation_quaternion', 0)]["co"][20 - origin, 1]),
+          "elbow": {k: v for k, v in err_now.items() if "elbow" in k}, "active": tgt.animation_data.action.name}
+bpy.ops.ed.undo()
+result["undo_restores"] = same_all(dump_all(), before)
+bpy.ops.ed.undo()
+bpy.ops.ed.undo()
+result["generate_undone"] = [n for n in bpy.data.actions.keys() if n in (take_name, src_name)]
+emit(result)
+import os
+sys.stdout.flush()
+os._exit(0)  # Rigify's registered classes can hang bpy 4.5 at exit
+"""
+
+
+def _retargeted(assets, tmp_path, rig):  # noqa: F811
+    from .test_retarget import RIGS
+
+    out = run_blender(SETUP + HELPERS + RIGS + RETARGETED, tmp_path, timeout=400, audio=audio_mode(), rig=rig,
+                      **assets)  # fmt: skip
+    print({k: out[k] for k in ("elbow", "changed", "source")})
+    assert out["res"] == ["FINISHED"], out["err"]
+    name, fake, n_before, n_after = out["source"]
+    assert name.startswith(take_source_prefix()) and fake and n_before == n_after
+    assert out["outside_same"] and out["source_outside_same"] and out["other_actions_same"]
+    assert out["inside_frames"] == [[list(map(float, range(30, 50)))]] * 2
+    assert min(out["changed"]) > 1e-3
+    assert out["hand_key_kept"] == pytest.approx(0.8, abs=1e-6)
+    assert out["elbow"]["Left_elbow_median"] <= 5.0 and out["elbow"]["Right_elbow_median"] <= 5.0, out["elbow"]
+    assert out["undo_restores"]
+    assert out["generate_undone"] == []
+    return out
+
+
+def take_source_prefix() -> str:
+    return "ZeroEGGS source speech_style_s0"
+
+
+@pytest.mark.parametrize("rig", ["mixamo", "metarig"])
+def test_regenerate_range_on_a_retargeted_rig(assets, tmp_path, rig):  # noqa: F811
+    """A take retargeted onto a Mixamo-named A-pose rig and onto Rigify's metarig: a range regenerated from its
+    stored source motion changes only the range on the rig and on the source, the re-keyed elbows follow the
+    regenerated source (median <= 5 deg), one undo brings every key back, and undoing Generate drops both actions."""
+    _retargeted(assets, tmp_path, rig)
+
+
+@pytest.mark.slow
+def test_regenerate_range_on_a_generated_rigify_rig(assets, tmp_path):  # noqa: F811
+    """The same on a rig made by Rigify's Generate, through its FK controls' bake (only the range is baked)."""
+    _retargeted(assets, tmp_path, "rigify")
 
 
 def test_regenerate_jobs_round_trip_for_the_worker(tmp_path):
