@@ -312,6 +312,7 @@ emit(cases)
         assert res == ["CANCELLED"] and len(reports) == 1 and reports[0][0] == ["ERROR"], (name, reports)
         assert needle in reports[0][1], (name, reports)
         assert unchanged, name
+    assert "generate it anew" in out["retargeted_armature"][1][0][1]
 
 
 RETARGETED = """
@@ -364,6 +365,11 @@ def inside_change(name):
                if len(after[name][k]["co"]) == len(before[name][k]["co"]))
 def inside_frames(name):
     return sorted({tuple(v["co"][(v["co"][:, 0] >= 30) & (v["co"][:, 0] <= 49), 0]) for v in after[name].values()})
+def join_dot(name):  # the smallest dot of a bone's quaternion keys across the joins 29 -> 30 and 49 -> 50
+    d = after[name]
+    paths = {k[0] for k in d if k[0].endswith("rotation_quaternion") and len(d[k]["co"]) == last - origin + 1}
+    q = {pa: np.stack([d[(pa, i)]["co"][:, 1] for i in range(4)], -1) for pa in paths}
+    return min(float(np.sum(v[[29 - origin, 49 - origin]] * v[[30 - origin, 50 - origin]], -1).min()) for v in q.values())
 frames = np.arange(30 - origin, 50 - origin)
 err_now = measure(tgt, kind, source_motion(src_name, origin, last), origin, frames)
 src = bpy.data.actions[src_name]
@@ -374,7 +380,8 @@ result = {"res": res, "err": err, "source": [src_name, src.use_fake_user, len(be
           "changed": [inside_change(take_name), inside_change(src_name)],
           "inside_frames": [[[float(x) for x in f] for f in inside_frames(n)] for n in (take_name, src_name)],
           "hand_key_kept": float(after[take_name][(f'pose.bones["{HAND[kind]}"].rotation_quaternion', 0)]["co"][20 - origin, 1]),
-          "elbow": {k: v for k, v in err_now.items() if "elbow" in k}, "active": tgt.animation_data.action.name}
+          "elbow": {k: v for k, v in err_now.items() if "elbow" in k}, "active": tgt.animation_data.action.name,
+          "join_dots": [join_dot(take_name), join_dot(src_name)]}
 bpy.ops.ed.undo()
 result["undo_restores"] = same_all(dump_all(), before)
 bpy.ops.ed.undo()
@@ -392,7 +399,7 @@ def _retargeted(assets, tmp_path, rig):  # noqa: F811
 
     out = run_blender(SETUP + HELPERS + RIGS + RETARGETED, tmp_path, timeout=400, audio=audio_mode(), rig=rig,
                       **assets)  # fmt: skip
-    print({k: out[k] for k in ("elbow", "changed", "source")})
+    print({k: out[k] for k in ("elbow", "changed", "source", "join_dots")})
     assert out["res"] == ["FINISHED"], out["err"]
     name, fake, n_before, n_after = out["source"]
     assert name.startswith(take_source_prefix()) and fake and n_before == n_after
@@ -400,6 +407,8 @@ def _retargeted(assets, tmp_path, rig):  # noqa: F811
     assert out["inside_frames"] == [[list(map(float, range(30, 50)))]] * 2
     assert min(out["changed"]) > 1e-3
     assert out["hand_key_kept"] == pytest.approx(0.8, abs=1e-6)
+    assert min(out["join_dots"]) > 0, out["join_dots"]  # no sign flip across the joins
+    assert out["active"] == out["source"][0].removeprefix("ZeroEGGS source ")
     assert out["elbow"]["Left_elbow_median"] <= 5.0 and out["elbow"]["Right_elbow_median"] <= 5.0, out["elbow"]
     assert out["undo_restores"]
     assert out["generate_undone"] == []
