@@ -40,34 +40,38 @@ def mixamo():
     return ob
 
 
-def timed(fn):
+def timed(fn, *args):
     t0, c0 = time.perf_counter(), time.process_time()
-    out = fn()
+    out = fn(*args)
     return out, time.perf_counter() - t0, time.process_time() - c0
+
+
+def bench(ob, bmap, m, fps: int) -> None:
+    scene = bpy.context.scene
+    scene.render.fps, scene.render.fps_base = fps, 1.0
+    res, w_take, c_take = timed(retarget_rig.key_retargeted, ob, m, f"take_{fps}", 1, scene, False, bmap)
+    src, w_src, c_src = timed(take_source.store, res.action, m, 1, scene, bmap)
+    n_keys = sum(len(fc.keyframe_points) for fc in compat.action_fcurves(src))
+    print(f"{fps} fps: take {w_take:.2f} s wall / {c_take:.2f} s CPU; source {w_src:.2f} s wall / {c_src:.2f} s "
+          f"CPU ({n_keys} keys, {len(compat.action_fcurves(src))} F-curves)")  # fmt: skip
+    back, w_read, c_read = timed(take_source.read, src, res.frame_start, res.frame_end, scene)
+    err = float(np.abs(back.rotations - m.rotations[: back.n_frames]).max()) if fps == 60 else float("nan")
+    print(f"  read back: {w_read:.2f} s wall / {c_read:.2f} s CPU ({back.n_frames} frames, max error {err:.1e})")
+    a, b = 100, 100 + 2 * fps - 1
+    rp = regenerate.RegenPrepared(None, res.action.name, 1, res.frame_end, a, b, "bench", src.name,
+                                  {"bone_map": dict(bmap.bones), "root_motion": True})  # fmt: skip
+    rp.prepared = type("P", (), {"armature": ob.name, "scene": scene.name})()
+    n, w_edit, c_edit = timed(regenerate.apply_regenerated, bpy.context, rp, back)
+    print(f"  2 s range re-keyed on both actions: {w_edit:.2f} s wall / {c_edit:.2f} s CPU ({n} keys)")
 
 
 def main() -> None:
     bpy.ops.wm.read_factory_settings(use_empty=True)
-    scene = bpy.context.scene
     ob = mixamo()
     bmap = retarget_rig.bone_map_for(ob)
     m = motion(SECONDS * 60)
     for fps in (30, 60):
-        scene.render.fps, scene.render.fps_base = fps, 1.0
-        res, w_take, c_take = timed(lambda: retarget_rig.key_retargeted(ob, m, f"take_{fps}", 1, scene, False, bmap))
-        src, w_src, c_src = timed(lambda: take_source.store(res.action, m, 1, scene, bmap))
-        n_keys = sum(len(fc.keyframe_points) for fc in compat.action_fcurves(src))
-        print(f"{fps} fps: take {w_take:.2f} s wall / {c_take:.2f} s CPU; source {w_src:.2f} s wall / {c_src:.2f} s "
-              f"CPU ({n_keys} keys, {len(compat.action_fcurves(src))} F-curves)")  # fmt: skip
-        back, w_read, c_read = timed(lambda: take_source.read(src, res.frame_start, res.frame_end, scene))
-        err = float(np.abs(back.rotations - m.rotations[: back.n_frames]).max()) if fps == 60 else float("nan")
-        print(f"  read back: {w_read:.2f} s wall / {c_read:.2f} s CPU ({back.n_frames} frames, max error {err:.1e})")
-        a, b = 100, 100 + 2 * fps - 1
-        rp = regenerate.RegenPrepared(None, res.action.name, 1, res.frame_end, a, b, "bench", src.name,
-                                      {"bone_map": dict(bmap.bones), "root_motion": True})  # fmt: skip
-        rp.prepared = type("P", (), {"armature": ob.name, "scene": scene.name})()
-        n, w_edit, c_edit = timed(lambda: regenerate.apply_regenerated(bpy.context, rp, back))
-        print(f"  2 s range re-keyed on both actions: {w_edit:.2f} s wall / {c_edit:.2f} s CPU ({n} keys)")
+        bench(ob, bmap, m, fps)
 
 
 if __name__ == "__main__":

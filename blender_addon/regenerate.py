@@ -10,6 +10,10 @@ regenerated frames only.
 Keys. Only the keys at frames a..b of the take's channels (each bone's rotation_quaternion, the Hips location) are
 replaced, by keys on every scene frame of the range; every other key, handles included, stays bit for bit.
 
+Retargeted takes (a bone map, or a generated Rigify rig's FK controls) are read from the source action Generate
+kept beside them (take_source), which is mended like a ZeroEGGS take; the rig's own channels are then re-keyed over
+the range only, through the same retargeting, by the same key edit.
+
 As with Generate: `prepare_regenerate` reads and checks everything on the main thread (changing nothing),
 backend.Runner runs the job (backend.regenerate_job) off it, `apply_regenerated` edits the keys in one main-thread
 call; the operator only glues them, and its one FINISHED makes the edit one undo step.
