@@ -372,7 +372,7 @@ def apply_regenerated(context, rp: RegenPrepared, motion) -> int:
         edits = [_edit(action, slot, ob, zeggs, rp)]
     else:  # everything planned (the Rigify bake included) before either action changes
         target = _target_channels(ob, rp, motion, r, p, scene)
-        edits = [_edit(source, None, None, zeggs, rp), _edit(action, slot, ob, target, rp)]
+        edits = [_edit(source, compat.action_slot_for(source), None, zeggs, rp), _edit(action, slot, ob, target, rp)]
     frames = np.arange(rp.frame_start, rp.frame_end + 1, dtype=np.float64)
     return sum(_write(e, frames) for e in edits)
 
