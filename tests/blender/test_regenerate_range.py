@@ -433,6 +433,47 @@ def test_regenerate_range_on_a_generated_rigify_rig(assets, tmp_path):  # noqa: 
     _retargeted(assets, tmp_path, "rigify")
 
 
+RELOADED = """
+from blender_addon import take_source
+ob0, style_ob, strip = build(fps=30, strip_at=10, audio=PARAMS["audio"])
+tgt = mixamo()
+res, err = run_op()
+assert res == ["FINISHED"], err
+take_name = tgt.animation_data.action.name
+bpy.ops.wm.save_as_mainfile(filepath=os.path.join(PARAMS["tmp"], "take.blend"))
+bpy.ops.wm.open_mainfile(filepath=os.path.join(PARAMS["tmp"], "take.blend"))
+ctx, scene = bpy.context, bpy.context.scene
+tgt = bpy.data.objects["Armature"]
+ctx.view_layer.objects.active = tgt
+take = bpy.data.actions[take_name]
+src = bpy.data.actions.get(str(take.get(take_source.SOURCE_PROP)))
+out = {"reloaded": [src is not None and src.use_fake_user, src.users if src else None]}
+scene.use_preview_range, scene.frame_preview_start, scene.frame_preview_end = True, 30, 49
+kw = properties.keywords(scene.gesture_settings)
+rep = Reports()
+out["regenerated"] = [sorted(regenerate.regenerate(ctx, rep, **kw)), rep]
+bpy.data.actions.remove(src)
+before = [dump_all(), snapshot()]
+rep = Reports()
+out["no_source"] = [sorted(regenerate.regenerate(ctx, rep, **kw)), rep, same_all(before[0], dump_all()) and before[1] == snapshot()]
+emit(out)
+"""
+
+
+def test_the_source_survives_reloading_and_a_lost_one_is_refused(assets, tmp_path):  # noqa: F811
+    """The source action is saved with the file (fake user) and regenerates after reloading; once it is deleted the
+    take is refused with one report saying to generate it anew, and nothing changes."""
+    from .test_retarget import RIGS
+
+    out = run_blender(SETUP + HELPERS + RIGS + RELOADED, tmp_path, audio=audio_mode(), tmp=str(tmp_path), **assets)
+    assert out["reloaded"] == [True, 1]
+    res, reports = out["regenerated"]
+    assert res == ["FINISHED"] and reports[0][0] == ["INFO"], reports
+    res, reports, unchanged = out["no_source"]
+    assert res == ["CANCELLED"] and len(reports) == 1 and reports[0][0] == ["ERROR"], reports
+    assert "no stored ZeroEGGS source motion" in reports[0][1] and "generate it anew" in reports[0][1] and unchanged
+
+
 def test_regenerate_jobs_round_trip_for_the_worker(tmp_path):
     """A regeneration job written for the subprocess worker reads back to the same job and the same motion; the
     frames outside the range are the kept take's, bit for bit."""
