@@ -519,8 +519,23 @@ class GESTURE_PT_regenerate(bpy.types.Panel):
         except GestureError:
             action = None
         layout.label(text=f"Take: {action.name}" if action else "Take: (none)", icon="ACTION")
+        if action is not None:
+            _draw_source(layout, ob, action)
         layout.label(text="With the Seed and Style above", icon="INFO")
         layout.operator(GESTURE_OT_regenerate_range.bl_idname, icon="FILE_REFRESH")
+
+
+def _draw_source(layout, ob, action) -> None:
+    """For a retargeted take: the source action it is read from, or why it cannot be regenerated."""
+    from . import panels
+
+    try:
+        source, _ = _take_source(ob, action)
+    except GestureError as e:
+        panels._wrapped(layout, str(e), "ERROR")
+        return
+    if source is not None:
+        layout.label(text=f"Read from: {source.name}", icon="ARMATURE_DATA")
 
 
 classes = (GESTURE_OT_regenerate_range, GESTURE_PT_regenerate)

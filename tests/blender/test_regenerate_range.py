@@ -452,7 +452,23 @@ scene.use_preview_range, scene.frame_preview_start, scene.frame_preview_end = Tr
 kw = properties.keywords(scene.gesture_settings)
 rep = Reports()
 out["regenerated"] = [sorted(regenerate.regenerate(ctx, rep, **kw)), rep]
+import types
+class Recorder:
+    def __init__(self, log):
+        self.log = log
+    def label(self, text="", icon="NONE"):
+        self.log.append(text)
+    def column(self, **k):
+        return self
+    def operator(self, idname, **k):
+        self.log.append(idname)
+def draw():
+    log = []
+    regenerate.GESTURE_PT_regenerate.draw(types.SimpleNamespace(layout=Recorder(log)), ctx)
+    return " ".join(log)
+out["panel"] = [draw()]
 bpy.data.actions.remove(src)
+out["panel"].append(draw())
 before = [dump_all(), snapshot()]
 rep = Reports()
 out["no_source"] = [sorted(regenerate.regenerate(ctx, rep, **kw)), rep, same_all(before[0], dump_all()) and before[1] == snapshot()]
@@ -467,6 +483,9 @@ def test_the_source_survives_reloading_and_a_lost_one_is_refused(assets, tmp_pat
 
     out = run_blender(SETUP + HELPERS + RIGS + RELOADED, tmp_path, audio=audio_mode(), tmp=str(tmp_path), **assets)
     assert out["reloaded"] == [True, 1]
+    with_source, without = out["panel"]
+    assert "Read from: ZeroEGGS source speech_style_s0" in with_source, with_source
+    assert "no stored ZeroEGGS source" in without and "Read from" not in without, without
     res, reports = out["regenerated"]
     assert res == ["FINISHED"] and reports[0][0] == ["INFO"], reports
     res, reports, unchanged = out["no_source"]
