@@ -178,3 +178,16 @@ def new_sound_strip(scene, name: str, filepath: str, channel: int, frame_start: 
 def scene_fps(scene) -> float:
     """The scene frame rate as a float (fps / fps_base, e.g. 30000/1001 for 29.97)."""
     return scene.render.fps / scene.render.fps_base
+
+
+def output_format(image_settings) -> tuple:
+    """(media type or None, file format) of render output settings: Blender 5.0 lists a file format only under its
+    media type (FFMPEG under VIDEO, PNG under IMAGE); 4.x has no media type."""
+    return getattr(image_settings, "media_type", None), image_settings.file_format
+
+
+def set_output_format(image_settings, media_type: str | None, file_format: str) -> None:
+    """Set what output_format returns (the media type first, where the Blender has one)."""
+    if media_type is not None and hasattr(image_settings, "media_type"):
+        image_settings.media_type = media_type
+    image_settings.file_format = file_format

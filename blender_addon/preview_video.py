@@ -18,6 +18,8 @@ from pathlib import Path
 
 from gesture_core.errors import ConfigError
 
+from . import compat
+
 PREVIEW_FPS = 15
 PREVIEW_SIZE = (320, 400)
 _TAG = "speech_gestures_preview"  # prefix of everything this module adds to the file
@@ -26,8 +28,6 @@ _TAG = "speech_gestures_preview"  # prefix of everything this module adds to the
 def check_video_path(path, inputs=()) -> Path:
     """The output path resolved, or ConfigError before any work: not .mp4, no such folder, one of the inputs, or a
     Blender that cannot mux sound (no Audaspace, as the PyPI bpy 4.2 module)."""
-    from . import compat
-
     out = Path(path).resolve()
     if out.suffix.lower() != ".mp4":
         raise ConfigError(f"{path}: the preview video must end in .mp4")
@@ -139,8 +139,6 @@ def _sound_strips(scene) -> list[tuple[str, float, float]]:
     """(file, scene frame the sound starts, seconds trimmed off its start) of each unmuted sound strip."""
     import bpy
 
-    from . import compat
-
     out = []
     for s in compat.sequencer_strips(scene):
         if s.type == "SOUND" and s.sound is not None and not s.mute:
@@ -168,7 +166,7 @@ def _mux(stills: list[str], sounds, take_start: float, scene_fps: float, fps: fl
             s = coll.new_sound(f"speech{k}", path, 2 + k, 1 + int(math.floor(at)))
             s.frame_offset_start = trim * fps / scene_fps
         mux.frame_start, mux.frame_end = 1, len(stills)
-        r.image_settings.file_format = "FFMPEG"
+        compat.set_output_format(r.image_settings, "VIDEO", "FFMPEG")
         r.ffmpeg.format, r.ffmpeg.codec, r.ffmpeg.audio_codec = "MPEG4", "H264", "AAC"
         r.ffmpeg.audio_mixrate = 48000
         r.use_sequencer = True
@@ -196,7 +194,7 @@ def _render(scene, ob, frames, size, stills_dir: Path, added: list) -> tuple[lis
     r = scene.render
     r.engine = "BLENDER_WORKBENCH"
     r.resolution_x, r.resolution_y, r.resolution_percentage = size[0], size[1], 100
-    r.image_settings.file_format = "PNG"
+    compat.set_output_format(r.image_settings, "IMAGE", "PNG")
     stills, t0 = [], time.perf_counter()
     for k, f in enumerate(frames):
         scene.frame_set(int(f), subframe=f - int(f))
@@ -213,14 +211,12 @@ def render_preview_video(scene, ob, path, frame_start: int, frame_end: int, fps:
     Returns {"frames", "seconds_per_frame", "mannequin"}; the scene is left as it was."""
     import bpy
 
-    from . import compat
-
     out = check_video_path(path)
     scene_fps = compat.scene_fps(scene)
     frames = preview_frames(frame_start, frame_end, scene_fps, fps)
     r = scene.render
     saved = dict(engine=r.engine, x=r.resolution_x, y=r.resolution_y, pct=r.resolution_percentage,
-                 filepath=r.filepath, fmt=r.image_settings.file_format, camera=scene.camera,
+                 filepath=r.filepath, fmt=compat.output_format(r.image_settings), camera=scene.camera,
                  frame=scene.frame_current)
     added = [] if _has_mesh(ob, scene) else _mannequin(ob, scene)
     mannequin = bool(added)
@@ -244,7 +240,8 @@ def render_preview_video(scene, ob, path, frame_start: int, frame_end: int, fps:
         for d in cams:
             bpy.data.cameras.remove(d)
         r.engine, r.resolution_x, r.resolution_y = saved["engine"], saved["x"], saved["y"]
-        r.resolution_percentage, r.filepath, r.image_settings.file_format = saved["pct"], saved["filepath"], saved["fmt"]
+        r.resolution_percentage, r.filepath = saved["pct"], saved["filepath"]
+        compat.set_output_format(r.image_settings, *saved["fmt"])
         scene.camera = saved["camera"]
         if world is not None:
             scene.world = None

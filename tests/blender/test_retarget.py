@@ -29,7 +29,20 @@ import retarget_rigs as rigs
 ctx = bpy.context
 scene = ctx.scene
 
+def _end_before_teardown():
+    # bpy 4.2's module segfaults at interpreter exit once Rigify has been enabled: end the process before the
+    # teardown with the code Python would have given (1 after an uncaught exception)
+    import atexit
+    import os
+    import sys
+
+    failed, hook = [], sys.excepthook
+    sys.excepthook = lambda *exc: (failed.append(exc), hook(*exc))
+    atexit.register(lambda: (sys.stdout.flush(), sys.stderr.flush(), os._exit(1 if failed else 0)))
+
 def metarig():
+    if not addon_utils.check("rigify")[1] and bpy.app.version < (4, 3, 0):
+        _end_before_teardown()
     addon_utils.enable("rigify", default_set=True)
     bpy.ops.object.armature_human_metarig_add()
     return ctx.active_object
