@@ -30,12 +30,12 @@ import numpy as np
 
 from gesture_core.cores import share_cpu_cores
 from gesture_core.errors import AudioError, Cancelled, CheckpointError, ConfigError, GestureError
+from gesture_core.sampling import ModelSampling, SamplingOptions
 
 share_cpu_cores()  # before torch loads, here or in the worker process (which inherits it): Blender is busy too
 
 REQUIRED_MODULES = ("torch", "numpy", "soundfile", "librosa", "safetensors")
 PIP_HINT = "pip install torch numpy soundfile librosa safetensors"
-SAMPLERS = ("ddpm", "ddim", "dpmpp")
 
 
 class BackendError(GestureError):
@@ -74,12 +74,7 @@ class Job:
     audio_duration: float | None = None  # seconds of audio to use (None: to the end of the file)
     blend: StyleSource | None = None
     blend_weight: float = 0.5
-    sampler: str = "dpmpp"
-    steps: int | None = None
-    guidance: float | None = None  # None: the checkpoint's recommended scale (1 where it names none)
-    end_t: int | None = None  # None: the checkpoint's (gesture_core.checkpoint.LoadedModel.end_t)
-    retime: float | None = None  # seconds; None: the checkpoint's (gesture_core.checkpoint.LoadedModel.retime)
-    temperature: float = 1.0
+    options: SamplingOptions = field(default_factory=SamplingOptions)  # None in a field: the checkpoint's
     first_pose: str | None = None
     checkpoint: str | None = None
     device: str = "cpu"
@@ -126,9 +121,10 @@ def _style_spec(src: StyleSource, loaded):
 
 
 def check_job(job: Job, loaded):
-    """Everything `run_job` needs, checked before any diffusion step: (wave, style spec, steps, first pose)."""
+    """Everything `run_job` needs, checked before any diffusion step: (wave, style spec, options resolved for the
+    model, first pose)."""
     from gesture_core.bvh import read_bvh
-    from gesture_core.generate import _diffusion_for, _to_zeggs, check_steps
+    from gesture_core.generate import to_model_skeleton
 
     wave = load_job_audio(job)
     spec = _style_spec(job.style, loaded)
@@ -137,15 +133,13 @@ def check_job(job: Job, loaded):
         if not 0.0 <= w <= 1.0:
             raise ConfigError(f"blend weight must lie in [0, 1], got {w:g}")
         spec = spec.blended(_style_spec(job.blend, loaded), w)
-    steps = check_steps(job.sampler, job.steps, int(_diffusion_for(loaded).steps))
-    if job.temperature < 0:
-        raise ConfigError(f"temperature must be >= 0, got {job.temperature:g}")
+    options = job.options.validate(loaded)
     first = None
     if job.first_pose:
         if not Path(job.first_pose).exists():
             raise ConfigError(f"{job.first_pose}: first-pose BVH does not exist")
-        first = _to_zeggs(read_bvh(job.first_pose), job.first_pose, loaded.skeleton)
-    return wave, spec, steps, first
+        first = to_model_skeleton(read_bvh(job.first_pose), job.first_pose, loaded.skeleton)
+    return wave, spec, options, first
 
 
 def run_job(job: Job, progress=None, cancel=None) -> list:
@@ -160,7 +154,7 @@ def run_job(job: Job, progress=None, cancel=None) -> list:
         raise ConfigError("at least one take is needed")
     device = resolve_device(job.device)
     loaded = resolve_checkpoint(job.checkpoint, device)
-    wave, spec, steps, first = check_job(job, loaded)
+    wave, spec, options, first = check_job(job, loaded)
     n = len(job.seeds)
     motions = []
     for k, seed in enumerate(job.seeds):
@@ -176,12 +170,7 @@ def run_job(job: Job, progress=None, cancel=None) -> list:
             spec,
             checkpoint=loaded,
             seed=int(seed),
-            sampler=job.sampler,
-            steps=steps,
-            guidance=job.guidance,
-            end_t=job.end_t,
-            retime=job.retime,
-            temperature=job.temperature,
+            options=options,
             first_pose=first,
             progress=take_progress,
             cancel=cancel,
@@ -247,10 +236,10 @@ def job_to_files(job: Job, folder) -> Path:
 
     d = {
         k: getattr(job, k)
-        for k in ("audio_path", "seeds", "audio_offset", "audio_duration", "blend_weight", "sampler", "steps",
-                  "guidance", "end_t", "retime", "temperature", "first_pose",
+        for k in ("audio_path", "seeds", "audio_offset", "audio_duration", "blend_weight", "first_pose",
                   "checkpoint", "device", "audio_name")
     }  # fmt: skip
+    d["options"] = job.options.to_dict()
     d["style"] = style(job.style, "style")
     d["blend"] = style(job.blend, "blend")
     d["motions_npz"] = None
@@ -273,8 +262,8 @@ def job_from_file(path) -> Job:
         rng = tuple(s["frame_range"]) if s.get("frame_range") else None
         return StyleSource(bvh=s.get("bvh"), motion=motion, label=s.get("label"), frame_range=rng, name=s["name"])
 
-    kw = {k: v for k, v in d.items() if k not in ("style", "blend", "motions_npz")}
-    return Job(style=style(d["style"]), blend=style(d["blend"]), **kw)
+    kw = {k: v for k, v in d.items() if k not in ("style", "blend", "motions_npz", "options")}
+    return Job(style=style(d["style"]), blend=style(d["blend"]), options=SamplingOptions.from_dict(d["options"]), **kw)
 
 
 # ------------------------------------------------------------------------------------- checkpoints
@@ -315,22 +304,11 @@ def _model_config(path, key: str, default, kind=lambda v: v):
         raise CheckpointError(sidecar, f"checkpoint JSON unreadable: {e}") from None
 
 
-def check_end_t(path, end_t: int | None) -> None:
-    """ConfigError when the timestep the chain should stop at is not one of the checkpoint's diffusion (None: the
-    checkpoint's own, which loading checks)."""
-    if end_t is None:
-        return
-    n = _model_config(path, "diffusion_steps", 1000, int)
-    if not 0 <= int(end_t) < n:
-        raise ConfigError(f"end_t must be a timestep from 0 to {n - 1} of {Path(path).name}, got {end_t}")
-
-
-def check_retime(retime: float | None) -> None:
-    """ConfigError when the retiming shift (s) is out of range (None: the checkpoint's own, which loading checks)."""
-    if retime is not None:
-        from gesture_core.rhythm import check_retime as check
-
-        check(retime, "retime")
+def model_sampling(path) -> ModelSampling:
+    """The checkpoint as SamplingOptions.validate sees it, read from its JSON without torch, so the options are
+    checked before any work starts. Its recommendations are left out: loading checks those, and the worker
+    resolves the options with them."""
+    return ModelSampling(_model_config(path, "diffusion_steps", 1000, int), {}, str(path))
 
 
 _SIDECARS: dict = {}  # (what, JSON path) -> (mtime, value): the panel redraws often, the JSON rarely changes
@@ -367,6 +345,11 @@ def checkpoint_end_t(path) -> int:
 def checkpoint_retime(path) -> float:
     """How far (s) a checkpoint recommends retiming stroke ends onto the speech (0, off, where its JSON names none)."""
     return float(_from_sidecar(path, "retime", lambda meta: float(meta.get("sampling", {}).get("retime", 0.0)), 0.0))
+
+
+def checkpoint_smooth(path) -> float:
+    """The sd (frames) a checkpoint recommends smoothing the sampled motion with (0, off, where its JSON names none)."""
+    return float(_from_sidecar(path, "smooth", lambda meta: float(meta.get("sampling", {}).get("smooth", 0.0)), 0.0))
 
 
 def checkpoint_labels(path) -> list[str]:

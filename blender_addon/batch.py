@@ -4,7 +4,7 @@
     python -m blender_addon.batch [--scene IN.blend] --audio A --label L --out OUT.blend [--preview P.png]
 
 Style: --style S.bvh | --style-action NAME | --label L. Generation flags and defaults are those of
-`gesture generate` (--sampler --steps --guidance --end-t --retime --temperature
+`gesture generate` (its sampling flags --sampler --steps --guidance --end-t --retime --smooth --temperature,
 --style-range --blend --blend-weight --first-pose --device --checkpoint), and the job is run exactly as the
 CLI runs it, so the same job and seed give the same motion. --csv JOBS.csv adds one take per row (the CLI's
 columns; paths relative to the CSV; `out` is ignored, `action` names the take). Without a scene file a scene is built: our ZeroEGGS
@@ -48,6 +48,8 @@ class _Parser(argparse.ArgumentParser):
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from gesture_core.cli import add_option_flags
+
     p = _Parser(prog="speech-gestures batch", description=__doc__.split("\n\n")[0])
     p.add_argument("--scene", help="open this .blend first (python -m mode; with blender -b pass the file to blender)")
     p.add_argument("--audio", help="speech audio file (a sound strip is added for it); default: the scene's strip")
@@ -73,14 +75,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--csv", help="CSV of jobs, one take per row")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--takes", type=int, default=1, help="takes per job, seeds seed..seed+takes-1")
-    p.add_argument("--sampler", default="dpmpp", help="ddpm | ddim | dpmpp (default)")
-    p.add_argument("--steps", type=int, help="sampling steps (default: the sampler's)")
-    p.add_argument("--guidance", type=float, help="guidance on the style (default: the model's)")
-    p.add_argument("--end-t", type=int, help="diffusion timestep the sampling chain stops at (0 = all the way; "
-                   "default: the model's)")
-    p.add_argument("--retime", type=float, help="seconds the stroke ends may be moved onto the speech's onsets (0 = "
-                   "off; default: the model's)")
-    p.add_argument("--temperature", type=float, default=1.0)
+    add_option_flags(p)  # --sampler --steps ... as gesture generate's
     p.add_argument("--first-pose", help="BVH whose first frame is the starting pose")
     p.add_argument("--device", default="cpu", help="cpu | cuda | mps")
     p.add_argument("--checkpoint", help="model checkpoint (default: the bundled model)")
@@ -93,17 +88,22 @@ def build_parser() -> argparse.ArgumentParser:
 
 # ----------------------------------------------------------------------------------------------- jobs
 
-_CSV_KEYS = {"audio", "style", "style_action", "label", "style_range", "style_range_start", "style_range_end",
-             "blend", "blend_weight", "seed", "sampler", "steps", "guidance", "end_t",
-             "retime", "temperature", "first_pose", "out", "action"}  # fmt: skip
+_JOB_KEYS = ("audio", "style", "style_action", "label", "style_range", "blend", "blend_weight", "seed", "first_pose")
 
 
 def _rows(args) -> list[dict]:
-    """One dict of job settings per take source: the command line, or each CSV row over it."""
-    base = {k: getattr(args, k) for k in ("audio", "style", "style_action", "label", "style_range", "blend",
-                                          "blend_weight", "seed", "sampler", "steps", "guidance", "end_t",
-                                          "retime", "temperature", "first_pose")}  # fmt: skip
+    """One dict of job settings per take source: the command line, or each CSV row over it; "options" holds the
+    sampling options (gesture_core.sampling), read as gesture generate reads them."""
+    from gesture_core import cli
+    from gesture_core.sampling import OPTION
+
+    csv_keys = {*_JOB_KEYS, *OPTION, "style_range_start", "style_range_end", "out", "action"}
+    base = {k: getattr(args, k) for k in (*_JOB_KEYS, *OPTION)}
     base["action"] = None
+    try:
+        base["options"] = cli.options_from(base)
+    except cli.UsageError as e:
+        raise UsageError(str(e)) from None
     if not args.csv:
         return [base]
     path = Path(args.csv)
@@ -113,9 +113,9 @@ def _rows(args) -> list[dict]:
         rows = list(csv.DictReader(fh))
     if not rows:
         raise UsageError(f"{args.csv}: no jobs (a header row and at least one row are needed)")
-    unknown = sorted(k for k in rows[0] if k and k.strip() not in _CSV_KEYS)
+    unknown = sorted(k for k in rows[0] if k and k.strip() not in csv_keys)
     if unknown:
-        raise UsageError(f"{args.csv}: unknown column(s) {', '.join(unknown)}; known: {', '.join(sorted(_CSV_KEYS))}")
+        raise UsageError(f"{args.csv}: unknown column(s) {', '.join(unknown)}; known: {', '.join(sorted(csv_keys))}")
 
     def rel(v):
         return str(v if Path(v).is_absolute() else path.parent / v)
@@ -128,7 +128,7 @@ def _rows(args) -> list[dict]:
             for k in ("audio", "style", "first_pose"):
                 if cell.get(k):
                     job[k] = rel(cell[k])
-            for k in ("style_action", "label", "sampler", "action"):
+            for k in ("style_action", "label", "action", *OPTION):
                 if cell.get(k):
                     job[k] = cell[k]
             if cell.get("style") or cell.get("style_action") or cell.get("label"):
@@ -143,12 +143,11 @@ def _rows(args) -> list[dict]:
                 job["style_range"] = (int(parts[0]), int(parts[1]))
             elif cell.get("style_range_start") or cell.get("style_range_end"):
                 job["style_range"] = (int(cell.get("style_range_start") or 0), int(cell.get("style_range_end") or -1))
-            for k, conv in (("seed", int), ("steps", int), ("guidance", float), ("end_t", int),
-                            ("retime", float), ("temperature", float),
-                            ("blend_weight", float)):  # fmt: skip
+            for k, conv in (("seed", int), ("blend_weight", float)):
                 if cell.get(k):
                     job[k] = conv(cell[k])
-        except (ValueError, IndexError) as e:
+            job["options"] = cli.options_from(job, lambda o: o.name)
+        except (ValueError, IndexError, cli.UsageError) as e:
             raise UsageError(f"{args.csv}, line {n}: {e}") from None
         job["where"] = f"{args.csv}, line {n}"
         out.append(job)
@@ -305,12 +304,7 @@ def run(args) -> list:
                 blend_weight=0.5 if job["blend_weight"] is None else job["blend_weight"],
                 seed=job["seed"],
                 takes=args.takes,
-                sampler=job["sampler"],
-                steps=job["steps"],
-                guidance=job["guidance"],
-                end_t=job["end_t"],
-                retime=job["retime"],
-                temperature=job["temperature"],
+                options=job["options"],
                 push_to_nla=args.push_to_nla,
                 checkpoint=ckpt,
                 device=args.device,

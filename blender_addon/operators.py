@@ -22,6 +22,7 @@ import bpy
 from bpy.props import BoolProperty
 
 from gesture_core.errors import AudioError, ConfigError, GestureError, SkeletonError
+from gesture_core.sampling import SamplingOptions
 
 from . import backend
 
@@ -149,10 +150,6 @@ def _style_source(context, spec: dict | None, target, frame_range, checkpoint: s
     raise ConfigError(f"unknown {what} kind {kind!r}")
 
 
-def _scale(value) -> float | None:
-    return None if value is None else float(value)
-
-
 def prepare_job(
     context,
     *,
@@ -166,12 +163,7 @@ def prepare_job(
     blend_weight: float = 0.5,
     seed: int = 0,
     takes: int = 1,
-    sampler: str = "dpmpp",
-    steps: int | None = None,
-    guidance: float | None = None,
-    end_t: int | None = None,
-    retime: float | None = None,
-    temperature: float = 1.0,
+    options: SamplingOptions | None = None,
     push_to_nla: bool = False,
     checkpoint: str | None = None,
     device: str | None = None,
@@ -181,19 +173,17 @@ def prepare_job(
 ) -> Prepared:
     """Read and check all inputs (see the module docstring). style/blend: {"kind": "ACTION"|"LABEL"|"BVH",
     "action"|"label"|"bvh": ...}; style_range: scene frames (start, end) inclusive for an action, BVH frames
-    [start, end) for a BVH (as the CLI's --style-range). A guidance scale, end_t or retime of None is the
-    checkpoint's recommended one."""
+    [start, end) for a BVH (as the CLI's --style-range). options: how to sample (None: the defaults); a field of
+    None is the checkpoint's recommendation."""
     from . import preferences, reading
 
     scene = context.scene
     ob = resolve_armature(context, armature, bone_map or None)
     ckpt = str(backend.check_checkpoint(checkpoint or preferences.checkpoint_path(context)))
-    if sampler not in backend.SAMPLERS:
-        raise ConfigError(f"unknown sampler {sampler!r}; choose one of {', '.join(backend.SAMPLERS)}")
     if int(takes) < 1:
         raise ConfigError(f"takes must be at least 1, got {takes}")
-    backend.check_end_t(ckpt, end_t)
-    backend.check_retime(retime)
+    options = options or SamplingOptions()
+    options.validate(backend.model_sampling(ckpt))  # given values only: the worker resolves the rest with the model
     temp_dir = None
     if audio_file is not None:  # "File" chosen: an empty path is an error, never a silent fall back to a strip
         if not audio_file.strip():
@@ -234,12 +224,7 @@ def prepare_job(
         audio_duration=duration,
         blend=blend_src,
         blend_weight=float(blend_weight),
-        sampler=sampler,
-        steps=int(steps) if steps else None,
-        guidance=_scale(guidance),
-        end_t=None if end_t is None else int(end_t),
-        retime=None if retime is None else float(retime),
-        temperature=float(temperature),
+        options=options,
         first_pose=bpy.path.abspath(first_pose) if first_pose else None,
         checkpoint=ckpt,
         device=device or preferences.device(context),

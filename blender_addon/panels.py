@@ -27,11 +27,11 @@ def _wrapped(layout, text: str, icon: str = "NONE", width: int = 48):
         col.label(text=line, icon=icon if i == 0 else "BLANK1")
 
 
-def _guidance_text(guidance: float, end_t: int = 0, retime: float = 0.0) -> str:
-    """The model's guidance scale (chain end, retiming) in a few characters, e.g. 'style 1.5, stop t 40, retime
-    0.25 s' ('off' when the scale is 1, the chain runs to 0 and nothing is retimed)."""
+def _guidance_text(guidance: float, end_t: int = 0, retime: float = 0.0, smooth: float = 0.0) -> str:
+    """The model's guidance scale (chain end, retiming, smoothing) in a few characters, e.g. 'style 1.5, stop t 40,
+    retime 0.25 s, smooth 2' ('off' when the scale is 1, the chain runs to 0 and nothing is retimed or smoothed)."""
     on = ([f"style {guidance:g}"] if guidance != 1.0 else []) + ([f"stop t {end_t}"] if end_t else [])
-    on += [f"retime {retime:g} s"] if retime else []
+    on += ([f"retime {retime:g} s"] if retime else []) + ([f"smooth {smooth:g}"] if smooth else [])
     return ", ".join(on) if on else "off"
 
 
@@ -142,7 +142,7 @@ class GESTURE_PT_sampling(_SettingsPanel, bpy.types.Panel):
 
 
 class GESTURE_PT_guidance(_SettingsPanel, bpy.types.Panel):
-    """The model's recommended guidance, chain end and retiming, or the user's own."""
+    """The model's recommended guidance, chain end, retiming and smoothing, or the user's own."""
 
     bl_label = "Guidance"
     bl_idname = "GESTURE_PT_guidance"
@@ -154,11 +154,11 @@ class GESTURE_PT_guidance(_SettingsPanel, bpy.types.Panel):
         col = self.layout.column(align=True)
         ckpt = preferences.checkpoint_path(context)
         model = _guidance_text(backend.checkpoint_guidance(ckpt), backend.checkpoint_end_t(ckpt),
-                               backend.checkpoint_retime(ckpt))
+                               backend.checkpoint_retime(ckpt), backend.checkpoint_smooth(ckpt))
         col.prop(s, "use_model_guidance", text=f"Model's Guidance ({model})")
         sub = col.column(align=True)
         sub.enabled = not s.use_model_guidance
-        for name in ("guidance", "end_t", "retime"):
+        for name in ("guidance", "end_t", "retime", "smooth"):
             sub.prop(s, name)
 
 

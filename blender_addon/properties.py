@@ -9,6 +9,8 @@ from __future__ import annotations
 import bpy
 from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty, PointerProperty, StringProperty
 
+from gesture_core.sampling import OPTION, OPTIONS, SamplingOptions
+
 NO_ITEM = "__none__"
 _strip_items: list = []
 _label_items: list = []
@@ -46,6 +48,29 @@ SAMPLER_ITEMS = [
     ("ddim", "DDIM", "50 steps by default"),
     ("ddpm", "DDPM", "Every diffusion step, as in the paper (slow)"),
 ]
+
+
+MODEL_OPTIONS = tuple(o.name for o in OPTIONS if o.unset is not None)  # the model recommends these (None in a job)
+
+
+def _tip(name: str, extra: str = "") -> str:
+    """A sampling option's tooltip: the help text of its flag, capitalised as Blender's tooltips are."""
+    h = OPTION[name].help
+    return h[0].upper() + h[1:] + extra
+
+
+def _option_property(name: str, **blender):
+    """A Blender property for a sampling option: its name, tooltip, default and limits from
+    gesture_core.sampling.OPTIONS (the help text the command line shows too); `blender` adds or overrides."""
+    o = OPTION[name]
+    kw = {"name": o.label, "description": _tip(name)}
+    if o.type is str:
+        return EnumProperty(items=SAMPLER_ITEMS, default=o.default, **{**kw, **blender})
+    for key, value in (("min", o.low), ("max", o.high), ("soft_max", o.soft_high)):
+        if value is not None:
+            kw[key] = o.type(value)
+    kw["default"] = o.type(o.default if o.default is not None else o.unset if o.unset is not None else 0)
+    return (IntProperty if o.type is int else FloatProperty)(**{**kw, **blender})
 
 
 class GESTURE_PG_settings(bpy.types.PropertyGroup):
@@ -97,29 +122,18 @@ class GESTURE_PG_settings(bpy.types.PropertyGroup):
     seed: IntProperty(name="Seed", default=0, min=0,
                       description="Random seed: the same seed and settings give the same take")
     takes: IntProperty(name="Takes", default=1, min=1, max=16, description="Takes with seeds seed, seed+1, ...")
-    sampler: EnumProperty(name="Sampler", items=SAMPLER_ITEMS, default="dpmpp",
-                          description="Diffusion sampler: how the motion is drawn from noise")
-    steps: IntProperty(name="Steps", default=0, min=0, description="Sampling steps (0: the sampler's default)")
+    sampler: _option_property("sampler")
+    steps: _option_property("steps", min=0, description=_tip("steps", "; 0: the sampler's default"))
     use_model_guidance: BoolProperty(
         name="Model's Guidance", default=True,
-        description="Use the guidance scale, chain end and retiming the model recommends (shown beside); off: the "
-                    "fields below",
+        description="Use the guidance scale, chain end, retiming and smoothing the model recommends (shown beside); "
+                    "off: the fields below",
     )
-    guidance: FloatProperty(name="Guidance", default=1.0, min=0.0, soft_max=5.0, description="Style guidance (1: off)")
-    end_t: IntProperty(
-        name="Stop At t", default=0, min=0, max=999,
-        description="Diffusion timestep the sampling stops at, keeping its clean estimate (0: all the way); later "
-                    "stops give smoother motion with fewer stray stops",
-    )
-    retime: FloatProperty(
-        name="Retime To Beats (s)", default=0.0, min=0.0, max=0.5, step=5, precision=2,
-        description="Seconds the generated stroke ends may move onto the speech's onsets, by a bounded time warp "
-                    "that keeps the poses (0: off, the sampled timing)",
-    )
-    temperature: FloatProperty(
-        name="Temperature", default=1.0, min=0.0, soft_max=2.0,
-        description="How far the take may vary around the example's style (0: the example's mean style)"
-    )
+    guidance: _option_property("guidance")
+    end_t: _option_property("end_t", max=999)  # the bundled models' last timestep; the job is checked against its own
+    retime: _option_property("retime", step=5, precision=2)
+    smooth: _option_property("smooth", step=50, precision=1)
+    temperature: _option_property("temperature")
     push_to_nla: BoolProperty(name="Push to NLA", default=False, description="Put each take on its own NLA track")
 
 
@@ -158,13 +172,11 @@ def keywords(settings) -> dict:
         "blend_weight": settings.blend_weight,
         "seed": settings.seed,
         "takes": settings.takes,
-        "sampler": settings.sampler,
-        "steps": settings.steps or None,
-        # None: the checkpoint's recommended scale
-        "guidance": None if settings.use_model_guidance else settings.guidance,
-        "end_t": None if settings.use_model_guidance else settings.end_t,
-        "retime": None if settings.use_model_guidance else settings.retime,
-        "temperature": settings.temperature,
+        # a None field: the checkpoint's recommendation
+        "options": SamplingOptions(
+            sampler=settings.sampler, steps=settings.steps or None, temperature=settings.temperature,
+            **({} if settings.use_model_guidance else {k: getattr(settings, k) for k in MODEL_OPTIONS}),
+        ),
         "push_to_nla": settings.push_to_nla,
         "root_motion": settings.root_motion,
     }

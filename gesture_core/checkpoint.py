@@ -17,6 +17,7 @@ import torch
 
 from .audio import AUDIO_DIM
 from .errors import CheckpointError, ConfigError, SkeletonError
+from .sampling import check_end_t, check_smooth
 from .skeleton import Skeleton, zeggs
 
 FORMAT_VERSION = 1
@@ -34,13 +35,12 @@ _AUDIO = "audio_stats."  # audio_stats.<kind>.mean / .std
 GUIDANCE_KEY = "guidance"
 # Guidance scales of removed switches (audio dropout, beat events): older JSON may name them at 1 (off)
 REMOVED_GUIDANCE_KEYS = ("audio_guidance", "beat_guidance")
-# ... and the timestep the sampling chain stops at (gesture_core.diffusion.check_end_t; absent = 0, the whole chain)
+# ... and the timestep the sampling chain stops at (gesture_core.sampling.check_end_t; absent = 0, the whole chain)
 END_T_KEY = "end_t"
 # ... and how far (s) the generated stroke ends may be retimed onto the speech's onsets (gesture_core.rhythm; 0 = off)
 RETIME_KEY = "retime"
 # ... and the sd (frames at 60 fps) of the Gaussian the sampled motion is smoothed with over time (0 = off)
 SMOOTH_KEY = "smooth"
-MAX_SMOOTH = 10.0  # frames: more would blur the strokes themselves
 
 
 def json_path_for(path) -> Path:
@@ -70,6 +70,11 @@ class LoadedModel:
         return p.device if p is not None else torch.device("cpu")
 
     @property
+    def diffusion_steps(self) -> int:
+        """Timesteps of the model's diffusion: what end_t and steps are checked against."""
+        return int(self.model.diffusion.steps)
+
+    @property
     def n_parameters(self) -> int:
         return sum(p.numel() for p in self.model.parameters())
 
@@ -89,7 +94,7 @@ class LoadedModel:
 
     def end_t(self, given: int | None = None) -> int:
         """The timestep sampling stops at: the given one where given (not None, passed on as it is for
-        diffusion.check_end_t to judge), else the checkpoint's (0 = none)."""
+        sampling.check_end_t to judge), else the checkpoint's (0 = none)."""
         return given if given is not None else int(self.sampling.get(END_T_KEY, 0))
 
     def retime(self, given: float | None = None) -> float:
@@ -117,13 +122,6 @@ def _config_to_dict(config) -> dict:
     return config.to_dict() if hasattr(config, "to_dict") else dict(config)
 
 
-def check_smooth(value, what: str = "smooth") -> float:
-    """The output smoothing sd as a float in [0, MAX_SMOOTH] frames, or ConfigError naming `what`."""
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 <= value <= MAX_SMOOTH:
-        raise ConfigError(f"{what} must be a number of frames in [0, {MAX_SMOOTH:g}], got {value!r}")
-    return float(value)
-
-
 def check_sampling(sampling, config) -> dict:
     """Recommended sampling settings as {key: value} (guidance a float, end_t an int, retime in s, smooth in frames), or ConfigError
     naming the key: unknown keys, values that are not numbers >= 0 (end_t: not a timestep of the model's diffusion;
@@ -142,8 +140,6 @@ def check_sampling(sampling, config) -> dict:
         if key not in known:
             raise ConfigError(f"unknown sampling key {key!r}; known: {', '.join(known)}")
         if key == END_T_KEY:
-            from gesture_core.diffusion import check_end_t
-
             steps = int(cfg.get("diffusion_steps", 1000))
             if isinstance(value, float) and value.is_integer():
                 value = int(value)  # JSON written by other tools may carry 40.0

@@ -14,8 +14,10 @@ import json
 import os
 import secrets
 import sys
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
+
+from .sampling import OPTIONS, SamplingOptions
 
 EXIT_USAGE = 2
 EXIT_FAILURE = 1
@@ -34,14 +36,7 @@ CSV_COLUMNS = {
     "blend_weight": "weight of the blend style in [0, 1] (default 0.5 when blend is set)",
     "out": "output file, .bvh or .npz, relative to --out-dir (required)",
     "seed": "random seed (integer, default 0)",
-    "sampler": "ddpm | ddim | dpmpp (default dpmpp)",
-    "steps": "sampling steps (default: 12 for dpmpp, 50 for ddim, all for ddpm)",
-    "guidance": "classifier-free guidance scale on style (1 = off; default: the model's, see gesture info)",
-    "end_t": "diffusion timestep the sampling chain stops at, keeping its clean estimate (0 = all the way; "
-             "default: the model's)",
-    "retime": "seconds the stroke ends may be moved onto the speech's onsets (0 = off; at most 0.5; default: the "
-              "model's)",
-    "temperature": "style posterior temperature, 0 = the example's mean embedding (default 1)",
+    **{o.name: o.help for o in OPTIONS},  # the sampling options: one column each
     "first_pose": "BVH whose first frame is the starting pose (optional)",
 }
 
@@ -73,12 +68,7 @@ class Job:
     blend_weight: float | None = None
     out: str | None = None
     seed: int = 0
-    sampler: str = "dpmpp"
-    steps: int | None = None
-    guidance: float | None = None  # None: the checkpoint's recommended scale (1 where it names none)
-    end_t: int | None = None  # None: the checkpoint's (0 where it names none)
-    retime: float | None = None  # None: the checkpoint's (0, off, where it names none)
-    temperature: float = 1.0
+    options: SamplingOptions = field(default_factory=SamplingOptions)  # None in a field: the checkpoint's
     first_pose: str | None = None
     keep: str | None = None  # a take to keep, regenerating only frames regenerate[0]..regenerate[1]-1 of it
     regenerate: tuple[int, int] | None = None
@@ -112,16 +102,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="batch mode: stop at the first job that fails while running (default: run the others)")
     g.add_argument("--checkpoint", help="model checkpoint (.safetensors with .json beside it); default: bundled model")
     g.add_argument("--seed", type=int, default=0)
-    g.add_argument("--sampler", default="dpmpp", help="ddpm (every step, as the paper) | ddim | dpmpp (fast, default)")
-    g.add_argument("--steps", help="sampling steps (default: 12 dpmpp, 50 ddim, all for ddpm)")
-    g.add_argument("--guidance", type=float, default=None,
-                   help="classifier-free guidance scale on style (1 = off; default: the model's, see gesture info)")
-    g.add_argument("--end-t", help="diffusion timestep the sampling chain stops at, keeping its clean estimate "
-                                   "(0 = all the way; default: the model's, see gesture info)")
-    g.add_argument("--retime", type=float, default=None, metavar="SECONDS",
-                   help="move the generated stroke ends onto the speech's onsets by up to SECONDS (a bounded time "
-                        "warp; 0 = off, at most 0.5; default: the model's, see gesture info)")
-    g.add_argument("--temperature", type=float, default=1.0, help="style posterior temperature (0 = mean)")
+    add_option_flags(g)
     g.add_argument("--first-pose", help="BVH whose first frame is the starting pose")
     g.add_argument("--keep", metavar="TAKE.bvh", help="a generated take to keep: only the --regenerate frames are made "
                    "anew (another --seed or style), every other frame is written exactly as it was")
@@ -132,6 +113,26 @@ def build_parser() -> argparse.ArgumentParser:
     i = sub.add_parser("info", help="describe a checkpoint")
     i.add_argument("--checkpoint", help="checkpoint to describe (default: bundled model)")
     return p
+
+
+def add_option_flags(parser) -> None:
+    """One flag per sampling option (gesture_core.sampling.OPTIONS); integers are read by options_from, so a bad
+    one is reported as '--steps must be an integer'."""
+    for o in OPTIONS:
+        parser.add_argument(o.flag, type=float if o.type is float else None, default=o.default, metavar=o.metavar,
+                            help=o.help)
+
+
+def options_from(values: dict, what=lambda o: o.flag) -> SamplingOptions:
+    """SamplingOptions from {option name: a flag's or a CSV cell's value} (None or "" = not given: the default);
+    UsageError naming what(option) for a value that is not of the option's type."""
+    kw = {}
+    for o in OPTIONS:
+        v = values.get(o.name)
+        if v is None or v == "":
+            continue
+        kw[o.name] = _int(v, what(o)) if o.type is int else _float(v, what(o)) if o.type is float else str(v)
+    return SamplingOptions(**kw)
 
 
 # ------------------------------------------------------------------------------------------ checking
@@ -201,8 +202,9 @@ def _is_bvh_ref(value: str) -> bool:
 class Prepared:
     """A job whose every input has been read and checked; generation can no longer fail on bad input."""
 
-    def __init__(self, job: Job, out: Path, wave, style, steps: int, first_pose, keep=None):
-        self.job, self.out, self.wave, self.style, self.steps, self.first_pose = job, out, wave, style, steps, first_pose
+    def __init__(self, job: Job, out: Path, wave, style, options: SamplingOptions, first_pose, keep=None):
+        self.job, self.out, self.wave, self.style, self.first_pose = job, out, wave, style, first_pose
+        self.options = options  # resolved for the model: no None left
         self.keep = keep  # (take Motion, start, end) when only part of a take is regenerated
 
 
@@ -211,17 +213,7 @@ def prepare(job: Job, loaded) -> Prepared:
     from . import audio as audio_mod
     from .bvh import read_bvh
     from .checkpoint import json_path_for
-    from .generate import (
-        StyleSpec,
-        _diffusion_for,
-        _to_zeggs,
-        check_scale,
-        check_seed,
-        check_steps,
-        check_temperature,
-        load_style_motion,
-    )
-    from .rhythm import check_retime
+    from .generate import StyleSpec, check_seed, load_style_motion, to_model_skeleton
 
     out = _check_out(job.out)
     blend_file = job.blend if job.blend is not None and _is_bvh_ref(job.blend) else None
@@ -229,9 +221,7 @@ def prepare(job: Job, loaded) -> Prepared:
                               "first pose": job.first_pose, "kept take": job.keep, "checkpoint": loaded.path,
                               "checkpoint JSON": json_path_for(loaded.path) if loaded.path else None})
     check_seed(job.seed, "--seed")
-    check_temperature(job.temperature, "--temperature")
-    if job.guidance is not None:
-        check_scale(job.guidance, "--guidance")
+    options = job.options.validate(loaded, flags=True)  # ConfigError naming the flag: one line, exit code 2
     if not job.audio:
         raise UsageError("--audio is required")
     if not Path(job.audio).exists():
@@ -259,17 +249,11 @@ def prepare(job: Job, loaded) -> Prepared:
         spec = spec.blended(second, w)
     elif job.blend_weight is not None:
         raise UsageError("--blend-weight needs --blend")
-    n_train = int(_diffusion_for(loaded).steps)
-    steps = check_steps(job.sampler, job.steps, n_train)
-    if job.end_t is not None and not 0 <= job.end_t < n_train:
-        raise UsageError(f"--end-t must be a timestep from 0 to {n_train - 1} of {loaded.path}, got {job.end_t}")
-    if job.retime is not None:
-        check_retime(job.retime, "--retime")  # ConfigError: one line, exit code 2
     first = None
     if job.first_pose is not None:
         if not Path(job.first_pose).exists():
             raise UsageError(f"{job.first_pose}: first-pose BVH does not exist")
-        first = _to_zeggs(read_bvh(job.first_pose), job.first_pose, loaded.skeleton)
+        first = to_model_skeleton(read_bvh(job.first_pose), job.first_pose, loaded.skeleton)
     keep = None
     if (job.keep is None) != (job.regenerate is None):
         raise UsageError("--keep TAKE.bvh and --regenerate START END go together")
@@ -280,14 +264,14 @@ def prepare(job: Job, loaded) -> Prepared:
             raise UsageError("--first-pose cannot be given with --keep: the take's own frames start it")
         if not Path(job.keep).exists():
             raise UsageError(f"{job.keep}: the take to keep does not exist")
-        take = _to_zeggs(read_bvh(job.keep), job.keep, loaded.skeleton)
+        take = to_model_skeleton(read_bvh(job.keep), job.keep, loaded.skeleton)
         start, end = check_range(*job.regenerate, take.n_frames, job.keep)
         heard = audio_mod.n_frames_for(len(wave), audio_mod.SAMPLE_RATE)
         if heard < end:
             raise UsageError(f"{job.audio}: the speech is {heard} frames long, shorter than the range to regenerate of "
                              f"{job.keep} (to frame {end}); give the take's own speech")
         keep = (take, start, end)
-    return Prepared(job, out, wave, spec, steps, first, keep)
+    return Prepared(job, out, wave, spec, options, first, keep)
 
 
 # ------------------------------------------------------------------------------------------- running
@@ -365,8 +349,7 @@ def run_job(p: Prepared, loaded, device, quiet: bool) -> None:
         bar.refresh()
 
     j = p.job
-    sampling = dict(sampler=j.sampler, steps=p.steps, guidance=j.guidance, end_t=j.end_t, retime=j.retime,
-                    temperature=j.temperature, first_pose=p.first_pose, progress=progress, device=device)
+    sampling = dict(options=p.options, first_pose=p.first_pose, progress=progress, device=device)
     n_frames = n_frames_for(len(p.wave), SAMPLE_RATE)
     try:
         if p.keep is not None:
@@ -455,12 +438,7 @@ def read_jobs(csv_path: str, out_dir: str) -> list[Job]:
                 blend_weight=_float(cell["blend_weight"], "blend_weight") if cell.get("blend_weight") else None,
                 out=str(Path(out_dir) / cell["out"]) if cell.get("out") else None,
                 seed=_int(cell["seed"], "seed") if cell.get("seed") else 0,
-                sampler=cell.get("sampler") or "dpmpp",
-                steps=_int(cell["steps"], "steps") if cell.get("steps") else None,
-                guidance=_float(cell["guidance"], "guidance") if cell.get("guidance") else None,
-                end_t=_int(cell["end_t"], "end_t") if cell.get("end_t") else None,
-                retime=_float(cell["retime"], "retime") if cell.get("retime") else None,
-                temperature=_float(cell["temperature"], "temperature") if cell.get("temperature") else 1.0,
+                options=options_from(cell, lambda o: o.name),
                 first_pose=rel(cell["first_pose"]) if cell.get("first_pose") else None,
             )
         except UsageError as e:
@@ -511,12 +489,7 @@ def cmd_generate(args) -> int:
                 blend_weight=args.blend_weight,
                 out=args.out,
                 seed=args.seed,
-                sampler=args.sampler,
-                steps=_int(args.steps, "--steps") if args.steps is not None else None,
-                guidance=args.guidance,
-                end_t=_int(args.end_t, "--end-t") if args.end_t is not None else None,
-                retime=args.retime,
-                temperature=args.temperature,
+                options=options_from({o.name: getattr(args, o.name) for o in OPTIONS}),
                 first_pose=args.first_pose,
                 keep=args.keep,
                 regenerate=tuple(_int(v, "--regenerate") for v in args.regenerate) if args.regenerate else None,
@@ -569,18 +542,18 @@ def run_batch(prepared: list[Prepared], loaded, device, args) -> int:
 
 
 def cmd_info(args) -> int:
-    from .generate import _diffusion_for, _model_geometry, join_frames, resolve_checkpoint
+    from .generate import join_frames, model_geometry, resolve_checkpoint
 
     loaded = resolve_checkpoint(args.checkpoint)
     cfg = loaded.config
     cfg_d = cfg.to_dict() if hasattr(cfg, "to_dict") else dict(cfg)
-    window, _, kinds = _model_geometry(cfg)
+    window, _, kinds = model_geometry(cfg)
     print(f"checkpoint:     {loaded.path}")
     print(f"format version: {loaded.format_version}")
     print(f"preset:         {loaded.preset or 'custom'}")
     print(f"parameters:     {loaded.n_parameters:,}")
     print(f"window:         {window} frames ({window / 60:.2f} s), {join_frames(window)} shared with the next")
-    print(f"diffusion:      {_diffusion_for(loaded).steps} steps")
+    print(f"diffusion:      {loaded.diffusion_steps} steps")
     print(f"audio inputs:   {', '.join(kinds)}")
     print(f"skeleton:       {loaded.skeleton.n_joints} joints")
     print(f"labels ({len(loaded.labels)}):    {', '.join(loaded.labels) if loaded.labels else '(none)'}")

@@ -15,13 +15,12 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 
-import numpy as np
 import torch
 
 from gesture_core.errors import Cancelled, ConfigError
+from gesture_core.sampling import SAMPLERS, check_end_t
 
 ModelFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]  # (x_t (B,...), t (B,) long) -> eps_hat
-SAMPLERS = ("ddpm", "ddim", "dpmpp")
 
 
 def make_betas(steps: int, schedule: str = "linear", beta_start: float = 1e-4, beta_end: float = 0.1) -> torch.Tensor:
@@ -43,14 +42,7 @@ def make_betas(steps: int, schedule: str = "linear", beta_start: float = 1e-4, b
 # Why a chain may stop short of t = 0 (sample's end_t): our models' clean estimates at light noise refine the
 # sample they are handed, not the data's, and on the sampling path the last steps (t < ~40 of 1000) added stops of
 # their own. It makes smoother motion, not better beats (docs/experiments.md, "Stopping the chain early"), so it
-# is off (0) unless asked for or recommended by the checkpoint.
-
-
-def check_end_t(end_t, steps: int) -> int:
-    """end_t as an int in [0, steps), or ConfigError."""
-    if isinstance(end_t, bool) or not isinstance(end_t, (int, np.integer)) or not 0 <= end_t < steps:
-        raise ConfigError(f"end_t must be a whole timestep in [0, {steps - 1}], got {end_t!r}")
-    return int(end_t)
+# is off (0) unless asked for or recommended by the checkpoint (gesture_core.sampling.check_end_t checks it).
 
 
 def guidance(eps_uncond: torch.Tensor, eps_cond: torch.Tensor, scale: float) -> torch.Tensor:
@@ -162,7 +154,7 @@ class GaussianDiffusion:
         reproducible. progress(done, total) runs after each step; cancel() is polled before each step and raises
         gesture_core.errors.Cancelled. known/known_mask (broadcastable to shape, mask 1 = known) re-impose seed
         frames as described in the module docstring. end_t > 0: the chain stops at timestep end_t and returns
-        that step's clean estimate (why: the comment above check_end_t); steps are then spread over steps-1 .. end_t.
+        that step's clean estimate (why: the comment above guidance()); steps are then spread over steps-1 .. end_t.
         """
         if sampler not in SAMPLERS:
             raise ConfigError(f"unknown sampler {sampler!r} (expected one of {', '.join(SAMPLERS)})")

@@ -18,7 +18,7 @@ How a clip is generated:
   guidance mixes the noise predictions with the style and with the model's null style (`guidance`, one batched
   network call per step for both); None is the checkpoint's recommended scale (LoadedModel.guidance).
 - End of the chain: `end_t` > 0 stops sampling at that timestep and keeps its clean estimate (the last
-  light-noise steps added stops of their own; gesture_core.diffusion, above check_end_t); None = the
+  light-noise steps added stops of their own; gesture_core.diffusion, above guidance()); None = the
   checkpoint's recommendation (LoadedModel.end_t), 0 where it names none.
 - Retiming: `retime` > 0 (s) moves the generated stroke ends onto the speech's onsets by a bounded time warp
   (gesture_core.rhythm: no stroke end moves further than that, the playback rate stays within 1.5x either way, the
@@ -42,11 +42,10 @@ import torch
 
 from . import audio as audio_mod
 from . import rhythm
-from .checkpoint import check_smooth
-from .diffusion import SAMPLERS, check_end_t
 from .diffusion import guidance as guide
 from .errors import Cancelled, ConfigError, SkeletonError
 from .motion import Motion
+from .sampling import SamplingOptions
 from .skeleton import Skeleton
 
 FPS = 60
@@ -59,7 +58,6 @@ SCHEDULE_ANCHOR = 8  # frames between exactly fused style embeddings inside a sc
 # 2.0 (1.5), with 80 no better (2.1); 40 costs 1.17x the windows of 20.
 JOIN_FRAMES = 40
 JOINT_BATCH = 16  # windows per network call, so memory stays bounded for long clips
-DEFAULT_STEPS = {"ddpm": None, "ddim": 50, "dpmpp": 12}  # None = every diffusion step (the paper)
 
 
 # --------------------------------------------------------------------------------------------- styles
@@ -139,7 +137,7 @@ def _smoothstep(x):
 # ----------------------------------------------------------------------------------- style features
 
 
-def _to_zeggs(motion: Motion, where: str, skeleton: Skeleton) -> Motion:
+def to_model_skeleton(motion: Motion, where: str, skeleton: Skeleton) -> Motion:
     """The motion on the model's skeleton (joints reordered by name), or SkeletonError naming missing joints."""
     names = motion.skeleton.names
     if names == skeleton.names:
@@ -184,7 +182,7 @@ def load_style_motion(clip, frame_range=None, skeleton: Skeleton | None = None, 
     skeleton = skeleton or zeggs()
     where = os.fspath(clip) if not isinstance(clip, Motion) else "<style motion>"
     motion = read_bvh(clip) if not isinstance(clip, Motion) else clip
-    motion = _to_zeggs(motion, where, skeleton)
+    motion = to_model_skeleton(motion, where, skeleton)
     if frame_range is not None:
         a, b = frame_range
         b = motion.n_frames if b == -1 else b
@@ -375,7 +373,7 @@ def resolve_device(device) -> torch.device:
     return dev
 
 
-def _model_geometry(cfg) -> tuple[int, int, tuple[str, ...]]:
+def model_geometry(cfg) -> tuple[int, int, tuple[str, ...]]:
     """(window W, seed frames S, audio feature kinds the model reads) of a ModelConfig."""
     return int(cfg.window), int(cfg.seed_frames), cfg.audio_kinds
 
@@ -385,8 +383,6 @@ def _diffusion_for(loaded):
 
 
 MAX_SEED = 2**63 - 1  # torch generators take 64-bit seeds; the style stream adds a small offset
-MAX_TEMPERATURE = 10.0  # the style posterior's std times 10 is already far outside anything trained
-MAX_SCALE = 100.0  # guidance scales beyond this only amplify the network's error
 
 
 def check_seed(seed, what: str = "seed") -> int:
@@ -396,29 +392,15 @@ def check_seed(seed, what: str = "seed") -> int:
     return int(seed)
 
 
-def check_temperature(value, what: str = "temperature") -> float:
-    """The style posterior temperature as a float, or ConfigError naming it: a finite number from 0 to 10."""
-    if isinstance(value, bool) or not isinstance(value, (int, float, np.number)) or not 0 <= value <= MAX_TEMPERATURE:
-        raise ConfigError(f"{what} must be a number from 0 (the example's mean) to {MAX_TEMPERATURE:g}, got {value!r}")
-    return float(value)
-
-
-def check_scale(value, what: str = "guidance") -> float:
-    """A classifier-free guidance scale as a float, or ConfigError naming it: a finite number from 0 to 100."""
-    if isinstance(value, bool) or not isinstance(value, (int, float, np.number)) or not 0 <= value <= MAX_SCALE:
-        raise ConfigError(f"{what} must be a number from 0 to {MAX_SCALE:g} (1 = off), got {value!r}")
-    return float(value)
-
-
-def check_steps(sampler: str, steps, total_steps: int) -> int:
-    """The number of sampling steps to use, or ConfigError for an unknown sampler or a bad count."""
-    if sampler not in SAMPLERS:
-        raise ConfigError(f"unknown sampler {sampler!r}; choose one of {', '.join(SAMPLERS)}")
-    if steps is None:
-        steps = DEFAULT_STEPS[sampler] or total_steps
-    if isinstance(steps, bool) or not isinstance(steps, (int, np.integer)) or not 1 <= steps <= total_steps:
-        raise ConfigError(f"steps must be an integer from 1 to {total_steps}, got {steps!r}")
-    return int(min(steps, total_steps))
+def sampling_options(options: SamplingOptions | None = None, **fields) -> SamplingOptions:
+    """`options`, or SamplingOptions(**fields) where the caller gave the fields as keywords (generate(...,
+    sampler="ddim")); both at once would leave one of them unused, so that is a ConfigError."""
+    given = {k: v for k, v in fields.items() if v is not None}
+    if options is None:
+        return SamplingOptions(**given)
+    if given:
+        raise ConfigError(f"give the sampling options either as options or as keywords, not both ({', '.join(given)})")
+    return options
 
 
 @torch.no_grad()
@@ -427,10 +409,10 @@ def generate_result(
     style: StyleSpec | StyleSchedule | torch.Tensor | None = None,
     checkpoint=None,
     seed: int = 0,
-    sampler: str = "dpmpp",
+    sampler: str | None = None,
     steps: int | None = None,
     guidance: float | None = None,
-    temperature: float = 1.0,
+    temperature: float | None = None,
     first_pose=None,
     progress: Callable[[int, int], None] | None = None,
     cancel: Callable[[], bool] | None = None,
@@ -440,21 +422,23 @@ def generate_result(
     retime: float | None = None,
     smooth: float | None = None,
     keep: tuple[np.ndarray, np.ndarray] | None = None,
+    options: SamplingOptions | None = None,
 ) -> GenerationResult:
     """generate() plus the per-frame features and window layout (see the module docstring)."""
     from .features import features_to_motion, motion_to_features, smooth_over_time
 
-    seed, temperature = check_seed(seed), check_temperature(temperature)
+    opts = sampling_options(options, sampler=sampler, steps=steps, guidance=guidance, temperature=temperature,
+                            end_t=end_t, retime=retime, smooth=smooth)
+    seed = check_seed(seed)
     loaded = resolve_checkpoint(checkpoint, device)
-    guidance = check_scale(loaded.guidance(guidance))
+    opts = opts.validate(loaded)
+    sampler, guidance, temperature, end_t, retime, smooth = (opts.sampler, opts.guidance, opts.temperature, opts.end_t,
+                                                             opts.retime, opts.smooth)
     model = loaded.model
     dev = _model_device(model)
     diffusion = _diffusion_for(loaded)
-    n_steps = check_steps(sampler, steps, int(diffusion.steps))
-    end_t = check_end_t(loaded.end_t(end_t), int(diffusion.steps))
-    retime = rhythm.check_retime(loaded.retime(retime))
-    smooth = check_smooth(loaded.smooth(smooth))
-    W, S, kinds = _model_geometry(loaded.config)
+    n_steps = opts.steps
+    W, S, kinds = model_geometry(loaded.config)
     if style is None:
         raise ConfigError("a style is required (an example clip, a label, or a schedule)")
 
@@ -565,9 +549,9 @@ def generate_result(
     return GenerationResult(motion=motion, features=feats, windows=windows, overlap=J, timing=timing, sampled=sampled)
 
 
-def generate(audio, style=None, checkpoint=None, seed=0, sampler="dpmpp", steps=None, guidance=None, temperature=1.0,
+def generate(audio, style=None, checkpoint=None, seed=0, sampler=None, steps=None, guidance=None, temperature=None,
              first_pose=None, progress=None, cancel=None, device=None, eta=0.0, end_t=None, retime=None,
-             smooth=None) -> Motion:
+             smooth=None, options: SamplingOptions | None = None) -> Motion:
     """Motion (75 joints, 60 fps, round(duration * 60) frames) for speech audio in a given style.
 
     audio: a file path, a 16 kHz waveform array or AudioFeatures. style: StyleSpec, StyleSchedule or a raw
@@ -578,12 +562,13 @@ def generate(audio, style=None, checkpoint=None, seed=0, sampler="dpmpp", steps=
     retime: how far (s) stroke ends may be moved onto the speech's onsets (0 = off; None = the checkpoint's
     "sampling".retime, else 0). smooth: sd (frames at 60 fps) of the Gaussian the sampled motion is smoothed with
     over time (0 = off; None = the checkpoint's "sampling".smooth, else 0).
-    temperature: scales the style posterior's spread (0 = its mean). first_pose: BVH path or Motion whose
-    first frame seeds window 0. progress(done, total) is called with increasing done; cancel() -> True
+    temperature: scales the style posterior's spread (0 = its mean; default 1). options: all of these sampling
+    options as one gesture_core.sampling.SamplingOptions, instead of the keywords. first_pose: BVH path or Motion
+    whose first frame seeds window 0. progress(done, total) is called with increasing done; cancel() -> True
     raises Cancelled.
     """
     return generate_result(audio, style, checkpoint, seed, sampler, steps, guidance, temperature, first_pose,
-                           progress, cancel, device, eta, end_t, retime, smooth).motion
+                           progress, cancel, device, eta, end_t, retime, smooth, options=options).motion
 
 
 # ------------------------------------------------------------------------------------------- helpers
@@ -643,7 +628,7 @@ def _first_pose_seed(first_pose, loaded, S: int) -> torch.Tensor:
 
     where = os.fspath(first_pose) if not isinstance(first_pose, Motion) else "<first pose>"
     motion = read_bvh(first_pose) if not isinstance(first_pose, Motion) else first_pose
-    motion = _to_zeggs(motion, where, loaded.skeleton)
+    motion = to_model_skeleton(motion, where, loaded.skeleton)
     still = Motion(
         motion.skeleton,
         FPS,

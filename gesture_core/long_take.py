@@ -11,6 +11,7 @@ segment's own look-ahead, which continues its last frame without a break.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 from collections.abc import Callable, Iterator
@@ -26,13 +27,14 @@ from .generate import (
     StyleSchedule,
     StyleSpec,
     check_seed,
-    check_temperature,
     crossfade,
     generate_result,
     resolve_checkpoint,
+    sampling_options,
     style_embedding,
 )
 from .motion import Motion
+from .sampling import SamplingOptions
 
 SEGMENT_S = 60.0  # seconds generated at a time: what a minute of speech costs in memory, at any take length
 LEAD_FRAMES = 60  # frames each segment continues from (1 s)
@@ -74,26 +76,28 @@ def _shifted(style, seconds: float):
 
 def generate_segments(audio, style, checkpoint=None, seed: int = 0, segment_s: float = SEGMENT_S,
                       progress: Callable[[int, int], None] | None = None, device=None, first_pose=None,
-                      retime: float | None = None, temperature: float = 1.0, **sampling) -> Iterator[Motion]:
-    """Motion of the whole take, one segment at a time (consecutive frames; n_segments of them); `sampling` is
-    generate_result's (sampler, steps, guidance, smooth, cancel...). A take of one segment is generate_result's
-    motion exactly."""
+                      options: SamplingOptions | None = None, cancel: Callable[[], bool] | None = None,
+                      **fields) -> Iterator[Motion]:
+    """Motion of the whole take, one segment at a time (consecutive frames; n_segments of them); `options` (or
+    its fields as keywords) as generate_result's. A take of one segment is generate_result's motion exactly."""
     from .features import features_to_motion, integrate_root
 
-    seed, temperature = check_seed(seed), check_temperature(temperature)
+    opts, seed = sampling_options(options, **fields), check_seed(seed)
     if not segment_s * FPS >= 2 * LEAD_FRAMES:
         raise ConfigError(f"segment_s must be at least {2 * LEAD_FRAMES / FPS:g} s, got {segment_s!r}")
     loaded = resolve_checkpoint(checkpoint, device)
-    retime = rhythm.check_retime(loaded.retime(retime))
+    opts = opts.validate(loaded)
+    retime = opts.retime
     wave = _wave(audio)
     F = audio_mod.n_frames_for(len(wave), audio_mod.SAMPLE_RATE, FPS)
     n = n_segments(F, segment_s)
     if n == 1:
         yield generate_result(wave, style, loaded, seed=seed, progress=progress, device=device, first_pose=first_pose,
-                              retime=retime, temperature=temperature, **sampling).motion
+                              cancel=cancel, options=opts).motion
         return
     seg, cfg = int(round(segment_s * FPS)), loaded.config
-    drawn = _drawn_once(loaded, style, temperature, seed)
+    drawn = _drawn_once(loaded, style, opts.temperature, seed)
+    per_segment = dataclasses.replace(opts, retime=0.0)  # the take is retimed segment by segment below
     pos, yaw, lead, tail = None, 0.0, None, None
     for i in range(n):
         a, b = i * seg, min(F, (i + 1) * seg)
@@ -104,9 +108,8 @@ def generate_segments(audio, style, checkpoint=None, seed: int = 0, segment_s: f
                 progress(i * 1000 + (1000 * done) // max(total, 1), n * 1000)
 
         r = generate_result(audio_mod.wave_of_frames(wave, lo, hi), _shifted(drawn, lo / FPS), loaded, seed=(seed + 7919 * i) % 2**63,
-                            progress=step, device=device, first_pose=first_pose if i == 0 else None, retime=0.0,
-                            temperature=temperature,
-                            keep=None if lead is None else (np.arange(len(lead)), lead), **sampling)
+                            progress=step, device=device, first_pose=first_pose if i == 0 else None, cancel=cancel,
+                            keep=None if lead is None else (np.arange(len(lead)), lead), options=per_segment)
         f = r.features
         k0, k1 = a - lo, b - lo
         if tail is not None:

@@ -9,13 +9,16 @@ joins are continuous and the frames outside are the take's, bit for bit.
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 
 from . import audio as audio_mod
 from . import rhythm
 from .errors import ConfigError
-from .generate import FPS, crossfade, generate_result, resolve_checkpoint
+from .generate import FPS, crossfade, generate_result, resolve_checkpoint, sampling_options
 from .motion import Motion
+from .sampling import SamplingOptions
 
 CONTEXT_FRAMES = 60  # kept frames either side the sampler is pinned to (1 s)
 BLEND_FRAMES = 30  # frames at each end of the range blended with the take (0.5 s)
@@ -32,9 +35,12 @@ def check_range(start, end, n_frames: int, where: str = "the take") -> tuple[int
 
 
 def regenerate_range(take: Motion, audio, style, start: int, end: int, checkpoint=None, seed: int = 0,
-                     retime: float | None = None, device=None, **sampling) -> Motion:
+                     device=None, options: SamplingOptions | None = None, progress=None, cancel=None,
+                     **fields) -> Motion:
     """The take (ZeroEGGS skeleton, 60 fps, the speech `audio` as a file or 16 kHz waveform) with frames
-    start..end-1 regenerated in `style` with `seed`; `sampling` as generate_result's. Checked before any work."""
+    start..end-1 regenerated in `style` with `seed`; `options` (or its fields as keywords) as generate_result's.
+    Checked before any work."""
+    opts = sampling_options(options, **fields)
     from .features import features_to_motion, integrate_root, land_root, motion_to_features, root_trajectory
 
     loaded = resolve_checkpoint(checkpoint, device)
@@ -44,7 +50,8 @@ def regenerate_range(take: Motion, audio, style, start: int, end: int, checkpoin
         raise ConfigError(f"the take to mend must be at {FPS} fps (as generated), got {take.fps:g}")
     n = take.n_frames
     start, end = check_range(start, end, n)
-    retime = rhythm.check_retime(loaded.retime(retime))
+    opts = opts.validate(loaded)
+    retime = opts.retime
     wave = audio_mod.load_audio(audio) if not isinstance(audio, np.ndarray) else audio_mod.load_audio_array(audio, 16000)
     heard = audio_mod.n_frames_for(len(wave), audio_mod.SAMPLE_RATE, FPS)
     if heard < end:
@@ -55,8 +62,8 @@ def regenerate_range(take: Motion, audio, style, start: int, end: int, checkpoin
     feats = motion_to_features(take, root_joint)
     at = np.r_[0 : start - lo, end - lo : hi - lo]
     keep = (at, np.concatenate([feats[lo:start], feats[end:hi]])) if len(at) else None
-    r = generate_result(audio_mod.wave_of_frames(wave, lo, hi), style, loaded, seed=seed, retime=0.0, device=device,
-                        keep=keep, **sampling)
+    r = generate_result(audio_mod.wave_of_frames(wave, lo, hi), style, loaded, seed=seed, device=device, keep=keep,
+                        progress=progress, cancel=cancel, options=dataclasses.replace(opts, retime=0.0))
     f = r.features.astype(np.float64)
     s0, e0 = start - lo, end - lo
     b = min(BLEND_FRAMES, (end - start) // 2)

@@ -102,7 +102,7 @@ BAD = {
     "negative temperature": (lambda f, d: ["--temperature", "-1"], "temperature"),
     "removed audio guidance": (lambda f, d: ["--audio-guidance", "2"], "unrecognized arguments: --audio-guidance 2"),
     "removed beat guidance": (lambda f, d: ["--beat-guidance", "2"], "unrecognized arguments: --beat-guidance 2"),
-    "end t too late": (lambda f, d: ["--end-t", "1000"], "--end-t must be a timestep from 0 to 999"),
+    "end t too late": (lambda f, d: ["--end-t", "1000"], "--end-t must be a whole timestep in [0, 999]"),
     "end t negative": (lambda f, d: ["--end-t", "-5"], "got -5"),
     "end t text": (lambda f, d: ["--end-t", "late"], "--end-t must be an integer, got 'late'"),
     "retime too far": (lambda f, d: ["--retime", "0.6"], "--retime must be a number of seconds from 0 (off) to 0.5, got 0.6"),

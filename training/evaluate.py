@@ -31,8 +31,8 @@ from pathlib import Path
 
 import numpy as np
 
-from gesture_core.diffusion import SAMPLERS
 from gesture_core.errors import ConfigError, GestureError
+from gesture_core.sampling import OPTIONS, SamplingOptions
 from training import metrics
 
 STYLE_WINDOW = 300  # frames per classified clip (5 s)
@@ -141,11 +141,12 @@ def _joint_ids(skeleton, names) -> list[int]:
 
 
 def evaluate(checkpoint, data, out, seconds: float = 10.0, max_clips: int | None = None, seeds: int = 3,
-             sampler: str = "dpmpp", steps: int | None = None, guidance: float | None = None, fgd_steps: int = 1500,
-             log=print, style_samples: int = 1, temperature: float = 1.0,
+             sampler: str | None = None, steps: int | None = None, guidance: float | None = None, fgd_steps: int = 1500,
+             log=print, style_samples: int = 1, temperature: float | None = None,
              end_t: int | None = None, retime: float | None = None,
              probe_takes: int = PROBE_TAKES, unseen_examples: int = UNSEEN_EXAMPLES,
-             example_seconds: float = EXAMPLE_FRAMES / 60, smooth: float | None = None) -> dict:
+             example_seconds: float = EXAMPLE_FRAMES / 60, smooth: float | None = None,
+             options: SamplingOptions | None = None) -> dict:
     """Run the whole protocol; writes the report files into ``out`` and returns the report dict.
 
     style_samples > 1: the model row's style accuracy is the mean over that many samples per clip (seeds
@@ -155,25 +156,25 @@ def evaluate(checkpoint, data, out, seconds: float = 10.0, max_clips: int | None
     the scale used. retime (s): the generator's retiming of stroke ends onto the speech (None = the checkpoint's);
     with it on, rows "model, not retimed" and "shuffled audio, not retimed" show the same samples as sampled, so the
     network's own timing stays in view. probe_takes: validation takes given the silence probe; unseen_examples: style
-    examples no training take resembles, each example_seconds long (0 skips either)."""
+    examples no training take resembles, each example_seconds long (0 skips either). options: the sampling options
+    as one SamplingOptions instead of the keywords; the report records them as resolved for the checkpoint."""
     if style_samples < 1:
         raise ConfigError(f"style_samples must be >= 1, got {style_samples}")
     if probe_takes < 0 or unseen_examples < 0 or example_seconds * metrics.FPS < 60:
         raise ConfigError(f"probe_takes and unseen_examples must be >= 0 and example_seconds >= 1, got {probe_takes}, "
                           f"{unseen_examples}, {example_seconds}")
-    from gesture_core.checkpoint import check_smooth, load_checkpoint
-    from gesture_core.generate import StyleSpec, generate_result
-    from gesture_core.rhythm import check_retime
+    from gesture_core.checkpoint import load_checkpoint
+    from gesture_core.generate import StyleSpec, generate_result, sampling_options
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     folder, index = _load_prepared(Path(data), out)
     corpus = Corpus(folder, index)
+    opts = sampling_options(options, sampler=sampler, steps=steps, guidance=guidance, end_t=end_t, retime=retime,
+                            smooth=smooth, temperature=temperature)
     loaded = load_checkpoint(checkpoint)
-    guidance = loaded.guidance(guidance)
-    end_t = loaded.end_t(end_t)
-    retime = check_retime(loaded.retime(retime), "retime")
-    smooth = check_smooth(loaded.smooth(smooth))
+    opts = opts.validate(loaded)
+    retime = opts.retime
     hand_ids = _joint_ids(corpus.skeleton, metrics.HAND_JOINTS)
     foot_ids = _joint_ids(corpus.skeleton, metrics.FOOT_JOINTS)
     t0 = time.time()
@@ -195,9 +196,7 @@ def evaluate(checkpoint, data, out, seconds: float = 10.0, max_clips: int | None
 
     def generated(audio, example, seed: int):
         """generate_result with the evaluation's sampling settings."""
-        return generate_result(audio, StyleSpec(clip=example), loaded, seed=seed, sampler=sampler, steps=steps,
-                               guidance=guidance, temperature=temperature, end_t=end_t, retime=retime,
-                               smooth=smooth)
+        return generate_result(audio, StyleSpec(clip=example), loaded, seed=seed, options=opts)
 
     def sample_both(audio, example, seed: int, n_frames: int):
         """World joint positions (n_frames, J, 3), and the positions as sampled, before retiming (None when not
@@ -272,11 +271,7 @@ def evaluate(checkpoint, data, out, seconds: float = 10.0, max_clips: int | None
 
     valid_gt = rows["ground truth"]["positions"]
     report = {"checkpoint": str(checkpoint), "data": str(folder), "n_clips": n, "seconds_per_clip": seconds,
-              "sampler": sampler, "steps": steps, "guidance": guidance,
-              "end_t": end_t,
-              "retime": retime,
-              "smooth": smooth,
-              "temperature": temperature,
+              **opts.to_dict(),
               "beat_sigma_s": metrics.BEAT_SIGMA_S,
               "fgd_floor_valid_vs_train": metrics.frechet_distance(train_lat, fgd.latents(valid_gt)), "rows": {}}
     for name, r in rows.items():
@@ -723,6 +718,8 @@ def _plots(report: dict, per_clip: list, out: Path, hand_ids: list[int]) -> None
 
 
 def main(argv=None) -> int:
+    from gesture_core.cli import UsageError, add_option_flags, options_from
+
     ap = argparse.ArgumentParser(prog="python -m training.evaluate", description=__doc__.split("\n")[0])
     ap.add_argument("--checkpoint", required=True)
     ap.add_argument("--data", required=True, help="prepared corpus folder (or a dataset folder to prepare)")
@@ -730,20 +727,7 @@ def main(argv=None) -> int:
     ap.add_argument("--seconds", type=float, default=10.0, help="length of each test segment")
     ap.add_argument("--max-clips", type=int, default=None)
     ap.add_argument("--seeds", type=int, default=3, help="samples per clip for the diversity score")
-    ap.add_argument("--sampler", default="dpmpp", choices=SAMPLERS)
-    ap.add_argument("--steps", type=int, default=None)
-    ap.add_argument("--guidance", type=float, default=None,
-                    help="classifier-free guidance on style (default: the checkpoint's, as gesture generate's)")
-    ap.add_argument("--end-t", type=int, default=None,
-                    help="timestep the sampling chain stops at, keeping its clean estimate (0 = all the way; "
-                         "default: the checkpoint's)")
-    ap.add_argument("--retime", type=float, default=None,
-                    help="seconds the generator may move stroke ends onto the speech's onsets (0 = off; default: "
-                         "the checkpoint's)")
-    ap.add_argument("--smooth", type=float, default=None,
-                    help="sd (frames) of the Gaussian the samples are smoothed with (default: the checkpoint's)")
-    ap.add_argument("--temperature", type=float, default=1.0,
-                    help="style posterior temperature, as gesture generate's (0 = the example's mean embedding)")
+    add_option_flags(ap)  # --sampler --steps ... as gesture generate's
     ap.add_argument("--fgd-steps", type=int, default=1500)
     ap.add_argument("--style-samples", type=int, default=1,
                     help="samples per clip for the model's style accuracy (its seed-to-seed spread is large)")
@@ -755,13 +739,12 @@ def main(argv=None) -> int:
                     help="length of each unseen style example")
     args = ap.parse_args(argv)
     try:
+        options = options_from({o.name: getattr(args, o.name) for o in OPTIONS})
         report = evaluate(args.checkpoint, args.data, args.out, args.seconds, args.max_clips, args.seeds,
-                          args.sampler, args.steps, args.guidance, args.fgd_steps,
-                          style_samples=args.style_samples, temperature=args.temperature, end_t=args.end_t,
-                          retime=args.retime, smooth=args.smooth,
+                          fgd_steps=args.fgd_steps, style_samples=args.style_samples, options=options,
                           probe_takes=args.probe_takes, unseen_examples=args.unseen_examples,
                           example_seconds=args.example_seconds)
-    except GestureError as e:
+    except (GestureError, UsageError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     print((Path(args.out) / "report.md").read_text())

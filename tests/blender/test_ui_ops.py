@@ -397,13 +397,13 @@ cases["subpanels"] = {p.bl_idname: [getattr(p, "bl_parent_id", None), sorted(get
                       for p in panels.classes}
 cases["no_tooltip"] = [p.identifier for p in properties.GESTURE_PG_settings.bl_rna.properties
                        if p.identifier not in ("rna_type", "name") and not p.description.strip()]
-s.guidance, s.end_t, s.retime = 2.0, 30, 0.2
+s.guidance, s.end_t, s.retime, s.smooth = 2.0, 30, 0.2, 1.5
 own = {}
 for use in (True, False):
     s.use_model_guidance = use
-    kw = properties.keywords(s)
-    own[str(use)] = {"drawn": draw(), "keywords": kw["guidance"], "end_t": kw["end_t"], "retime": kw["retime"]}
-s.use_model_guidance, s.guidance, s.end_t, s.retime = True, 1.0, 0, 0.0
+    o = properties.keywords(s)["options"]
+    own[str(use)] = {"drawn": draw(), "keywords": o.guidance, "end_t": o.end_t, "retime": o.retime, "smooth": o.smooth}
+s.use_model_guidance, s.guidance, s.end_t, s.retime, s.smooth = True, 1.0, 0, 0.0, 0.0
 cases["panel"] = own
 emit(cases)
 """
@@ -434,7 +434,8 @@ emit(cases)
     assert on["keywords"] is None and off["keywords"] == 2.0  # None: generation takes the model's scale
     assert on["end_t"] is None and off["end_t"] == 30  # ... and its chain end
     assert on["retime"] is None and off["retime"] == pytest.approx(0.2)  # ... and its retiming
-    for name in ("guidance", "end_t", "retime"):  # greyed while the model's are used
+    assert on["smooth"] is None and off["smooth"] == pytest.approx(1.5)  # ... and its smoothing
+    for name in ("guidance", "end_t", "retime", "smooth"):  # greyed while the model's are used
         assert on["drawn"][name][1] is False and off["drawn"][name][1] is True, name
     assert on["drawn"]["seed"][1] is True and on["drawn"]["steps"][1] is True
     assert set(out) == set(want) | {"label_ok_check"}
@@ -479,10 +480,10 @@ def test_backend_constants_match_gesture_core():
     """backend repeats gesture_core values so the panel works without torch; they must agree."""
     from blender_addon import backend  # no bpy needed
     from gesture_core.checkpoint import DEFAULT_CHECKPOINT
-    from gesture_core.generate import MIN_STYLE_FRAMES, SAMPLERS
+    from gesture_core.generate import MIN_STYLE_FRAMES
 
     assert backend.default_checkpoint() == DEFAULT_CHECKPOINT
-    assert backend.STYLE_MIN_FRAMES == MIN_STYLE_FRAMES and backend.SAMPLERS == SAMPLERS
+    assert backend.STYLE_MIN_FRAMES == MIN_STYLE_FRAMES
 
 
 def test_the_panel_reads_labels_and_guidance_from_the_checkpoint_json(tmp_path):
@@ -512,19 +513,21 @@ def test_the_panel_reads_labels_and_guidance_from_the_checkpoint_json(tmp_path):
 
 
 def test_job_files_round_trip(tmp_path):
-    """What the subprocess backend writes is what it reads: motions, ranges, labels, numbers."""
+    """What the subprocess backend writes is what it reads: motions, ranges, labels, numbers, sampling options."""
     from test_generate import gesture_motion
 
     from blender_addon import backend
+    from gesture_core.sampling import SamplingOptions
 
+    options = SamplingOptions(sampler="ddim", steps=7, guidance=2.0, end_t=40, retime=0.2, smooth=1.5, temperature=0.5)
     job = backend.Job(audio_path="a.wav", style=backend.StyleSource(motion=gesture_motion(70), name="take"),
                       blend=backend.StyleSource(label="calm", name="calm"), seeds=[4, 5], audio_offset=0.25,
-                      audio_duration=1.5, steps=7, guidance=2.0, end_t=40,
-                      retime=0.2, checkpoint="c.safetensors")  # fmt: skip
+                      audio_duration=1.5, options=options, checkpoint="c.safetensors")  # fmt: skip
     back = backend.job_from_file(backend.job_to_files(job, tmp_path))
-    assert back.seeds == [4, 5] and back.audio_offset == 0.25 and back.audio_duration == 1.5 and back.steps == 7
-    assert back.guidance == 2.0 and back.end_t == 40
-    assert back.retime == 0.2
+    assert back.seeds == [4, 5] and back.audio_offset == 0.25 and back.audio_duration == 1.5
+    assert back.options == options
+    plain = backend.Job(audio_path="a.wav", style=backend.StyleSource(label="calm"))  # None: the model's, kept as None
+    assert backend.job_from_file(backend.job_to_files(plain, tmp_path)).options == SamplingOptions()
     assert back.blend.label == "calm" and back.style.name == "take"
     assert np.array_equal(back.style.motion.rotations, job.style.motion.rotations)
     assert back.style.motion.skeleton.names == job.style.motion.skeleton.names
@@ -532,15 +535,19 @@ def test_job_files_round_trip(tmp_path):
 
 # setting: (the checkpoint's recommendation, a value it refuses and the message, the panel's text of the model's)
 RECOMMENDED = {
-    "end_t": (50, 1000, "end_t must be a timestep from 0 to 999 of rec.safetensors, got 1000", "stop t 50"),
+    "end_t": (50, 1000, "end_t must be a whole timestep in [0, 999], got 1000 (rec.safetensors has 1000 diffusion steps)",
+              "stop t 50"),
     "retime": (0.3, 0.7, "retime must be a number of seconds from 0 (off) to 0.5, got 0.7", "retime 0.3 s"),
+    "smooth": (2.0, 11, "smooth must be a number of frames in [0, 10], got 11", "smooth 2"),
 }
 
 
 @pytest.mark.parametrize("key", list(RECOMMENDED))
 def test_jobs_end_the_chain_and_retime_as_asked_or_as_the_model_recommends(tmp_path, key):
-    """A job's end_t and retime reach generation as `gesture generate --end-t / --retime` do; None is the
-    checkpoint's, 0 is off, and a value out of range is refused before any work."""
+    """A job's end_t, retime and smooth reach generation as `gesture generate --end-t / --retime / --smooth` do; None
+    is the checkpoint's, 0 is off, and a value out of range is refused before any work (from the JSON, no torch)."""
+    import dataclasses
+
     import soundfile as sf
     from test_checkpoint import make_tiny
     from test_generate import gesture_motion, speech_like
@@ -549,6 +556,7 @@ def test_jobs_end_the_chain_and_retime_as_asked_or_as_the_model_recommends(tmp_p
     from blender_addon.panels import _guidance_text
     from gesture_core.errors import ConfigError
     from gesture_core.generate import StyleSpec, generate
+    from gesture_core.sampling import SamplingOptions
 
     value, bad, message, text = RECOMMENDED[key]
     ckpt, *_ = make_tiny(tmp_path / "rec.safetensors", sampling={key: value})
@@ -556,22 +564,26 @@ def test_jobs_end_the_chain_and_retime_as_asked_or_as_the_model_recommends(tmp_p
     sf.write(tmp_path / "s.wav", speech_like(3.0), 16000)
     style = gesture_motion(90)
     job = backend.Job(audio_path=str(tmp_path / "s.wav"), style=backend.StyleSource(motion=style, name="take"),
-                      seeds=[3], steps=3, checkpoint=str(ckpt))  # fmt: skip
+                      seeds=[3], options=SamplingOptions(steps=3), checkpoint=str(ckpt))  # fmt: skip
     kw = dict(checkpoint=str(ckpt), seed=3, steps=3)
     recommended = generate(str(tmp_path / "s.wav"), StyleSpec(clip=style), **kw)
     off = generate(str(tmp_path / "s.wav"), StyleSpec(clip=style), **{key: 0}, **kw)
     assert np.abs(off.rotations - recommended.rotations).max() > 1e-4
     np.testing.assert_allclose(backend.run_job(job)[0].rotations, recommended.rotations, atol=1e-6)
-    setattr(job, key, 0)
+    job.options = dataclasses.replace(job.options, **{key: 0})
     np.testing.assert_allclose(backend.run_job(job)[0].rotations, off.rotations, atol=1e-6)
-    check = {"end_t": lambda v: backend.check_end_t(ckpt, v), "retime": backend.check_retime}[key]
+
+    def check(v):
+        SamplingOptions(**{key: v}).validate(backend.model_sampling(ckpt))
+
     check(None)  # the model's own, which loading checks
     check(value)
     with pytest.raises(ConfigError, match=re.escape(message)):
         check(bad)
     # the panel shows the model's settings beside its guidance, read from the JSON without torch
-    read = {"end_t": backend.checkpoint_end_t, "retime": backend.checkpoint_retime}[key]
+    read = {"end_t": backend.checkpoint_end_t, "retime": backend.checkpoint_retime, "smooth": backend.checkpoint_smooth}[key]
     assert read(ckpt) == value and read(plain) == 0 and read(tmp_path / "absent.safetensors") == 0
-    shown = _guidance_text(backend.checkpoint_guidance(ckpt), backend.checkpoint_end_t(ckpt), backend.checkpoint_retime(ckpt))
+    shown = _guidance_text(backend.checkpoint_guidance(ckpt), backend.checkpoint_end_t(ckpt), backend.checkpoint_retime(ckpt),
+                           backend.checkpoint_smooth(ckpt))
     assert shown == text
     assert _guidance_text(1.5, 0, 0.0) == "style 1.5" and _guidance_text(1.0, 0, 0.0) == "off"
