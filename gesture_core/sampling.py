@@ -100,12 +100,12 @@ class Option:
 
 OPTIONS = (
     Option("sampler", str, "diffusion sampler: ddpm (every step, as the paper) | ddim | dpmpp (fast, default)",
-           default="dpmpp", label="Sampler"),
-    Option("steps", int, "sampling steps (default: 12 dpmpp, 50 ddim, all for ddpm)", label="Steps", low=1),
+           default="dpmpp", label="Sampler", metavar="NAME"),
+    Option("steps", int, "sampling steps (default: 12 dpmpp, 50 ddim, all for ddpm)", label="Steps", low=1, metavar="K"),
     Option("guidance", float, "classifier-free guidance scale on style (1 = off; default: the model's, see gesture info)",
-           unset=1.0, label="Guidance", low=0.0, high=MAX_SCALE, soft_high=5.0),
+           unset=1.0, label="Guidance", low=0.0, high=MAX_SCALE, soft_high=5.0, metavar="G"),
     Option("end_t", int, "diffusion timestep the sampling chain stops at, keeping its clean estimate (0 = all the way; "
-           "default: the model's, see gesture info)", unset=0, label="Stop At t", low=0),
+           "default: the model's, see gesture info)", unset=0, label="Stop At t", low=0, metavar="T"),
     Option("retime", float, "seconds the generated stroke ends may be moved onto the speech's onsets by a bounded "
            f"time warp that keeps the poses (0 = off, at most {rhythm.MAX_RETIME_S:g}; default: the model's)",
            unset=0.0, label="Retime To Beats (s)", low=0.0, high=rhythm.MAX_RETIME_S, metavar="SECONDS"),
@@ -113,7 +113,7 @@ OPTIONS = (
            "default: the model's", unset=0.0, label="Smooth (frames)", low=0.0, high=MAX_SMOOTH, metavar="FRAMES"),
     Option("temperature", float, "style posterior temperature: how far a take may vary around the example's style "
            "(0 = the example's mean embedding; default 1)", default=1.0, label="Temperature", low=0.0,
-           high=MAX_TEMPERATURE, soft_high=2.0),
+           high=MAX_TEMPERATURE, soft_high=2.0, metavar="T"),
 )
 OPTION = {o.name: o for o in OPTIONS}
 
