@@ -221,7 +221,7 @@ def prepare(job: Job, loaded) -> Prepared:
                               "first pose": job.first_pose, "kept take": job.keep, "checkpoint": loaded.path,
                               "checkpoint JSON": json_path_for(loaded.path) if loaded.path else None})
     check_seed(job.seed, "--seed")
-    options = job.options.validate(loaded, flags=True)  # ConfigError naming the flag: one line, exit code 2
+    options = job.options.validate(loaded, flags=not job.csv)  # ConfigError naming the flag (a CSV row: the column)
     if not job.audio:
         raise UsageError("--audio is required")
     if not Path(job.audio).exists():
@@ -564,6 +564,8 @@ def cmd_info(args) -> int:
     retime = loaded.retime()
     print("retiming:       " + (f"stroke ends moved onto the speech's onsets by up to {retime:g} s" if retime else
                                   "off (the motion keeps its sampled timing)"))
+    smooth = loaded.smooth()
+    print("smoothing:      " + (f"a Gaussian of sd {smooth:g} frames over time" if smooth else "off"))
     print("training:       " + (json.dumps(loaded.training_info, sort_keys=True) if loaded.training_info else "(none recorded)"))
     print("config:")
     for k, v in cfg_d.items():

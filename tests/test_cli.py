@@ -202,6 +202,7 @@ RECOMMENDED = {  # setting: (checkpoint's sampling, its flag, the recommended va
               ["sampling ends:  t = 50 (the chain stops there and keeps its clean estimate)"]),
     "retime": ({"retime": 0.3}, "--retime", "0.3", "0",
                ["retiming:       stroke ends moved onto the speech's onsets by up to 0.3 s"]),
+    "smooth": ({"smooth": 3.0}, "--smooth", "3", "0", ["smoothing:      a Gaussian of sd 3 frames over time"]),
 }
 
 

@@ -111,8 +111,8 @@ def test_style_temperature_and_end_t_reach_every_generation_and_the_report(prepa
     real = gen.generate_result
 
     def spy(*args, **kwargs):
-        seen.append(kwargs["temperature"])
-        ends.append(kwargs["end_t"])
+        seen.append(kwargs["options"].temperature)  # evaluate hands generation its options, resolved for the model
+        ends.append(kwargs["options"].end_t)
         return real(*args, **kwargs)
 
     monkeypatch.setattr(gen, "generate_result", spy)

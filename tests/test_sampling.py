@@ -112,3 +112,21 @@ def test_the_worker_json_round_trips_the_options(tmp_path):
         assert backend.job_from_file(backend.job_to_files(job, tmp_path)).options == options
     with pytest.raises(ConfigError, match="unknown sampling option"):
         SamplingOptions.from_dict({"sampler": "ddim", "beat_guidance": 2})
+
+
+def test_a_bad_option_is_named_by_its_flag_on_the_command_line_and_by_its_column_in_a_csv(tmp_path, capsys):
+    from gesture_core.bvh import write_bvh
+    from gesture_core.cli import main
+
+    ckpt, *_ = make_tiny(tmp_path / "m.safetensors")
+    sf.write(tmp_path / "s.wav", speech_like(0.5), 16000)
+    write_bvh(gesture_motion(90), tmp_path / "style.bvh")
+    assert main(["generate", "--audio", str(tmp_path / "s.wav"), "--style", str(tmp_path / "style.bvh"), "--out",
+                 str(tmp_path / "o.bvh"), "--checkpoint", str(ckpt), "--smooth", "11"]) == 2
+    assert "gesture: error: --smooth must be a number of frames in [0, 10], got 11.0" in capsys.readouterr().err
+    (tmp_path / "out").mkdir()
+    (tmp_path / "jobs.csv").write_text("audio,style,out,smooth\ns.wav,style.bvh,o.bvh,11\n")
+    assert main(["generate", "--csv", str(tmp_path / "jobs.csv"), "--out-dir", str(tmp_path / "out"), "--checkpoint",
+                 str(ckpt)]) == 2
+    assert "jobs.csv, line 2: smooth must be a number of frames in [0, 10], got 11.0" in capsys.readouterr().err
+    assert not list((tmp_path / "out").iterdir()) and not (tmp_path / "o.bvh").exists()
