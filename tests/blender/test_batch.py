@@ -129,6 +129,8 @@ emit({"code": code})
         (["--audio", "{wav}", "--style", "{bvh}", "--beat-guidance", "2"], "unrecognized arguments: --beat-guidance 2"),
         (["--audio", "{wav}", "--style", "{bvh}", "--end-t", "1000"], "end_t must be a whole timestep in [0, 999]"),
         (["--audio", "{wav}", "--style", "{bvh}", "--retime", "0.7"], "retime must be a number of seconds from 0"),
+        (["--audio", "{wav}", "--style", "{bvh}", "--smooth", "11"], "smooth must be a number of frames in [0, 10]"),
+        (["--audio", "{wav}", "--style", "{bvh}", "--steps", "many"], "--steps must be an integer, got 'many'"),
         (["--audio", "{wav}", "--style", "{bvh}", "--preview-video", "v.avi"], "v.avi: the preview video must end in .mp4"),
         (["--audio", "{wav}", "--style", "{bvh}", "--preview-video", "no/v.mp4"], "does not exist"),
     ],
