@@ -502,13 +502,14 @@ def test_regenerate_jobs_round_trip_for_the_worker(tmp_path):
 
     from blender_addon import backend
     from gesture_core.generate import StyleSpec, generate_result
+    from gesture_core.sampling import SamplingOptions
 
     ckpt, *_ = make_tiny(tmp_path / "tiny.safetensors")
     sf.write(tmp_path / "s.wav", speech_like(2.0), 16000)
     style = gesture_motion(90)
     take = generate_result(speech_like(2.0), StyleSpec(clip=style), str(ckpt), seed=0, steps=2).motion
     job = backend.Job(audio_path=str(tmp_path / "s.wav"), style=backend.StyleSource(motion=style, name="take"),
-                      seeds=[3], steps=2, checkpoint=str(ckpt), keep=take, regenerate=(40, 80))
+                      seeds=[3], options=SamplingOptions(steps=2), checkpoint=str(ckpt), keep=take, regenerate=(40, 80))
     back = backend.job_from_file(backend.job_to_files(job, tmp_path))
     assert back.regenerate == (40, 80) and np.array_equal(back.keep.rotations, take.rotations)
     a, b = backend.run_job(job)[0], backend.run_job(back)[0]
@@ -527,13 +528,14 @@ def test_the_subprocess_worker_regenerates_as_in_process(tmp_path):
 
     from blender_addon import backend
     from gesture_core.generate import StyleSpec, generate_result
+    from gesture_core.sampling import SamplingOptions
 
     ckpt, *_ = make_tiny(tmp_path / "tiny.safetensors")
     sf.write(tmp_path / "s.wav", speech_like(2.0), 16000)
     style = gesture_motion(90)
     take = generate_result(speech_like(2.0), StyleSpec(clip=style), str(ckpt), seed=0, steps=2).motion
     job = backend.Job(audio_path=str(tmp_path / "s.wav"), style=backend.StyleSource(motion=style, name="take"),
-                      seeds=[3], steps=2, checkpoint=str(ckpt), keep=take, regenerate=(30, 90))
+                      seeds=[3], options=SamplingOptions(steps=2), checkpoint=str(ckpt), keep=take, regenerate=(30, 90))
     seen = []
     sub = backend.run_subprocess(job, sys.executable, lambda d, t: seen.append((d, t)))[0]
     here = backend.run_job(job)[0]
