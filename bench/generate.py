@@ -46,16 +46,16 @@ ROWS = [
     ("fast", "ddim", 50, 1.0, 60.0),
     ("fast", "ddpm", 1000, 1.0, 5.0),
     ("bundled", "dpmpp", 12, 1.0, 60.0),
-    ("bundled", "dpmpp", 12, 1.5, 60.0),
-    ("bundled", "dpmpp", 12, 1.5, 60.0, 0.25),  # the bundled model's defaults (its JSON's sampling)
+    ("bundled", "dpmpp", 12, 2.0, 60.0),
+    ("bundled", "dpmpp", 12, 2.0, 60.0, 0.25),  # the bundled model's defaults (its JSON's sampling)
     ("bundled", "dpmpp", 8, 2.0, 60.0),
     ("paper", "dpmpp", 12, 1.0, 10.0),
     ("paper", "dpmpp", 20, 1.0, 10.0),
 ]
 QUICK_ROWS = [("fast", "dpmpp", 12, 1.0, 60.0), ("fast", "ddpm", 1000, 1.0, 3.0),
-              ("bundled", "dpmpp", 12, 1.0, 60.0), ("bundled", "dpmpp", 12, 1.5, 60.0),
-              ("bundled", "dpmpp", 12, 1.5, 60.0, 0.25), ("paper", "dpmpp", 12, 1.0, 10.0)]
-GPU_ROWS = [("bundled", "dpmpp", 12, 1.5, 60.0, 0.25), ("fast", "ddpm", 1000, 1.0, 20.0),
+              ("bundled", "dpmpp", 12, 1.0, 60.0), ("bundled", "dpmpp", 12, 2.0, 60.0),
+              ("bundled", "dpmpp", 12, 2.0, 60.0, 0.25), ("paper", "dpmpp", 12, 1.0, 10.0)]
+GPU_ROWS = [("bundled", "dpmpp", 12, 2.0, 60.0, 0.25), ("fast", "ddpm", 1000, 1.0, 20.0),
             ("paper", "dpmpp", 12, 1.0, 60.0), ("paper", "ddpm", 1000, 1.0, 20.0)]
 
 

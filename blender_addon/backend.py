@@ -1,6 +1,6 @@
 """Where generation runs, without any Blender code: the job, the worker, the two backends.
 
-A `Job` is plain data (paths, NumPy motions, numbers) built on Blender's main thread; `run_job` turns it
+A `WorkerJob` is plain data (paths, NumPy motions, numbers) built on Blender's main thread; `run_job` turns it
 into one Motion per take with pure gesture_core, calling progress(done, total) and polling cancel() between
 diffusion steps. Two backends run it off the main thread:
 
@@ -30,7 +30,7 @@ import numpy as np
 
 from gesture_core.cores import share_cpu_cores
 from gesture_core.errors import AudioError, Cancelled, CheckpointError, ConfigError, GestureError
-from gesture_core.sampling import ModelSampling, SamplingOptions
+from gesture_core.sampling import ModelSampling, SamplingOptions, check_blend_weight
 
 share_cpu_cores()  # before torch loads, here or in the worker process (which inherits it): Blender is busy too
 
@@ -64,7 +64,7 @@ class StyleSource:
 
 
 @dataclass
-class Job:
+class WorkerJob:
     """Everything one generation needs, as plain data (no Blender objects)."""
 
     audio_path: str
@@ -89,7 +89,7 @@ class Job:
         self.temp_dir = None
 
 
-def load_job_audio(job: Job) -> np.ndarray:
+def load_job_audio(job: WorkerJob) -> np.ndarray:
     """The 16 kHz mono waveform of the job's audio segment (AudioError when the segment is empty)."""
     from gesture_core import audio as audio_mod
 
@@ -122,7 +122,7 @@ def _style_spec(src: StyleSource, loaded):
     return StyleSpec(clip=load_style_motion(clip, src.frame_range, loaded.skeleton))
 
 
-def check_job(job: Job, loaded):
+def check_job(job: WorkerJob, loaded):
     """Everything `run_job` needs, checked before any diffusion step: (wave, style spec, options resolved for the
     model, first pose)."""
     from gesture_core.bvh import read_bvh
@@ -131,10 +131,7 @@ def check_job(job: Job, loaded):
     wave = load_job_audio(job)
     spec = _style_spec(job.style, loaded)
     if job.blend is not None:
-        w = float(job.blend_weight)
-        if not 0.0 <= w <= 1.0:
-            raise ConfigError(f"blend weight must lie in [0, 1], got {w:g}")
-        spec = spec.blended(_style_spec(job.blend, loaded), w)
+        spec = spec.blended(_style_spec(job.blend, loaded), check_blend_weight(job.blend_weight))
     options = job.options.validate(loaded)
     first = None
     if job.first_pose:
@@ -144,7 +141,7 @@ def check_job(job: Job, loaded):
     return wave, spec, options, first
 
 
-def run_job(job: Job, progress=None, cancel=None) -> list:
+def run_job(job: WorkerJob, progress=None, cancel=None) -> list:
     """One Motion (75 joints, 60 fps) per seed of the job; pure gesture_core, safe in any thread.
 
     progress(done, total) counts diffusion steps over all takes; cancel() -> True raises Cancelled between
@@ -184,7 +181,7 @@ def run_job(job: Job, progress=None, cancel=None) -> list:
     return motions
 
 
-def regenerate_job(job: Job, loaded, wave, spec, options, progress=None, cancel=None, device=None):
+def regenerate_job(job: WorkerJob, loaded, wave, spec, options, progress=None, cancel=None, device=None):
     """The job's kept take with frames regenerate[0]..regenerate[1]-1 made anew with its first seed, as
     `gesture generate --keep --regenerate` makes them; the take is put on the model's skeleton first."""
     from gesture_core.motion import Motion
@@ -232,7 +229,7 @@ def load_motions(path) -> list:
         return [_motion_from(arrs, f"take{k}_") for k in range(int(arrs["n"]))]
 
 
-def job_to_files(job: Job, folder) -> Path:
+def job_to_files(job: WorkerJob, folder) -> Path:
     """Write the job as JSON (+ an .npz for in-memory style motions) into folder; returns the JSON path."""
     folder = Path(folder)
     arrays = {}
@@ -272,7 +269,7 @@ def job_to_files(job: Job, folder) -> Path:
     return path
 
 
-def job_from_file(path) -> Job:
+def job_from_file(path) -> WorkerJob:
     d = json.loads(Path(path).read_text())
     arrs = np.load(d["motions_npz"], allow_pickle=False) if d.get("motions_npz") else None
 
@@ -284,7 +281,7 @@ def job_from_file(path) -> Job:
         return StyleSource(bvh=s.get("bvh"), motion=motion, label=s.get("label"), frame_range=rng, name=s["name"])
 
     kw = {k: v for k, v in d.items() if k not in ("style", "blend", "motions_npz", "regenerate", "options")}
-    job = Job(style=style(d["style"]), blend=style(d["blend"]), options=SamplingOptions.from_dict(d["options"]), **kw)
+    job = WorkerJob(style=style(d["style"]), blend=style(d["blend"]), options=SamplingOptions.from_dict(d["options"]), **kw)
     if d.get("regenerate") is not None:
         job.regenerate = tuple(d["regenerate"])
         job.keep = _motion_from(arrs, "keep_")
@@ -501,7 +498,7 @@ class Runner:
     main thread can read them at any time without locks (each assignment is atomic in CPython).
     """
 
-    def __init__(self, job: Job, choice: BackendChoice):
+    def __init__(self, job: WorkerJob, choice: BackendChoice):
         self.job, self.choice = job, choice
         self.state = "idle"
         self.done = 0
@@ -573,7 +570,7 @@ class Runner:
             self.state = "done"
 
 
-def run_subprocess(job: Job, python: str, progress=None, cancel=None, timeout: float | None = None) -> list:
+def run_subprocess(job: WorkerJob, python: str, progress=None, cancel=None, timeout: float | None = None) -> list:
     """Run the job with another interpreter (see the module docstring); returns the motions."""
     folder = Path(tempfile.mkdtemp(prefix="speech_gestures_job_"))
     try:

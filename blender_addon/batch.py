@@ -37,20 +37,13 @@ if not __package__:  # run as a script (blender -P .../batch.py): import the add
     __package__ = _pkg.name
     importlib.import_module(_pkg.name)
 
-
-class UsageError(Exception):
-    pass
-
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message):
-        raise UsageError(message)
+from gesture_core.cli import Parser, UsageError  # noqa: E402  (after the package is importable)
 
 
 def build_parser() -> argparse.ArgumentParser:
     from gesture_core.cli import add_option_flags
 
-    p = _Parser(prog="speech-gestures batch", description=__doc__.split("\n\n")[0])
+    p = Parser(prog="speech-gestures batch", description=__doc__.split("\n\n")[0])
     p.add_argument("--scene", help="open this .blend first (python -m mode; with blender -b pass the file to blender)")
     p.add_argument("--audio", help="speech audio file (a sound strip is added for it); default: the scene's strip")
     p.add_argument("--strip", help="use this sound strip of the scene")
@@ -100,10 +93,7 @@ def _rows(args) -> list[dict]:
     csv_keys = {*_JOB_KEYS, *OPTION, "style_range_start", "style_range_end", "out", "action"}
     base = {k: getattr(args, k) for k in (*_JOB_KEYS, *OPTION)}
     base["action"] = None
-    try:
-        base["options"] = cli.options_from(base)
-    except cli.UsageError as e:
-        raise UsageError(str(e)) from None
+    base["options"] = cli.options_from(base)
     if not args.csv:
         return [base]
     path = Path(args.csv)
@@ -147,7 +137,7 @@ def _rows(args) -> list[dict]:
                 if cell.get(k):
                     job[k] = conv(cell[k])
             job["options"] = cli.options_from(job, lambda o: o.name)
-        except (ValueError, IndexError, cli.UsageError) as e:
+        except (ValueError, IndexError, UsageError) as e:
             raise UsageError(f"{args.csv}, line {n}: {e}") from None
         job["where"] = f"{args.csv}, line {n}"
         out.append(job)

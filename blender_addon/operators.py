@@ -1,6 +1,6 @@
 """Generate operator and its three plain steps: prepare (main thread), run (worker), apply (main thread).
 
-- `prepare_job(context, **kw)` reads everything from Blender into a backend.Job (NumPy + paths) and checks
+- `prepare_job(context, **kw)` reads everything from Blender into a backend.WorkerJob (NumPy + paths) and checks
   every input, raising a GestureError that names the problem; it changes nothing in the file.
 - `backend.Runner` runs the job off the main thread (a thread in this Python, or a worker subprocess).
 - `apply_result(context, prepared, motions)` keys all takes in one main-thread call; on any failure it
@@ -22,7 +22,7 @@ import bpy
 from bpy.props import BoolProperty
 
 from gesture_core.errors import AudioError, ConfigError, GestureError, SkeletonError
-from gesture_core.sampling import SamplingOptions
+from gesture_core.sampling import SamplingOptions, check_blend_weight
 
 from . import backend
 
@@ -30,10 +30,10 @@ from . import backend
 
 
 @dataclass
-class Prepared:
+class SceneJob:
     """A checked job plus where its result goes (names, not Blender pointers: the file may change meanwhile)."""
 
-    job: backend.Job
+    job: backend.WorkerJob
     armature: str
     scene: str
     frame_start: int
@@ -170,7 +170,7 @@ def prepare_job(
     first_pose: str | None = None,
     bone_map: str | None = None,
     root_motion: bool = True,
-) -> Prepared:
+) -> SceneJob:
     """Read and check all inputs (see the module docstring). style/blend: {"kind": "ACTION"|"LABEL"|"BVH",
     "action"|"label"|"bvh": ...}; style_range: scene frames (start, end) inclusive for an action, BVH frames
     [start, end) for a BVH (as the CLI's --style-range). options: how to sample (None: the defaults); a field of
@@ -208,15 +208,15 @@ def prepare_job(
     try:
         style_src = _style_source(context, style, ob, style_range, ckpt, "style")
         blend_src = _style_source(context, blend, ob, None, ckpt, "blend style") if blend else None
-        if blend_src is not None and not 0.0 <= float(blend_weight) <= 1.0:
-            raise ConfigError(f"blend weight must lie in [0, 1], got {blend_weight:g}")
+        if blend_src is not None:
+            check_blend_weight(blend_weight)
     except GestureError:
         if temp_dir:
             shutil.rmtree(temp_dir, ignore_errors=True)
         raise
     seeds = [int(seed) + k for k in range(int(takes))]
     style_name = style_src.name + (f"+{blend_src.name}" if blend_src is not None else "")
-    job = backend.Job(
+    job = backend.WorkerJob(
         audio_path=path,
         style=style_src,
         seeds=seeds,
@@ -231,7 +231,7 @@ def prepare_job(
         audio_name=audio_name,
         temp_dir=temp_dir,
     )
-    return Prepared(job, ob.name, scene.name, start, n_frames, audio_name, style_name, bool(push_to_nla), seeds,
+    return SceneJob(job, ob.name, scene.name, start, n_frames, audio_name, style_name, bool(push_to_nla), seeds,
                     bone_map or None, bool(root_motion))  # fmt: skip
 
 
@@ -259,7 +259,7 @@ def fit_to_scene_frames(motion, n_scene: int, scene_fps: float):
     return Motion(motion.skeleton, motion.fps, pos, rots)
 
 
-def apply_result(context, prepared: Prepared, motions) -> list:
+def apply_result(context, prepared: SceneJob, motions) -> list:
     """Key every take as a new action on the armature, all or nothing; returns the keying.KeyResults."""
     from . import compat, retarget_rig, rigify_rig, take_source
     from .armature import is_zeggs_armature, rig_conversion
@@ -359,7 +359,7 @@ def generate(context, report, **kw) -> set:
     return finish(context, report, prepared, runner)
 
 
-def finish(context, report, prepared: Prepared, runner: backend.Runner) -> set:
+def finish(context, report, prepared: SceneJob, runner: backend.Runner) -> set:
     """Turn a finished runner into the scene edit (done) or a report (failed / cancelled)."""
     if runner.state == "cancelled":
         report({"WARNING"}, "Gesture generation cancelled; nothing was changed")
@@ -388,7 +388,7 @@ class _Active:
     """The one generation in flight (module-level: the panel and the cancel button read it)."""
 
     runner: backend.Runner | None = None
-    prepared: Prepared | None = None
+    prepared: SceneJob | None = None
 
 
 def active_runner() -> backend.Runner | None:

@@ -39,7 +39,7 @@ _EPS = 1e-3  # frames: a key this close to the range's ends counts as inside it
 class RegenPrepared:
     """A checked regeneration job plus where its result goes (names, not Blender pointers)."""
 
-    prepared: operators.Prepared  # the job as Generate would run it, with keep and regenerate set
+    prepared: operators.SceneJob  # the job as Generate would run it, with keep and regenerate set
     action: str
     origin: int  # scene frame of the take's 60 fps frame 0 (its speech's start)
     take_end: int  # the take's last keyed scene frame
@@ -50,7 +50,7 @@ class RegenPrepared:
     retarget: dict | None = None  # ... and how Generate retargeted it
 
     @property
-    def job(self) -> backend.Job:
+    def job(self) -> backend.WorkerJob:
         return self.prepared.job
 
 

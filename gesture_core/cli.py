@@ -17,7 +17,7 @@ import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from .sampling import OPTIONS, SamplingOptions
+from .sampling import OPTIONS, SamplingOptions, check_blend_weight
 
 EXIT_USAGE = 2
 EXIT_FAILURE = 1
@@ -52,8 +52,10 @@ class UsageError(Exception):
     """Bad command-line input; reported as one line with exit code 2."""
 
 
-class _Parser(argparse.ArgumentParser):
-    def error(self, message):  # one line, no usage dump
+class Parser(argparse.ArgumentParser):
+    """argparse that raises UsageError (one line, no usage dump) instead of exiting: the CLI and batch report it."""
+
+    def error(self, message):
         raise UsageError(message)
 
 
@@ -80,8 +82,8 @@ class Job:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = _Parser(prog="gesture", description="Speech + style example -> co-speech gesture animation (75-joint ZeroEGGS rig).")
-    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    p = Parser(prog="gesture", description="Speech + style example -> co-speech gesture animation (75-joint ZeroEGGS rig).")
+    sub = p.add_subparsers(dest="command", required=True, parser_class=Parser)
     g = sub.add_parser(
         "generate",
         help="generate motion from speech",
@@ -242,9 +244,7 @@ def prepare(job: Job, loaded) -> Prepared:
 
     spec = one(job.style, job.label, job.style_range)
     if job.blend is not None:
-        w = 0.5 if job.blend_weight is None else float(job.blend_weight)
-        if not 0.0 <= w <= 1.0:
-            raise UsageError(f"--blend-weight must lie in [0, 1], got {w:g}")
+        w = check_blend_weight(0.5 if job.blend_weight is None else job.blend_weight, "--blend-weight")
         second = one(job.blend, None) if _is_bvh_ref(job.blend) else one(None, job.blend)
         spec = spec.blended(second, w)
     elif job.blend_weight is not None:

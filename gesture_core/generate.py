@@ -45,7 +45,7 @@ from . import rhythm
 from .diffusion import guidance as guide
 from .errors import Cancelled, ConfigError, SkeletonError
 from .motion import Motion
-from .sampling import SamplingOptions
+from .sampling import SamplingOptions, check_blend_weight
 from .skeleton import Skeleton
 
 FPS = 60
@@ -77,8 +77,7 @@ class StyleSpec:
     def __post_init__(self):
         if (self.clip is None) == (self.label is None):
             raise ConfigError("a style needs exactly one of an example clip or a label")
-        if not (0.0 <= float(self.blend_weight) <= 1.0):
-            raise ConfigError(f"blend weight must lie in [0, 1], got {self.blend_weight}")
+        self.blend_weight = check_blend_weight(self.blend_weight)
         if self.frame_range is not None:
             a, b = (int(v) for v in self.frame_range)
             self.frame_range = (a, b)

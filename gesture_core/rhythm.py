@@ -42,10 +42,8 @@ def kinematic_beats(positions: np.ndarray, joint_ids: list[int], fps: float = FP
     least ``min_drop`` cm/s or ``rel_drop`` times the clip's speed std, whichever is larger, and that fall is at
     least the rise within ``look_s`` after it. A beat stroke accelerates into a firm stop; the minimum where the
     next stroke starts out of a slow retraction (slow in, fast out) is not a beat, and the jitter of a nearly
-    still pose never falls far enough. No smoothing: it moves the minima. Measured on synthetic takes
-    against the strokes' true apexes (36 takes, 0.1 s tolerance): precision 0.82, recall 0.83; the previous rule
-    (scipy prominence on 5-frame-smoothed speed) found 0.40 / 0.52, 53 ms late, and most of its false beats
-    were stroke starts, which lie between onsets.
+    still pose never falls far enough. No smoothing: it moves the minima. How it was validated:
+    docs/design.md, "The evaluation".
     """
     speed = joint_speed(positions, fps)[:, joint_ids].mean(axis=1)
     look = max(1, int(round(look_s * fps)))

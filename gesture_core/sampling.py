@@ -57,6 +57,17 @@ def check_scale(value, what: str = "guidance") -> float:
     return float(value)
 
 
+def check_blend_weight(value, what: str = "blend weight") -> float:
+    """The weight of a blended second style as a float in [0, 1], or ConfigError naming `what`."""
+    try:
+        w = float(value)
+    except (TypeError, ValueError):
+        raise ConfigError(f"{what} must lie in [0, 1], got {value!r}") from None
+    if not 0.0 <= w <= 1.0:
+        raise ConfigError(f"{what} must lie in [0, 1], got {w:g}")
+    return w
+
+
 def check_end_t(end_t, steps: int, what: str = "end_t") -> int:
     """end_t as an int in [0, steps), or ConfigError naming it."""
     if not _whole(end_t) or not 0 <= end_t < steps:

@@ -108,7 +108,7 @@ def test_the_worker_json_round_trips_the_options(tmp_path):
     from blender_addon import backend
 
     for options in (SamplingOptions(), SamplingOptions("ddim", 7, 2.0, 40, 0.2, 1.5, 0.5)):
-        job = backend.Job(audio_path="a.wav", style=backend.StyleSource(label="calm"), options=options)
+        job = backend.WorkerJob(audio_path="a.wav", style=backend.StyleSource(label="calm"), options=options)
         assert backend.job_from_file(backend.job_to_files(job, tmp_path)).options == options
     with pytest.raises(ConfigError, match="unknown sampling option"):
         SamplingOptions.from_dict({"sampler": "ddim", "beat_guidance": 2})

@@ -508,7 +508,7 @@ def test_regenerate_jobs_round_trip_for_the_worker(tmp_path):
     sf.write(tmp_path / "s.wav", speech_like(2.0), 16000)
     style = gesture_motion(90)
     take = generate_result(speech_like(2.0), StyleSpec(clip=style), str(ckpt), seed=0, steps=2).motion
-    job = backend.Job(audio_path=str(tmp_path / "s.wav"), style=backend.StyleSource(motion=style, name="take"),
+    job = backend.WorkerJob(audio_path=str(tmp_path / "s.wav"), style=backend.StyleSource(motion=style, name="take"),
                       seeds=[3], options=SamplingOptions(steps=2), checkpoint=str(ckpt), keep=take, regenerate=(40, 80))
     back = backend.job_from_file(backend.job_to_files(job, tmp_path))
     assert back.regenerate == (40, 80) and np.array_equal(back.keep.rotations, take.rotations)
@@ -534,7 +534,7 @@ def test_the_subprocess_worker_regenerates_as_in_process(tmp_path):
     sf.write(tmp_path / "s.wav", speech_like(2.0), 16000)
     style = gesture_motion(90)
     take = generate_result(speech_like(2.0), StyleSpec(clip=style), str(ckpt), seed=0, steps=2).motion
-    job = backend.Job(audio_path=str(tmp_path / "s.wav"), style=backend.StyleSource(motion=style, name="take"),
+    job = backend.WorkerJob(audio_path=str(tmp_path / "s.wav"), style=backend.StyleSource(motion=style, name="take"),
                       seeds=[3], options=SamplingOptions(steps=2), checkpoint=str(ckpt), keep=take, regenerate=(30, 90))
     seen = []
     sub = backend.run_subprocess(job, sys.executable, lambda d, t: seen.append((d, t)))[0]

@@ -520,13 +520,13 @@ def test_job_files_round_trip(tmp_path):
     from gesture_core.sampling import SamplingOptions
 
     options = SamplingOptions(sampler="ddim", steps=7, guidance=2.0, end_t=40, retime=0.2, smooth=1.5, temperature=0.5)
-    job = backend.Job(audio_path="a.wav", style=backend.StyleSource(motion=gesture_motion(70), name="take"),
+    job = backend.WorkerJob(audio_path="a.wav", style=backend.StyleSource(motion=gesture_motion(70), name="take"),
                       blend=backend.StyleSource(label="calm", name="calm"), seeds=[4, 5], audio_offset=0.25,
                       audio_duration=1.5, options=options, checkpoint="c.safetensors")  # fmt: skip
     back = backend.job_from_file(backend.job_to_files(job, tmp_path))
     assert back.seeds == [4, 5] and back.audio_offset == 0.25 and back.audio_duration == 1.5
     assert back.options == options
-    plain = backend.Job(audio_path="a.wav", style=backend.StyleSource(label="calm"))  # None: the model's, kept as None
+    plain = backend.WorkerJob(audio_path="a.wav", style=backend.StyleSource(label="calm"))  # None: the model's, kept as None
     assert backend.job_from_file(backend.job_to_files(plain, tmp_path)).options == SamplingOptions()
     assert back.blend.label == "calm" and back.style.name == "take"
     assert np.array_equal(back.style.motion.rotations, job.style.motion.rotations)
@@ -563,7 +563,7 @@ def test_jobs_end_the_chain_and_retime_as_asked_or_as_the_model_recommends(tmp_p
     plain, *_ = make_tiny(tmp_path / "plain.safetensors")
     sf.write(tmp_path / "s.wav", speech_like(3.0), 16000)
     style = gesture_motion(90)
-    job = backend.Job(audio_path=str(tmp_path / "s.wav"), style=backend.StyleSource(motion=style, name="take"),
+    job = backend.WorkerJob(audio_path=str(tmp_path / "s.wav"), style=backend.StyleSource(motion=style, name="take"),
                       seeds=[3], options=SamplingOptions(steps=3), checkpoint=str(ckpt))  # fmt: skip
     kw = dict(checkpoint=str(ckpt), seed=3, steps=3)
     recommended = generate(str(tmp_path / "s.wav"), StyleSpec(clip=style), **kw)
