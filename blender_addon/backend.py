@@ -354,24 +354,13 @@ def _from_sidecar(path, what: str, read, fallback):
     return hit[1]
 
 
-def checkpoint_guidance(path) -> float:
-    """The guidance scale on style a checkpoint recommends (1 where its JSON names none), for the panel."""
-    return float(_from_sidecar(path, "guidance", lambda meta: float(meta.get("sampling", {}).get("guidance", 1.0)), 1.0))
+def checkpoint_recommendation(path, name: str):
+    """What a checkpoint recommends for the sampling option `name` (guidance, end_t, retime, smooth), read from its
+    JSON for the panel; the option's own "names none" value (gesture_core.sampling.OPTIONS) where it names none."""
+    from gesture_core.sampling import OPTION
 
-
-def checkpoint_end_t(path) -> int:
-    """The timestep a checkpoint recommends the chain stop at (0 where its JSON names none), for the panel."""
-    return int(_from_sidecar(path, "end_t", lambda meta: int(meta.get("sampling", {}).get("end_t", 0)), 0))
-
-
-def checkpoint_retime(path) -> float:
-    """How far (s) a checkpoint recommends retiming stroke ends onto the speech (0, off, where its JSON names none)."""
-    return float(_from_sidecar(path, "retime", lambda meta: float(meta.get("sampling", {}).get("retime", 0.0)), 0.0))
-
-
-def checkpoint_smooth(path) -> float:
-    """The sd (frames) a checkpoint recommends smoothing the sampled motion with (0, off, where its JSON names none)."""
-    return float(_from_sidecar(path, "smooth", lambda meta: float(meta.get("sampling", {}).get("smooth", 0.0)), 0.0))
+    o = OPTION[name]
+    return o.type(_from_sidecar(path, name, lambda meta: o.type(meta.get("sampling", {}).get(name, o.unset)), o.unset))
 
 
 def checkpoint_labels(path) -> list[str]:

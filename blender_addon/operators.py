@@ -413,14 +413,14 @@ def _drop_job_on_load(*_args):
 # ------------------------------------------------------------------------------------ operators
 
 
-class GESTURE_OT_generate(bpy.types.Operator):
-    """Generate co-speech gestures for the ZeroEGGS armature from the speech and the style"""
+class WorkerOperator:
+    """Base of the operators whose job runs on the worker: checked on the main thread (`prepare`), run off it with
+    progress, Esc and Cancel between diffusion steps, applied in one main-thread step (`complete`, whose FINISHED is
+    the one undo step); `run_now` does the three at once where there is no event loop (scripts, headless)."""
 
-    bl_idname = "gesture.generate"
-    bl_label = "Generate Gestures"
     bl_options = {"REGISTER", "UNDO"}
-
     _timer = None
+    prepare = run_now = complete = None  # staticmethods: (context, **kw), (context, report, **kw), (context, report, p, runner)
 
     @classmethod
     def poll(cls, context):
@@ -432,7 +432,7 @@ class GESTURE_OT_generate(bpy.types.Operator):
         return properties.keywords(context.scene.gesture_settings)
 
     def execute(self, context):
-        return generate(context, self.report, **self._keywords(context))
+        return self.run_now(context, self.report, **self._keywords(context))
 
     def invoke(self, context, event):
         from . import preferences
@@ -440,7 +440,7 @@ class GESTURE_OT_generate(bpy.types.Operator):
         if context.window is None:
             return self.execute(context)
         try:
-            prepared = prepare_job(context, **self._keywords(context))
+            prepared = self.prepare(context, **self._keywords(context))
         except GestureError as e:
             self.report({"ERROR"}, _line(e))
             return {"CANCELLED"}
@@ -470,7 +470,7 @@ class GESTURE_OT_generate(bpy.types.Operator):
         if runner.busy:
             return {"PASS_THROUGH"}
         prepared.job.cleanup()
-        return self._end(context, finish(context, self.report, prepared, runner))
+        return self._end(context, self.complete(context, self.report, prepared, runner))
 
     def _end(self, context, result):
         wm = context.window_manager
@@ -481,6 +481,14 @@ class GESTURE_OT_generate(bpy.types.Operator):
         _Active.runner = _Active.prepared = None
         _redraw_ui(context)
         return result
+
+
+class GESTURE_OT_generate(WorkerOperator, bpy.types.Operator):
+    """Generate co-speech gestures for the ZeroEGGS armature from the speech and the style"""
+
+    bl_idname = "gesture.generate"
+    bl_label = "Generate Gestures"
+    prepare, run_now, complete = staticmethod(prepare_job), staticmethod(generate), staticmethod(finish)
 
 
 def _redraw_ui(context):

@@ -153,8 +153,8 @@ class GESTURE_PT_guidance(_SettingsPanel, bpy.types.Panel):
         s = context.scene.gesture_settings
         col = self.layout.column(align=True)
         ckpt = preferences.checkpoint_path(context)
-        model = _guidance_text(backend.checkpoint_guidance(ckpt), backend.checkpoint_end_t(ckpt),
-                               backend.checkpoint_retime(ckpt), backend.checkpoint_smooth(ckpt))
+        model = _guidance_text(*(backend.checkpoint_recommendation(ckpt, k) for k in ("guidance", "end_t", "retime",
+                                                                                       "smooth")))
         col.prop(s, "use_model_guidance", text=f"Model's Guidance ({model})")
         sub = col.column(align=True)
         sub.enabled = not s.use_model_guidance

@@ -420,75 +420,13 @@ def finish(context, report, rp: RegenPrepared, runner: backend.Runner) -> set:
 # ----------------------------------------------------------------------------------------------- the UI
 
 
-class GESTURE_OT_regenerate_range(bpy.types.Operator):
+class GESTURE_OT_regenerate_range(operators.WorkerOperator, bpy.types.Operator):
     """Regenerate only a frame range of the armature's current take (the preview range, else two timeline
     markers) with the panel's seed and style; every key outside the range stays as it is"""
 
     bl_idname = "gesture.regenerate_range"
     bl_label = "Regenerate Range"
-    bl_options = {"REGISTER", "UNDO"}
-
-    _timer = None
-
-    @classmethod
-    def poll(cls, context):
-        return not operators.is_busy() and getattr(context.scene, "gesture_settings", None) is not None
-
-    def _keywords(self, context) -> dict:
-        from . import properties
-
-        return properties.keywords(context.scene.gesture_settings)
-
-    def execute(self, context):
-        return regenerate(context, self.report, **self._keywords(context))
-
-    def invoke(self, context, event):
-        from . import preferences
-
-        if context.window is None:
-            return self.execute(context)
-        try:
-            rp = prepare_regenerate(context, **self._keywords(context))
-        except GestureError as e:
-            self.report({"ERROR"}, operators._line(e))
-            return {"CANCELLED"}
-        try:
-            runner = backend.Runner(rp.job, preferences.backend_choice(context)).start()
-        except GestureError as e:
-            rp.job.cleanup()
-            self.report({"ERROR"}, operators._line(e))
-            return {"CANCELLED"}
-        operators._Active.runner, operators._Active.prepared = runner, rp
-        wm = context.window_manager
-        wm.progress_begin(0, 100)
-        self._timer = wm.event_timer_add(0.1, window=context.window)
-        wm.modal_handler_add(self)
-        return {"RUNNING_MODAL"}
-
-    def modal(self, context, event):
-        runner, rp = operators._Active.runner, operators._Active.prepared
-        if runner is None:
-            return self._end(context, {"CANCELLED"})
-        if event.type == "ESC" and runner.busy:
-            runner.cancel()
-        if event.type != "TIMER":
-            return {"PASS_THROUGH"}
-        context.window_manager.progress_update(int(100 * runner.fraction))
-        operators._redraw_ui(context)
-        if runner.busy:
-            return {"PASS_THROUGH"}
-        rp.job.cleanup()
-        return self._end(context, finish(context, self.report, rp, runner))  # FINISHED: the one undo step
-
-    def _end(self, context, result):
-        wm = context.window_manager
-        if self._timer is not None:
-            wm.event_timer_remove(self._timer)
-            self._timer = None
-        wm.progress_end()
-        operators._Active.runner = operators._Active.prepared = None
-        operators._redraw_ui(context)
-        return result
+    prepare, run_now, complete = staticmethod(prepare_regenerate), staticmethod(regenerate), staticmethod(finish)
 
 
 class GESTURE_PT_regenerate(bpy.types.Panel):

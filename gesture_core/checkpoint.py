@@ -18,7 +18,7 @@ import torch
 
 from .audio import AUDIO_DIM
 from .errors import CheckpointError, ConfigError, SkeletonError
-from .sampling import check_end_t, check_smooth
+from .sampling import OPTION, check_end_t, check_smooth
 from .skeleton import Skeleton, zeggs
 
 FORMAT_VERSION = 1
@@ -89,24 +89,26 @@ class LoadedModel:
             self.label_embeddings = self.label_embeddings.to(device)
         return self
 
+    def recommended(self, name: str, given=None):
+        """The sampling option `name` (guidance, end_t, retime, smooth): the given value where given (not None,
+        passed on as it is for the option's check to judge), else the checkpoint's, else the option's own "names
+        none" value (gesture_core.sampling.OPTIONS: guidance 1, the others 0, all off)."""
+        if given is not None:
+            return given
+        o = OPTION[name]
+        return o.type(self.sampling.get(name, o.unset))
+
     def guidance(self, given: float | None = None) -> float:
-        """The guidance scale on style: the given one where given (not None), else the checkpoint's (1 = off)."""
-        return float(given) if given is not None else float(self.sampling.get(GUIDANCE_KEY, 1.0))
+        return float(self.recommended(GUIDANCE_KEY, given))
 
     def end_t(self, given: int | None = None) -> int:
-        """The timestep sampling stops at: the given one where given (not None, passed on as it is for
-        sampling.check_end_t to judge), else the checkpoint's (0 = none)."""
-        return given if given is not None else int(self.sampling.get(END_T_KEY, 0))
+        return self.recommended(END_T_KEY, given)
 
     def retime(self, given: float | None = None) -> float:
-        """The retiming shift (s): the given one where given (not None, for rhythm.check_retime to judge), else the
-        checkpoint's (0 = off)."""
-        return given if given is not None else float(self.sampling.get(RETIME_KEY, 0.0))
+        return self.recommended(RETIME_KEY, given)
 
     def smooth(self, given: float | None = None) -> float:
-        """The output smoothing sd (frames): the given one where given (not None, for check_smooth to judge), else the
-        checkpoint's (0 = off)."""
-        return given if given is not None else float(self.sampling.get(SMOOTH_KEY, 0.0))
+        return self.recommended(SMOOTH_KEY, given)
 
     def label_embedding(self, name: str) -> torch.Tensor:
         """(D_s,) mean embedding of a style label; ConfigError listing the known labels otherwise."""

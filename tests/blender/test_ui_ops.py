@@ -499,16 +499,16 @@ def test_the_panel_reads_labels_and_guidance_from_the_checkpoint_json(tmp_path):
     ckpt, *_ = make_tiny(tmp_path / "m.safetensors")
     sidecar = ckpt.with_suffix(".json")
     assert backend.checkpoint_labels(ckpt) == zeggs_labels()[:3]
-    assert backend.checkpoint_guidance(ckpt) == 1.0
+    assert backend.checkpoint_recommendation(ckpt, "guidance") == 1.0
     meta = json.loads(sidecar.read_text())
     sidecar.write_text(json.dumps({**meta, "labels": ["Calm"], "sampling": {"guidance": 2.0}}))
     st = sidecar.stat()
     os.utime(sidecar, ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))  # a later save, even on a coarse clock
     assert backend.checkpoint_labels(ckpt) == ["Calm"]
-    assert backend.checkpoint_guidance(ckpt) == 2.0
+    assert backend.checkpoint_recommendation(ckpt, "guidance") == 2.0
     sidecar.write_text("{broken")
     os.utime(sidecar, ns=(st.st_atime_ns, st.st_mtime_ns + 2 * 10**9))
-    assert backend.checkpoint_labels(ckpt) == [] and backend.checkpoint_guidance(ckpt) == 1.0
+    assert backend.checkpoint_labels(ckpt) == [] and backend.checkpoint_recommendation(ckpt, "guidance") == 1.0
     assert backend.checkpoint_labels(tmp_path / "absent.safetensors") == []
 
 
@@ -581,9 +581,79 @@ def test_jobs_end_the_chain_and_retime_as_asked_or_as_the_model_recommends(tmp_p
     with pytest.raises(ConfigError, match=re.escape(message)):
         check(bad)
     # the panel shows the model's settings beside its guidance, read from the JSON without torch
-    read = {"end_t": backend.checkpoint_end_t, "retime": backend.checkpoint_retime, "smooth": backend.checkpoint_smooth}[key]
+    def read(path):
+        return backend.checkpoint_recommendation(path, key)
     assert read(ckpt) == value and read(plain) == 0 and read(tmp_path / "absent.safetensors") == 0
-    shown = _guidance_text(backend.checkpoint_guidance(ckpt), backend.checkpoint_end_t(ckpt), backend.checkpoint_retime(ckpt),
-                           backend.checkpoint_smooth(ckpt))
+    shown = _guidance_text(*(backend.checkpoint_recommendation(ckpt, k) for k in ("guidance", "end_t", "retime", "smooth")))
     assert shown == text
     assert _guidance_text(1.5, 0, 0.0) == "style 1.5" and _guidance_text(1.0, 0, 0.0) == "off"
+
+
+def test_worker_operators_modal_path_applies_once_and_cancels_cleanly(assets, tmp_path):
+    """The modal path that Blender's UI runs (invoke, then TIMER events until the worker is done), driven by hand with
+    a window-manager stand-in: progress shown and ended, the timer removed, the take applied once (FINISHED, the one
+    undo step); Esc stops the worker between diffusion steps, returns CANCELLED and leaves the scene as it was. Both
+    worker operators are this one class with their own three steps."""
+    body = (
+        SETUP
+        + """
+import time
+from blender_addon import regenerate
+
+class WM:
+    def __init__(self):
+        self.calls, self.windows = [], []
+    def progress_begin(self, a, b): self.calls.append("begin")
+    def progress_update(self, v): self.calls.append("update")
+    def progress_end(self): self.calls.append("end")
+    def event_timer_add(self, dt, window=None): self.calls.append("timer"); return "T"
+    def event_timer_remove(self, t): self.calls.append("untimer")
+    def modal_handler_add(self, op): self.calls.append("handler")
+
+class Ctx:
+    def __init__(self, wm): self.window, self.window_manager = "W", wm
+    def __getattr__(self, name): return getattr(bpy.context, name)
+
+class Event:
+    def __init__(self, kind): self.type = kind
+
+class Driver(operators.WorkerOperator):
+    prepare, run_now, complete = (staticmethod(f) for f in (operators.GESTURE_OT_generate.prepare,
+                                  operators.GESTURE_OT_generate.run_now, operators.GESTURE_OT_generate.complete))
+    def __init__(self): self.reports = []
+    def report(self, kind, msg): self.reports.append((sorted(kind), msg))
+
+def drive(first=None):
+    wm = WM()
+    c, op = Ctx(wm), Driver()
+    started = op.invoke(c, None)
+    res, events = None, [first] if first else []
+    for _ in range(3000):
+        r = op.modal(c, Event(events.pop(0) if events else "TIMER"))
+        if r != {"PASS_THROUGH"}:
+            res = r
+            break
+        time.sleep(0.01)
+    return sorted(started), sorted(res), wm.calls, op.reports, operators.active_runner() is None
+
+ob, style_ob, _ = build(fps=30, strip_at=10, audio="FILE")
+before = snapshot()
+esc = drive("ESC")
+after_esc = snapshot()
+done = drive()
+after = snapshot()
+emit({"esc": esc, "done": done, "esc_unchanged": before == after_esc,
+      "new": [n for n in after["actions"] if n not in before["actions"]],
+      "same_class": [operators.WorkerOperator in c.__mro__ for c in (operators.GESTURE_OT_generate,
+                                                                       regenerate.GESTURE_OT_regenerate_range)]})
+"""
+    )
+    out = run_blender(body, tmp_path, tmp=str(tmp_path), **assets)
+    started, res, calls, reports, cleared = out["done"]
+    assert started == ["RUNNING_MODAL"] and res == ["FINISHED"] and cleared, reports
+    assert calls[:3] == ["begin", "timer", "handler"] and calls[-2:] == ["untimer", "end"] and "update" in calls
+    assert len(out["new"]) == 1 and out["new"][0].startswith("speech_style_s0")
+    started, res, calls, reports, cleared = out["esc"]
+    assert started == ["RUNNING_MODAL"] and res == ["CANCELLED"] and cleared and calls[-2:] == ["untimer", "end"]
+    assert out["esc_unchanged"]
+    assert out["same_class"] == [True, True]
