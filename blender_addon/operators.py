@@ -340,12 +340,13 @@ def _roll_back(ob, before: dict, made: list) -> None:
 # ----------------------------------------------------------------------------------- all three
 
 
-def generate(context, report, **kw) -> set:
-    """prepare + run (in this thread) + apply; problems go to report({'ERROR'}, ...). For scripts and tests."""
+def run_here(context, report, prepare, complete, **kw) -> set:
+    """A worker operator's three steps in this thread (prepare, run, complete); problems go to report({'ERROR'},
+    ...). For scripts, tests and headless runs, where there is no event loop."""
     from . import preferences
 
     try:
-        prepared = prepare_job(context, **kw)
+        prepared = prepare(context, **kw)
     except GestureError as e:
         report({"ERROR"}, _line(e))
         return {"CANCELLED"}
@@ -356,7 +357,12 @@ def generate(context, report, **kw) -> set:
         return {"CANCELLED"}
     finally:
         prepared.job.cleanup()
-    return finish(context, report, prepared, runner)
+    return complete(context, report, prepared, runner)
+
+
+def generate(context, report, **kw) -> set:
+    """Generate in this thread: prepare_job, run, finish (see run_here)."""
+    return run_here(context, report, prepare_job, finish, **kw)
 
 
 def finish(context, report, prepared: SceneJob, runner: backend.Runner) -> set:

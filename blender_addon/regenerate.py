@@ -381,22 +381,8 @@ def apply_regenerated(context, rp: RegenPrepared, motion) -> int:
 
 
 def regenerate(context, report, **kw) -> set:
-    """prepare + run (in this thread) + apply; problems go to report({'ERROR'}, ...). For scripts and tests."""
-    from . import preferences
-
-    try:
-        rp = prepare_regenerate(context, **kw)
-    except GestureError as e:
-        report({"ERROR"}, operators._line(e))
-        return {"CANCELLED"}
-    try:
-        runner = backend.Runner(rp.job, preferences.backend_choice(context)).run_here()
-    except GestureError as e:
-        report({"ERROR"}, operators._line(e))
-        return {"CANCELLED"}
-    finally:
-        rp.job.cleanup()
-    return finish(context, report, rp, runner)
+    """Regenerate Range in this thread: prepare_regenerate, run, finish (see operators.run_here)."""
+    return operators.run_here(context, report, prepare_regenerate, finish, **kw)
 
 
 def finish(context, report, rp: RegenPrepared, runner: backend.Runner) -> set:
