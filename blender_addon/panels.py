@@ -35,13 +35,15 @@ def _guidance_text(guidance: float, end_t: int = 0, retime: float = 0.0, smooth:
     return ", ".join(on) if on else "off"
 
 
-class _SidebarPanel:
+class SidebarPanel:
+    """Where every panel of the add-on lives: the 3D Viewport's sidebar, tab Gesture."""
+
     bl_space_type = "VIEW_3D"
     bl_region_type = "UI"
     bl_category = "Gesture"
 
 
-class GESTURE_PT_main(_SidebarPanel, bpy.types.Panel):
+class GESTURE_PT_main(SidebarPanel, bpy.types.Panel):
     """What to animate, with which speech and style, and the Generate button; settings in the sub-panels."""
 
     bl_label = "Speech Gestures"
@@ -120,7 +122,7 @@ class GESTURE_PT_main(_SidebarPanel, bpy.types.Panel):
             row.operator("gesture.generate", icon="PLAY")
 
 
-class _SettingsPanel(_SidebarPanel):
+class _SettingsPanel(SidebarPanel):
     """A sub-panel of the main one, collapsed: what most takes leave at the defaults."""
 
     bl_parent_id = "GESTURE_PT_main"

@@ -29,7 +29,7 @@ import numpy as np
 
 from gesture_core.errors import ConfigError, GestureError, SkeletonError
 
-from . import backend, compat, keying, operators
+from . import backend, compat, keying, operators, panels
 
 MOTION_FPS = 60.0
 _EPS = 1e-3  # frames: a key this close to the range's ends counts as inside it
@@ -415,19 +415,14 @@ class GESTURE_OT_regenerate_range(operators.WorkerOperator, bpy.types.Operator):
     prepare, run_now, complete = staticmethod(prepare_regenerate), staticmethod(regenerate), staticmethod(finish)
 
 
-class GESTURE_PT_regenerate(bpy.types.Panel):
+class GESTURE_PT_regenerate(panels.SidebarPanel, bpy.types.Panel):
     """Which frames of which take Regenerate Range would replace, and its button."""
 
-    bl_space_type = "VIEW_3D"
-    bl_region_type = "UI"
-    bl_category = "Gesture"
     bl_parent_id = "GESTURE_PT_main"
     bl_label = "Regenerate Range"
     bl_idname = "GESTURE_PT_regenerate"
 
     def draw(self, context):
-        from . import panels
-
         layout = self.layout
         s = getattr(context.scene, "gesture_settings", None)
         if s is None:

@@ -20,6 +20,23 @@ if str(TESTS) not in sys.path:
 
 HELPERS = """
 from blender_addon import regenerate
+import types
+
+class Recorder:  # a layout that records what the panel gives it (headless Blender draws no UI)
+    def __init__(self, log):
+        self.log = log
+    def label(self, text="", icon="NONE"):
+        self.log.append(text)
+    def column(self, **k):
+        return self
+    def operator(self, idname, **k):
+        self.log.append(idname)
+
+def drawn_panel():
+    log = []
+    regenerate.GESTURE_PT_regenerate.draw(types.SimpleNamespace(layout=Recorder(log)), ctx)
+    return log
+
 ARM = armature.OWN_RIG_NAME
 ATTRS = ("co", "handle_left", "handle_right", "handle_left_type", "handle_right_type", "interpolation", "type",
          "easing", "back", "amplitude", "period")
@@ -257,23 +274,9 @@ cases["cancelled"] = [sorted(regenerate.finish(ctx, rep, rp, runner)), rep,
                       same_all(before[0], dump_all()) and before[1] == snapshot()]
 off()
 # the sub-panel, drawn into a layout that records what it is given (headless Blender draws no UI)
-import types
-class Recorder:
-    def __init__(self, log):
-        self.log = log
-    def label(self, text="", icon="NONE"):
-        self.log.append(text)
-    def column(self, **k):
-        return self
-    def operator(self, idname, **k):
-        self.log.append(idname)
-def draw():
-    log = []
-    regenerate.GESTURE_PT_regenerate.draw(types.SimpleNamespace(layout=Recorder(log)), ctx)
-    return log
-drawn = [draw()]
+drawn = [drawn_panel()]
 preview(30, 49)()
-drawn.append(draw())
+drawn.append(drawn_panel())
 off()
 cases["panel"] = drawn
 cases["tooltips"] = [bool(bpy.ops.gesture.regenerate_range.get_rna_type().description.strip())]
@@ -452,23 +455,9 @@ scene.use_preview_range, scene.frame_preview_start, scene.frame_preview_end = Tr
 kw = properties.keywords(scene.gesture_settings)
 rep = Reports()
 out["regenerated"] = [sorted(regenerate.regenerate(ctx, rep, **kw)), rep]
-import types
-class Recorder:
-    def __init__(self, log):
-        self.log = log
-    def label(self, text="", icon="NONE"):
-        self.log.append(text)
-    def column(self, **k):
-        return self
-    def operator(self, idname, **k):
-        self.log.append(idname)
-def draw():
-    log = []
-    regenerate.GESTURE_PT_regenerate.draw(types.SimpleNamespace(layout=Recorder(log)), ctx)
-    return " ".join(log)
-out["panel"] = [draw()]
+out["panel"] = [" ".join(drawn_panel())]
 bpy.data.actions.remove(src)
-out["panel"].append(draw())
+out["panel"].append(" ".join(drawn_panel()))
 before = [dump_all(), snapshot()]
 rep = Reports()
 out["no_source"] = [sorted(regenerate.regenerate(ctx, rep, **kw)), rep, same_all(before[0], dump_all()) and before[1] == snapshot()]
