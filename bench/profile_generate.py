@@ -1,10 +1,12 @@
 """Where the time of `gesture generate` goes: the bundled model at its defaults on 60 s of speech, by stage.
 
 Run: .venv/bin/python bench/profile_generate.py [--seconds 60] [--threads N]
-One process: imports and checkpoint loading are timed first, then one generation (after a 2 s warm-up) runs under
-cProfile, and each stage is the cumulative time of the function that does it (nested stages are indented and
-counted inside their parent). Guidance's share is measured side by side: the same generation with guidance 1
-(one denoiser pass per step instead of two). Shares are of the whole process's wall time.
+One process, as `gesture generate` runs: imports and checkpoint loading are timed first, then the first generation
+runs under cProfile (no warm-up, so what it imports or sets up on first use counts, as it does for users), and each
+stage is the cumulative time of the function that does it (nested stages are indented and counted inside their
+parent); modules first imported during it are listed. Guidance's share is measured side by side, unprofiled and
+warm: the same generation with guidance 1 (one denoiser pass per step instead of two) against the defaults.
+Shares are of the whole process's wall time.
 """
 
 from __future__ import annotations
@@ -24,7 +26,7 @@ REPO = Path(__file__).resolve().parents[1]
 STAGES = [
     ("audio features (per window)", 0, "gesture_core.generate:_AudioSource.window"),
     ("style embedding", 0, "gesture_core.generate:style_embedding"),
-    ("conditions (audio encoder, fusion)", 0, "gesture_core.generate:_window_condition"),
+    ("conditions (audio encoder, fusion)", 0, "gesture_core.generate:_window_conditions"),
     ("sampler (all steps)", 0, "gesture_core.diffusion:GaussianDiffusion.sample"),
     ("denoiser passes", 1, "gesture_core.models.gesture_model:GestureModel.predict"),
     ("DiT (blocks and output filter)", 2, "gesture_core.models.dit:GestureDiT.forward"),
@@ -76,7 +78,7 @@ def main() -> int:
     n = int(round(args.seconds * SAMPLE_RATE))
     wave = np.tile(one, n // len(one) + 1)[:n]
     style = StyleSpec(clip=read_bvh(REPO / "examples" / "style_oration.bvh"))
-    generate_result(wave[: 2 * SAMPLE_RATE], style, loaded, seed=0)  # warm-up: allocator, mel basis
+    before = set(sys.modules)
     with tempfile.TemporaryDirectory() as d:
         prof = cProfile.Profile()
         t = time.perf_counter()
@@ -85,9 +87,13 @@ def main() -> int:
         write_bvh(r.motion, Path(d) / "take.bvh")
         prof.disable()
         t_gen = time.perf_counter() - t
+    late = sorted({m.split(".")[0] for m in set(sys.modules) - before})
     t = time.perf_counter()
     generate_result(wave, style, loaded, seed=0, guidance=1.0)
     t_unguided = time.perf_counter() - t
+    t = time.perf_counter()
+    generate_result(wave, style, loaded, seed=0)
+    t_warm = time.perf_counter() - t
     total = t_import + t_load + t_gen
     stats = pstats.Stats(prof)
     print(f"{args.seconds:g} s of speech, bundled model at its defaults ({loaded.sampling}), "
@@ -101,9 +107,9 @@ def main() -> int:
         print(f"{'  ' * depth + label:44s} {s:8.2f} {s / total:6.1%}")
     print(f"{'whole (imports + load + generation + write)':44s} {total:8.2f}  "
           f"= {args.seconds / total:.1f}x real time")
-    print(f"guidance side by side: generation at the defaults {t_gen:.2f} s (profiled), with guidance 1 "
-          f"{t_unguided:.2f} s (not profiled): guidance costs about {max(t_gen - t_unguided, 0) / total:.0%} "
-          f"of the whole")
+    print(f"packages first imported during the generation: {', '.join(late) or 'none'}")
+    print(f"guidance side by side (warm, not profiled): generation at the defaults {t_warm:.2f} s, with guidance 1 "
+          f"{t_unguided:.2f} s: guidance costs about {max(t_warm - t_unguided, 0) / total:.0%} of the whole")
     return 0
 
 

@@ -114,11 +114,16 @@ def _check_wave(
 
 
 def _resample(wave: np.ndarray, sr: int, target_sr: int) -> np.ndarray:
+    """soxr at RES_TYPE straight, not through librosa.resample (whose import pulls in scipy.signal, ~1.5 s), cut or
+    zero-padded to ceil(len * target_sr / sr) samples as librosa does, so the features are the same."""
     if sr == target_sr:
         return wave
-    import librosa
+    import soxr
 
-    return np.ascontiguousarray(librosa.resample(wave, orig_sr=sr, target_sr=target_sr, res_type=RES_TYPE), np.float32)
+    out = soxr.resample(np.asarray(wave, dtype=np.float32), sr, target_sr, quality=RES_TYPE)
+    n = int(np.ceil(len(wave) * float(target_sr) / sr))
+    out = out[:n] if len(out) >= n else np.pad(out, (0, n - len(out)))
+    return np.ascontiguousarray(out, np.float32)
 
 
 def _wav_truncation(path: str, size: int) -> str | None:
@@ -240,6 +245,36 @@ def _gather(wave: np.ndarray, centres: np.ndarray, length: int, centre_index: in
     return np.lib.stride_tricks.sliding_window_view(padded, length)[centres - centre_index + pad_l]
 
 
+def _hz_to_mel(hz):
+    """Slaney's mel scale: linear (200/3 Hz per mel) below 1 kHz, logarithmic (6.4x per 27 mels) above."""
+    hz = np.asarray(hz, dtype=np.float64)
+    log_part = 15.0 + np.log(np.maximum(hz, 1000.0) / 1000.0) / (np.log(6.4) / 27.0)
+    return np.where(hz >= 1000.0, log_part, hz / (200.0 / 3.0))
+
+
+def _mel_to_hz(mel):
+    mel = np.asarray(mel, dtype=np.float64)
+    return np.where(mel >= 15.0, 1000.0 * np.exp((np.log(6.4) / 27.0) * (mel - 15.0)), mel * (200.0 / 3.0))
+
+
+def mel_filterbank(sr: int = SAMPLE_RATE, n_fft: int = N_FFT, n_mels: int = N_MELS) -> np.ndarray:
+    """(1 + n_fft // 2, n_mels) Slaney-normalised triangular mel filters over 0 .. sr/2 (librosa.filters.mel's
+    defaults, which the bundled model was trained on), built here because importing librosa's filters pulls in
+    scipy.signal: about 1.5 s of every run."""
+    bins = np.linspace(0.0, sr / 2.0, 1 + n_fft // 2)
+    edges = _mel_to_hz(np.linspace(_hz_to_mel(0.0), _hz_to_mel(sr / 2.0), n_mels + 2))
+    width = np.diff(edges)
+    rising = (bins[None] - edges[:-2, None]) / width[:-1, None]
+    falling = (edges[2:, None] - bins[None]) / width[1:, None]
+    weights = np.maximum(0.0, np.minimum(rising, falling)) * (2.0 / (edges[2:] - edges[:-2]))[:, None]
+    return np.ascontiguousarray(weights.T.astype(np.float32))
+
+
+def periodic_hann(n: int) -> np.ndarray:
+    """Periodic Hann window of n samples: its peak (index n // 2) sits exactly on the frame's centre sample."""
+    return (0.5 - 0.5 * np.cos(2.0 * np.pi * np.arange(n) / n)).astype(np.float32)
+
+
 _MEL_BASIS: np.ndarray | None = None
 _WINDOW: np.ndarray | None = None
 
@@ -247,14 +282,7 @@ _WINDOW: np.ndarray | None = None
 def _mel_basis() -> tuple[np.ndarray, np.ndarray]:
     global _MEL_BASIS, _WINDOW
     if _MEL_BASIS is None:
-        import librosa
-        import scipy.signal
-
-        _MEL_BASIS = np.ascontiguousarray(
-            librosa.filters.mel(sr=SAMPLE_RATE, n_fft=N_FFT, n_mels=N_MELS).T.astype(np.float32)
-        )
-        # Periodic Hann: its peak (index WIN_LENGTH // 2) sits exactly on the frame's centre sample.
-        _WINDOW = scipy.signal.get_window("hann", WIN_LENGTH, fftbins=True).astype(np.float32)
+        _MEL_BASIS, _WINDOW = mel_filterbank(), periodic_hann(WIN_LENGTH)
     return _MEL_BASIS, _WINDOW
 
 

@@ -479,9 +479,7 @@ def generate_result(
     if cancel is not None and cancel():
         raise Cancelled("generation cancelled")
     guided = guidance != 1.0
-    conds = [_window_condition(loaded, src, a, W, keys, schedule, dev, guided) for a in starts]
-    c_all = torch.cat([c for c, _ in conds])  # (n_windows, W, D_c)
-    c_null = torch.cat([cn for _, cn in conds]) if guided else None  # the null style's (n_windows, W, D_c)
+    c_all, c_null = _window_conditions(loaded, src, starts, W, keys, schedule, dev, guided)
     taper = torch.as_tensor(window_tapers(len(starts), W, J), dtype=c_all.dtype, device=dev)  # (n, W, 1)
     pin = None
     if seed_first is not None or keep_x is not None:  # pinned frames of the clean estimate at every step
@@ -574,15 +572,24 @@ def generate(audio, style=None, checkpoint=None, seed=0, sampler=None, steps=Non
 
 
 
-def _window_condition(loaded, src: _AudioSource, a: int, W: int, keys, schedule, dev, null: bool = False):
-    """(c, c_null) (1, W, D_c) for frames a..a+W: audio encoded with context on both sides, then fused with the
-    style; a schedule mixes the conditions of its keys per frame. c_null (with null, else None): the same audio
-    with the null style, classifier-free guidance's other branch."""
+def _window_conditions(loaded, src: _AudioSource, starts: list[int], W: int, keys, schedule, dev, null: bool = False):
+    """(c, c_null) (n_windows, W, D_c) for the windows starting at `starts`: audio encoded with context on both sides,
+    JOINT_BATCH windows per call, then fused with the style; a schedule mixes the conditions of its keys per frame.
+    c_null (with null, else None): the same audio with the null style, classifier-free guidance's other branch."""
     m = AUDIO_CONTEXT
     model = loaded.model
-    a_emb = model.encode_audio(_window_audio(loaded, src, a, W, dev))[:, m : m + W]
-    c = _fused(model, a_emb, keys, schedule, a, W, dev)
-    return c, (model.condition(a_emb, None) if null else None)
+    cs, cns = [], []
+    for i in range(0, len(starts), JOINT_BATCH):
+        chunk = starts[i : i + JOINT_BATCH]
+        windows = [_window_audio(loaded, src, a, W, dev) for a in chunk]
+        a_emb = model.encode_audio({k: torch.cat([w[k] for w in windows]) for k in windows[0]})[:, m : m + W]
+        if schedule is None:
+            cs.append(model.condition(a_emb, keys[:1].expand(len(chunk), -1)))
+        else:
+            cs += [_fused(model, a_emb[j : j + 1], keys, schedule, a, W, dev) for j, a in enumerate(chunk)]
+        if null:
+            cns.append(model.condition(a_emb, None))
+    return torch.cat(cs), (torch.cat(cns) if null else None)
 
 
 def _window_audio(loaded, src: _AudioSource, a: int, W: int, dev) -> dict[str, torch.Tensor]:

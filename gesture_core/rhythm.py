@@ -60,12 +60,33 @@ def kinematic_beats(positions: np.ndarray, joint_ids: list[int], fps: float = FP
     return np.asarray(beats, dtype=np.float64) / fps
 
 
+def pick_peaks(x: np.ndarray, pre_max: int, post_max: int, pre_avg: int, post_avg: int, delta: float,
+               wait: int) -> np.ndarray:
+    """Indices n where x[n] is the maximum of x[n - pre_max : n + post_max], at least delta above the mean of
+    x[n - pre_avg : n + post_avg] (both windows cut at the ends), and more than `wait` samples after the last index
+    taken (greedy, left to right): librosa.util.peak_pick's rule, here so onsets need no librosa or scipy import."""
+    x = np.asarray(x, dtype=np.float64)
+    n = len(x)
+    if n == 0:
+        return np.zeros(0, dtype=np.int64)
+    idx = np.arange(n)
+    padded = np.concatenate([np.full(pre_max, -np.inf), x, np.full(max(post_max - 1, 0), -np.inf)])
+    local_max = np.lib.stride_tricks.sliding_window_view(padded, pre_max + post_max).max(axis=1)[:n]
+    lo, hi = np.maximum(idx - pre_avg, 0), np.minimum(idx + post_avg, n)
+    sums = np.concatenate([[0.0], np.cumsum(x)])
+    mean = (sums[hi] - sums[lo]) / (hi - lo)
+    peaks, last = [], -np.inf
+    for i in np.flatnonzero((x == local_max) & (x >= mean + delta)):
+        if i > last + wait:
+            peaks.append(i)
+            last = i
+    return np.asarray(peaks, dtype=np.int64)
+
+
 def onset_times_from_mel(
     log_mel: np.ndarray, fps: float = FPS, delta: float = ONSET_DELTA, wait_s: float = 0.1
 ) -> np.ndarray:
     """Audio onsets (s) from a per-frame log-mel spectrogram (F, n_mels): peaks of half-wave-rectified spectral flux."""
-    import librosa
-
     mel = np.asarray(log_mel, dtype=np.float64)
     if len(mel) < 3:
         return np.zeros(0)
@@ -74,7 +95,7 @@ def onset_times_from_mel(
         return np.zeros(0)
     flux /= flux.max()
     w = max(1, int(round(wait_s * fps)))
-    frames = librosa.util.peak_pick(flux, pre_max=2, post_max=2, pre_avg=w, post_avg=w, delta=delta, wait=w)
+    frames = pick_peaks(flux, pre_max=2, post_max=2, pre_avg=w, post_avg=w, delta=delta, wait=w)
     return np.asarray(frames, dtype=np.float64) / fps
 
 

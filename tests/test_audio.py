@@ -467,3 +467,31 @@ def test_window_features_past_the_end_hear_the_silence_that_padding_uses():
         assert arr.shape[0] == 40
         np.testing.assert_allclose(arr[:15], full.as_array(kind)[-20:-5], atol=1e-4)
         np.testing.assert_array_equal(arr[-10:], np.broadcast_to(silence(kind, arr.shape[1]), (10, arr.shape[1])))
+
+
+def test_mel_filters_and_window_are_librosa_and_scipy_ones():
+    """The filterbank and Hann window built here (no librosa or scipy.signal import on the generation path) are the
+    ones the bundled model was trained with: librosa.filters.mel's Slaney filters and scipy's periodic Hann."""
+    import librosa
+    import scipy.signal
+
+    want = librosa.filters.mel(sr=SR, n_fft=A.N_FFT, n_mels=A.N_MELS).T.astype(np.float32)
+    np.testing.assert_allclose(A.mel_filterbank(), want, rtol=1e-6, atol=1e-9)
+    other = librosa.filters.mel(sr=22050, n_fft=1024, n_mels=40).T.astype(np.float32)
+    np.testing.assert_allclose(A.mel_filterbank(22050, 1024, 40), other, rtol=1e-6, atol=1e-9)
+    for n in (A.WIN_LENGTH, 7, 512):
+        np.testing.assert_array_equal(A.periodic_hann(n), scipy.signal.get_window("hann", n, fftbins=True).astype(np.float32))
+
+
+@pytest.mark.parametrize("sr", [8000, 11025, 22050, 44100, 48000])
+def test_resampling_is_librosa_soxr_hq_sample_for_sample(sr):
+    """soxr called directly gives librosa.resample's soxr_hq output, same length (ceil of len x ratio) and values."""
+    import librosa
+
+    rng = np.random.default_rng(sr)
+    for n in (sr * 2 + 7, 1, 333):
+        wave = (0.1 * rng.standard_normal(n)).astype(np.float32)
+        want = np.asarray(librosa.resample(wave, orig_sr=sr, target_sr=SR, res_type=A.RES_TYPE), np.float32)
+        got = A._resample(wave, sr, SR)
+        assert got.dtype == np.float32 and got.shape == want.shape
+        np.testing.assert_allclose(got, want, atol=1e-7)

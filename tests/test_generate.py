@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import time
 
 import numpy as np
@@ -199,19 +200,31 @@ def test_windows_are_denoised_together(tiny, monkeypatch, sampler):
 
 
 def test_memory_does_not_scale_with_the_whole_clip(tiny, monkeypatch):
-    """Audio is encoded per window: encode_audio never sees more than W + 2 * context frames."""
+    """Audio is encoded per window, JOINT_BATCH windows a call: encode_audio never sees more than that many windows
+    of W + 2 * context frames, and batching them gives the conditions one window at a time would."""
+    from gesture_core import generate as G
+
     seen = []
     orig = tiny.model.encode_audio
 
     def spy(audio):
-        seen.append(next(iter(audio.values())).shape[1])
+        seen.append(tuple(next(iter(audio.values())).shape[:2]))
         return orig(audio)
 
     monkeypatch.setattr(tiny.model, "encode_audio", spy)
-    _gen(tiny, speech_like(3.0), StyleSpec(label=tiny.labels[0]), steps=1)
-    from gesture_core.generate import AUDIO_CONTEXT
-
-    assert len(seen) > 5 and max(seen) == tiny.config.window + 2 * AUDIO_CONTEXT
+    monkeypatch.setattr(G, "JOINT_BATCH", 2)
+    r = _gen(tiny, speech_like(3.0), StyleSpec(label=tiny.labels[0]), steps=1)
+    assert len(r.windows) > 5 and len(seen) == math.ceil(len(r.windows) / 2)
+    assert {t for _, t in seen} == {tiny.config.window + 2 * G.AUDIO_CONTEXT} and max(b for b, _ in seen) == 2
+    src = G._AudioSource(speech_like(3.0), tiny.config.audio_kinds)
+    starts = [a for a, _ in r.windows]
+    keys = G.style_embedding(tiny, StyleSpec(label=tiny.labels[0]))[None]
+    with torch.no_grad():
+        batched = G._window_conditions(tiny, src, starts, tiny.config.window, keys, None, torch.device("cpu"), True)
+        monkeypatch.setattr(G, "JOINT_BATCH", 1)
+        single = G._window_conditions(tiny, src, starts, tiny.config.window, keys, None, torch.device("cpu"), True)
+    for b, s in zip(batched, single):
+        torch.testing.assert_close(b, s, atol=1e-5, rtol=1e-5)
 
 
 # ------------------------------------------------------------------------------------------ style

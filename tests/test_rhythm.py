@@ -116,3 +116,23 @@ def test_motion_at_fractional_frames():
     np.testing.assert_allclose(half.rotations[1], m.rotations[0])  # clipped to the clip
     np.testing.assert_allclose(half.rotations[2], m.rotations[-1])
     assert half.fps == 60 and m.at_frames([0.0], fps=30).fps == 30
+
+
+def test_peak_picking_follows_librosa_peak_pick():
+    """pick_peaks selects what librosa.util.peak_pick does (local max, threshold over the local mean, greedy wait),
+    on seeded random signals with and without ties and any window lengths, so onsets need neither import."""
+    import librosa
+
+    from gesture_core.rhythm import pick_peaks
+
+    rng = np.random.default_rng(3)
+    for trial in range(600):
+        x = rng.random(int(rng.integers(1, 300))) ** 3
+        if trial % 3 == 0:
+            x = np.round(x * 5) / 5  # plateaus: equal neighbours
+        x = x / max(x.max(), 1e-9)
+        pre_max, post_max, pre_avg, post_avg, wait = (int(v) for v in rng.integers(1, 12, 5))
+        delta = float(rng.random() * 0.3)
+        want = librosa.util.peak_pick(x, pre_max=pre_max, post_max=post_max, pre_avg=pre_avg, post_avg=post_avg,
+                                      delta=delta, wait=wait)
+        np.testing.assert_array_equal(pick_peaks(x, pre_max, post_max, pre_avg, post_avg, delta, wait), want)

@@ -15,7 +15,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-_DCT_CACHE: dict = {}
+_MATRICES: dict = {}
 
 
 def _group_means(x: torch.Tensor, groups: torch.Tensor) -> torch.Tensor:
@@ -29,15 +29,33 @@ def _group_means(x: torch.Tensor, groups: torch.Tensor) -> torch.Tensor:
 def dct_matrix(n: int, dtype=torch.float32, device=None) -> torch.Tensor:
     """Orthonormal DCT-II matrix (n, n): coef = D @ x along time, x = D.T @ coef."""
     key = (n, dtype, str(device))
-    if key not in _DCT_CACHE:
+    if key not in _MATRICES:
         t = torch.arange(n, dtype=torch.float64)
         d = torch.cos(math.pi * (t[None] + 0.5) * t[:, None] / n) * math.sqrt(2.0 / n)
         d[0] /= math.sqrt(2.0)
-        if len(_DCT_CACHE) > 16:
-            _DCT_CACHE.clear()
-        _DCT_CACHE[key] = d.to(device=device, dtype=dtype)
-    return _DCT_CACHE[key]
+        if len(_MATRICES) > 16:
+            _MATRICES.clear()
+        _MATRICES[key] = d.to(device=device, dtype=dtype)
+    return _MATRICES[key]
 
+
+
+def smoothing_matrix(n: int, sd: float, dtype=torch.float32, device=None) -> torch.Tensor:
+    """(n, n) Gaussian smoothing over time (sd frames, cut at 3 sd, edges replicated): G @ h smooths h (B, n, k)
+    along its frames; one matmul is several times faster than a convolution over B * k channels."""
+    key = ("smooth", n, sd, dtype, str(device))
+    if key not in _MATRICES:
+        half = int(3 * sd)
+        taps = torch.arange(-half, half + 1, dtype=torch.float64)
+        kernel = torch.exp(-0.5 * (taps / sd) ** 2)
+        kernel = kernel / kernel.sum()
+        rows = torch.arange(n)[:, None].expand(n, len(taps))
+        cols = (rows + taps.long()[None]).clamp(0, n - 1)  # replicate padding: taps past an end read the end frame
+        g = torch.zeros(n, n, dtype=torch.float64).index_put_((rows, cols), kernel.expand(n, -1), accumulate=True)
+        if len(_MATRICES) > 16:
+            _MATRICES.clear()
+        _MATRICES[key] = g.to(device=device, dtype=dtype)
+    return _MATRICES[key]
 
 # First DCT index (over psd_frames frames) of each band of the style prior's spectrum gains: octaves, so that
 # tempo (where the power sits) and amplitude (how much there is) can both follow the style.
@@ -169,44 +187,56 @@ class SpectralPrior(nn.Module):
         back = (lambda y: y) if latent else (lambda y: y @ self.basis.T)  # noqa: E731
         env = self.prior_envelope(cond, n)
         if env is None:
-            return back(self.dct_coefs(self.stationary_filter(self.dct_coefs(z), ab, 1 - ab, s, factor), inverse=True)
-                        + mean)
+            est = self.stationary_filter(self.dct_coefs(z), ab, (1 - ab)[None], s, factor)[0]
+            return back(self.dct_coefs(est, inverse=True) + mean)
         # with an envelope g (speech_envelope) the prior is x0 = mean + g * y, y stationary, so z / g = sqrt(ab) y plus
         # noise of variance (1 - ab) / g^2 that varies in time. Where g is steady over the filter's reach, the
         # stationary filter at that local noise level is the least-squares estimate: filter at ENVELOPE_LEVELS noise
         # levels and take, per frame and direction, the one of its own g (linear in log g between levels)
-        levels = torch.linspace(-ENVELOPE_BOUND, ENVELOPE_BOUND, ENVELOPE_LEVELS, dtype=z.dtype, device=z.device)
-        v = self.dct_coefs(z * torch.exp(-env))
-        est = torch.cat([self.stationary_filter(v, ab, (1 - ab) * torch.exp(-2 * lv), s, factor) for lv in levels])
-        ys = self.dct_coefs(est, inverse=True).view(ENVELOPE_LEVELS, *z.shape)  # one inverse for every level
         pos = ((env + ENVELOPE_BOUND) / (2 * ENVELOPE_BOUND) * (ENVELOPE_LEVELS - 1)).clamp(0, ENVELOPE_LEVELS - 1)
         lo = pos.floor().clamp(max=ENVELOPE_LEVELS - 2).long()
         frac = pos - lo
-        y = (1 - frac) * ys.gather(0, lo[None])[0] + frac * ys.gather(0, lo[None] + 1)[0]
+        first, last = int(lo.min()), int(lo.max()) + 1  # only the levels some frame reads are filtered
+        levels = torch.linspace(-ENVELOPE_BOUND, ENVELOPE_BOUND, ENVELOPE_LEVELS, dtype=z.dtype, device=z.device)
+        noise = (1 - ab) * torch.exp(-2 * levels[first : last + 1]).view(-1, 1, 1, 1)  # (levels, B, 1, 1)
+        est = self.stationary_filter(self.dct_coefs(z * torch.exp(-env)), ab, noise, s, factor)  # (levels, B, n, k)
+        ys = self.dct_coefs(est.flatten(0, 1), inverse=True).view(est.shape)  # one inverse for every level
+        lo = (lo - first)[None]
+        y = (1 - frac) * ys.gather(0, lo)[0] + frac * ys.gather(0, lo + 1)[0]
         return back(y * torch.exp(env) + mean)
 
     def stationary_filter(self, v, ab, noise, s, factor):
         """E[coefficients of y | v] for v = sqrt(ab) y + sqrt(noise) n in dct_coefs coordinates ((B, n, k)), y ~ the
         stationary prior of spectrum s (scaled, (B or 1, n, k)) and low-rank factor per band ((B, bands, k, r), or
-        None); ab, noise (B, 1, 1)."""
+        None); ab (B, 1, 1), noise (levels, B, 1, 1): one estimate per noise level, (levels, B, n, k)."""
         if factor is None:
             return ab.sqrt() * s / (ab * s + noise) * v
         # coefficients v = sqrt(ab) x + sqrt(noise) n with x ~ N(0, D^1/2 (I + U U^T) D^1/2), D = diag(s):
         # E[x | v] = sqrt(ab) D^1/2 (I + U U^T) A^-1 D^-1/2 v, A = L + ab U U^T, L = ab + noise / s (Woodbury).
-        # U is shared by every coefficient of a band, so each band's products are plain batched matmuls
-        s = s.clamp_min(1e-12)
-        inv = 1.0 / (ab + noise / s)  # L^-1 (B, n, k)
-        w0 = v / s.sqrt() * inv
+        # U is shared by every coefficient of a band, so each band's products are plain batched matmuls; what does
+        # not depend on the noise level is computed once for all levels
+        s = s.clamp_min(1e-12).expand_as(v)
+        root = s.sqrt()
+        signal, scale = ab * s, ab.sqrt() * root
+        v_root = v * root
         eye = torch.eye(self.prior_rank, dtype=v.dtype, device=v.device)
-        out = []
+        bands = []
         for b, lo, hi in self.band_ranges(v.shape[1]):
             u = factor[:, b]  # (B, k, r)
-            uu = (u[..., :, None] * u[..., None, :]).flatten(-2)  # (B, k, r * r)
-            g = eye + ab[..., None] * (inv[:, lo:hi] @ uu).unflatten(-1, (self.prior_rank,) * 2)  # (B, nb, r, r)
-            sol = torch.linalg.solve(g, (w0[:, lo:hi] @ u)[..., None])[..., 0]  # (B, nb, r)
-            w = w0[:, lo:hi] - ab * inv[:, lo:hi] * (sol @ u.transpose(-1, -2))
-            out.append(w + (w @ u) @ u.transpose(-1, -2))
-        return ab.sqrt() * s.sqrt() * torch.cat(out, 1)
+            bands.append((lo, hi, u, u.transpose(-1, -2), (u[..., :, None] * u[..., None, :]).flatten(-2)))
+        out = []
+        for nl in noise:
+            a = signal + nl
+            inv = s / a  # L^-1 (B, n, k)
+            w0 = v_root / a  # L^-1 D^-1/2 v
+            level = []
+            for lo, hi, u, ut, uu in bands:
+                g = eye + ab[..., None] * (inv[:, lo:hi] @ uu).unflatten(-1, (self.prior_rank,) * 2)  # (B, nb, r, r)
+                sol = torch.linalg.solve(g, (w0[:, lo:hi] @ u)[..., None])[..., 0]  # (B, nb, r)
+                w = torch.addcmul(w0[:, lo:hi], ab * inv[:, lo:hi], sol @ ut, value=-1)
+                level.append(torch.baddbmm(w, w @ u, ut))
+            out.append(torch.cat(level, 1) * scale)
+        return torch.stack(out)
 
     def prior_envelope(self, cond: torch.Tensor | None, n: int) -> torch.Tensor | None:
         """log g (B, n, k): how far each latent direction's prior amplitude is raised or lowered at each frame, linear in
@@ -217,13 +247,7 @@ class SpectralPrior(nn.Module):
         if cond is None or not self.speech_envelope:
             return None
         h = PRIOR_RATE * self.prior_envelope_head(cond.to(self.prior_envelope_head.weight.dtype))  # (B, n, k)
-        half = int(3 * ENVELOPE_SMOOTH)
-        x = torch.arange(-half, half + 1, device=h.device, dtype=h.dtype)
-        kernel = torch.exp(-0.5 * (x / ENVELOPE_SMOOTH) ** 2)
-        kernel = (kernel / kernel.sum()).view(1, 1, -1)
-        b, t, k = h.shape
-        h = F.pad(h.transpose(1, 2).reshape(b * k, 1, t), (half, half), mode="replicate")
-        h = F.conv1d(h, kernel).view(b, k, t).transpose(1, 2)
+        h = smoothing_matrix(n, ENVELOPE_SMOOTH, h.dtype, h.device) @ h
         return ENVELOPE_BOUND * torch.tanh(h / ENVELOPE_BOUND)
 
     def prior_terms(self, style: torch.Tensor | None, cond: torch.Tensor | None, n: int):
@@ -318,14 +342,12 @@ class SpectralPrior(nn.Module):
         """DCT-II coefficients over time (B, n, k) of latent z (B, n, k), band-rotated with band_prior: the
         coordinates in which the prior's spectrum is diagonal. inverse=True maps such coefficients back to z."""
         d = dct_matrix(z.shape[1], z.dtype, z.device)
-        if inverse and self.band_prior:
-            z = torch.cat([z[:, lo:hi] @ self.band_rot[b].to(z.dtype).T for b, lo, hi in self.band_ranges(z.shape[1])], 1)
-        if inverse:
-            return torch.einsum("jt,bjk->btk", d, z)
-        coef = torch.einsum("jt,btk->bjk", d, z)
-        if not self.band_prior:
-            return coef
-        return torch.cat([coef[:, lo:hi] @ self.band_rot[b].to(z.dtype) for b, lo, hi in self.band_ranges(z.shape[1])], 1)
+        if not inverse:
+            z = d @ z
+        if self.band_prior:  # each band's coefficients onto (or back from) its principal axes
+            rot = [(self.band_rot[b].to(z.dtype), lo, hi) for b, lo, hi in self.band_ranges(z.shape[1])]
+            z = torch.cat([z[:, lo:hi] @ (r.T if inverse else r) for r, lo, hi in rot], 1)
+        return d.T @ z if inverse else z
 
     def spectral_gain(self, z: torch.Tensor, gain: torch.Tensor) -> torch.Tensor:
         """Scale each coefficient of dct_coefs(z) (z (B, n, k)) by gain (B or 1, n, k) and transform back."""
