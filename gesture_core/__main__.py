@@ -1,7 +1,5 @@
 """`python -m gesture_core ...` is the `gesture` command."""
 
-import sys
+from .cli import run
 
-from .cli import main
-
-sys.exit(main())
+run()

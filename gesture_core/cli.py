@@ -602,6 +602,19 @@ def main(argv=None) -> int:
         return EXIT_FAILURE
 
 
+def run() -> None:
+    """The `gesture` command: main(), then exit without the interpreter's teardown. Unloading torch at exit took
+    about 0.5 s of every run here; by the time main returns every output is written, renamed and closed (see
+    write_atomically), so only the standard streams need flushing."""
+    rc = main()
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):  # a closed or broken pipe: nothing more can be said
+            pass
+    os._exit(rc)
+
+
 def _note(message, category, filename, lineno, file=None, line=None) -> None:
     print(f"gesture: note: {' '.join(str(message).split())}", file=sys.stderr)
 
@@ -611,4 +624,4 @@ def _one_line(e: BaseException) -> str:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    run()

@@ -257,7 +257,25 @@ def test_python_m_entry_point(files, tmp_path):
     assert p.returncode == 2 and len(p.stderr.strip().splitlines()) == 1 and "Traceback" not in p.stderr
     p = subprocess.run([sys.executable, "-m", "gesture_core", "info", "--checkpoint", files["ckpt"]],
                        capture_output=True, text=True, env=env, timeout=120)  # fmt: skip
-    assert p.returncode == 0 and "parameters" in p.stdout
+    assert p.returncode == 0 and "parameters" in p.stdout and p.stdout.rstrip().splitlines()[-1].strip()
+
+
+def test_the_command_skips_the_interpreters_teardown_but_loses_nothing(files, tmp_path):
+    """`gesture` ends with os._exit after flushing (unloading torch took ~0.5 s a run): through pipes, the exit code,
+    the whole progress output and a complete take still arrive, for a success and for a refusal."""
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    out = tmp_path / "take.bvh"
+    p = subprocess.run([sys.executable, "-m", "gesture_core", "generate", "--audio", files["wav"], "--label", "Agreement",
+                        "--out", str(out), "--checkpoint", files["ckpt"], "--steps", "3"],
+                       capture_output=True, text=True, env=env, timeout=120)  # fmt: skip
+    assert p.returncode == 0, p.stderr[-500:]
+    assert "100%" in p.stderr.splitlines()[-1]  # the last progress update was flushed
+    take = read_bvh(out)
+    assert take.n_frames > 0 and out.read_text().endswith("\n")
+    p = subprocess.run([sys.executable, "-m", "gesture_core", "generate", "--audio", files["wav"], "--label", "Nope",
+                        "--out", str(tmp_path / "no.bvh"), "--checkpoint", files["ckpt"]],
+                       capture_output=True, text=True, env=env, timeout=120)  # fmt: skip
+    assert p.returncode == 2 and p.stderr.startswith("gesture: error:") and p.stderr.endswith("\n")
 
 
 # ------------------------------------------------------------------------------------- hostile or careless input
