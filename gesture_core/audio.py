@@ -287,15 +287,14 @@ def _mel_basis() -> tuple[np.ndarray, np.ndarray]:
 
 
 def log_mel_frames(wave: np.ndarray, centres: np.ndarray) -> np.ndarray:
-    """(F, 80) log mel power of 16 kHz `wave` around each centre sample."""
-    import scipy.fft
-
+    """(F, 80) log mel power of 16 kHz `wave` around each centre sample (numpy's FFT: scipy.fft's import alone
+    took 0.1-0.2 s of a run)."""
     basis, window = _mel_basis()
     out = np.empty((len(centres), N_MELS), np.float32)
     for a in range(0, len(centres), _BLOCK):
         frames = _gather(wave, centres[a : a + _BLOCK], WIN_LENGTH, WIN_LENGTH // 2) * window
-        spec = scipy.fft.rfft(frames, n=N_FFT, axis=-1)
-        power = spec.real**2 + spec.imag**2
+        spec = np.fft.rfft(frames, n=N_FFT, axis=-1)
+        power = (spec.real**2 + spec.imag**2).astype(np.float32)
         out[a : a + _BLOCK] = np.log(np.maximum(power @ basis, MEL_FLOOR))
     return out
 
@@ -397,11 +396,13 @@ def silence(kind: str, dim: int) -> np.ndarray:
 
 def window_features(wave: np.ndarray, a: int, b: int, kinds, fps: float = FPS) -> dict[str, np.ndarray]:
     """{kind: (b - a, dim)} features of frames a..b-1 of a 16 kHz waveform (frames outside it hear silence), computed
-    for those frames only, so a long clip is never analysed at once; "fbank" is fbank_window's."""
+    for those frames only, so a long clip is never analysed at once; "fbank" is fbank_window's. Cepstra and raw
+    chunks are computed only when asked for (the cepstra's DCT imported scipy.fft into every run)."""
     centres = np.floor(np.arange(a, b, dtype=np.float64) * (SAMPLE_RATE / fps) + 0.5).astype(np.int64)
     mel = log_mel_frames(wave, centres)
-    feats = AudioFeatures(mel=mel, energy=log_rms_frames(wave, centres), mfcc=mfcc_from_log_mel(mel),
-                          raw=raw_frames(wave, centres))
+    feats = AudioFeatures(mel=mel, energy=log_rms_frames(wave, centres),
+                          mfcc=mfcc_from_log_mel(mel) if "mfcc" in kinds else None,
+                          raw=raw_frames(wave, centres) if "raw" in kinds else None)
     out = {k: feats.as_array(k) for k in kinds if k != "fbank"}
     if "fbank" in kinds:
         out["fbank"] = fbank_window(wave, a, b)

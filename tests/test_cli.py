@@ -461,17 +461,17 @@ def test_a_long_take_is_written_in_segments_equal_to_the_api(files, capsys, tmp_
     assert not list(tmp_path.glob(".gesture-*"))
 
 
-def test_a_generation_imports_neither_librosa_nor_scipy_signal(tmp_path):
-    """Importing librosa's filters and resampler, or scipy.signal, cost about 3 s of every 60 s job here; the mel
-    filters, window, soxr resampling and onset peaks are built in gesture_core, so a whole `gesture generate` of
-    44.1 kHz speech with retiming (the defaults) loads neither."""
+def test_a_generation_imports_neither_librosa_nor_scipy(tmp_path):
+    """Importing librosa's filters and resampler, scipy.signal and scipy.fft cost about 3 s of every 60 s job here;
+    the mel filters, window and FFT (numpy), soxr resampling and onset peaks are built in gesture_core, so a whole
+    `gesture generate` of 44.1 kHz speech with retiming (the defaults) loads none of them."""
     wav = tmp_path / "speech44k.wav"
     t = np.arange(int(1.5 * 44100)) / 44100
     sf.write(wav, (0.3 * np.sin(2 * np.pi * 180 * t) * (np.sin(2 * np.pi * 2 * t) > 0)).astype(np.float32), 44100)
     args = ["generate", "--audio", str(wav), "--style", str(REPO / "examples" / "style_oration.bvh"),
             "--out", str(tmp_path / "take.bvh"), "--steps", "2", "--quiet"]  # fmt: skip
     code = (f"import sys; from gesture_core.cli import main; rc = main({args!r}); "
-            "print(rc, sorted(m for m in sys.modules if m.split('.')[0] == 'librosa' or m.startswith('scipy.signal')))")
+            "print(rc, sorted(m for m in sys.modules if m.split('.')[0] in ('librosa', 'scipy')))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO, timeout=300)
     assert out.stdout.split(None, 1) == ["0", "[]\n"], (out.stdout, out.stderr[-800:])
     assert (tmp_path / "take.bvh").stat().st_size > 0
