@@ -39,7 +39,6 @@ def dct_matrix(n: int, dtype=torch.float32, device=None) -> torch.Tensor:
     return _MATRICES[key]
 
 
-
 def smoothing_matrix(n: int, sd: float, dtype=torch.float32, device=None) -> torch.Tensor:
     """(n, n) Gaussian smoothing over time (sd frames, cut at 3 sd, edges replicated): G @ h smooths h (B, n, k)
     along its frames; one matmul is several times faster than a convolution over B * k channels."""
@@ -56,6 +55,7 @@ def smoothing_matrix(n: int, sd: float, dtype=torch.float32, device=None) -> tor
             _MATRICES.clear()
         _MATRICES[key] = g.to(device=device, dtype=dtype)
     return _MATRICES[key]
+
 
 # First DCT index (over psd_frames frames) of each band of the style prior's spectrum gains: octaves, so that
 # tempo (where the power sits) and amplitude (how much there is) can both follow the style.
